@@ -1,0 +1,5 @@
+import sys
+
+from pomona.cli import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""Data in: RGB-D frames, annotated samples, dataset formats, synthetic scenes, transforms."""
