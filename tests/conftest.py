@@ -1,0 +1,24 @@
+"""Shared fixtures. Real data lives in ../shared/data beside the checkout (or $POMONA_SHARED_DATA)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+_REPO = Path(__file__).resolve().parents[1]
+
+
+def shared_data_dir() -> Path:
+    env = os.environ.get("POMONA_SHARED_DATA")
+    return Path(env) if env else _REPO.parent / "shared" / "data"
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """The real-data folder; tests using it are skipped with a clear message when it is absent."""
+    path = shared_data_dir()
+    if not path.is_dir():
+        pytest.skip(f"real data folder {path} is absent (set POMONA_SHARED_DATA to point at shared/data)")
+    return path
