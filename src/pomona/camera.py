@@ -16,12 +16,18 @@ import numpy as np
 
 from pomona.errors import CameraError
 
-__all__ = ["Intrinsics", "DISTORTION_MODELS"]
+__all__ = ["Intrinsics", "DISTORTION_MODELS", "REALSENSE_DISTORTIONS"]
 
-#: ``none``: pinhole; ``brown_conrady``: OpenCV's k1 k2 p1 p2 k3 (applied by project,
-#: inverted iteratively by deproject); ``inverse_brown_conrady``: librealsense's
-#: RS2_DISTORTION_INVERSE_BROWN_CONRADY (applied by deproject, inverted by project);
-#: ``modified_brown_conrady``: RS2_DISTORTION_MODIFIED_BROWN_CONRADY.
+#: ``none``: pinhole.
+#: ``brown_conrady``: OpenCV's k1 k2 p1 p2 k3 (``cv2.projectPoints``); ``project`` applies the
+#: polynomial, ``deproject`` inverts it iteratively.
+#: ``inverse_brown_conrady`` / ``modified_brown_conrady``: librealsense's RS2_DISTORTION_INVERSE_BROWN_CONRADY
+#: and RS2_DISTORTION_MODIFIED_BROWN_CONRADY. Since librealsense 2.5x (checked against pyrealsense2 2.59,
+#: ``src/rs.cpp``) both *project* with the "modified" polynomial (tangential terms applied to the radially
+#: distorted point, r^2 of the ideal point) and inverse Brown-Conrady *deprojects* by inverting it
+#: iteratively. Older ``rsutil.h`` applied the polynomial directly in deproject; we follow the current
+#: library so that numbers agree with the RealSense SDK users run. librealsense cannot deproject
+#: modified Brown-Conrady at all (it returns the pinhole ray); we invert it like the inverse model.
 DISTORTION_MODELS = ("none", "brown_conrady", "inverse_brown_conrady", "modified_brown_conrady")
 
 
@@ -105,10 +111,20 @@ class Intrinsics:
         return np.stack([x * self.fx + self.cx, y * self.fy + self.cy], axis=-1)
 
     def _distort_normalized(self, x: np.ndarray, y: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-        raise NotImplementedError  # filled in by the distortion work
+        """Ideal normalised coordinates -> distorted ones (the direction ``project`` needs)."""
+        if self.model == "brown_conrady":
+            return _brown_conrady(x, y, self.coeffs)
+        if self.model in ("inverse_brown_conrady", "modified_brown_conrady"):
+            return _modified_brown_conrady(x, y, self.coeffs)
+        return x, y
 
     def _undistort_normalized(self, x: np.ndarray, y: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-        raise NotImplementedError
+        """Distorted normalised coordinates -> ideal ones (the direction ``deproject`` needs)."""
+        if self.model == "brown_conrady":
+            return _invert(_brown_conrady, x, y, self.coeffs)
+        if self.model in ("inverse_brown_conrady", "modified_brown_conrady"):
+            return _invert(_modified_brown_conrady, x, y, self.coeffs)
+        return x, y
 
     def scaled(self, width: int, height: int) -> "Intrinsics":
         """The same camera at another resolution (same field of view, pixel-centre convention kept)."""
@@ -163,16 +179,275 @@ class Intrinsics:
         atomic_write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")
 
     @classmethod
-    def load(cls, path: "os.PathLike[str] | str") -> "Intrinsics":
+    def from_realsense(cls, intrinsics: Any, source: Any = None) -> "Intrinsics":
+        """From a ``pyrealsense2.intrinsics`` object or a dict of its fields.
+
+        Fields: ``width, height, fx, fy, ppx, ppy, model, coeffs``; ``model`` may be an
+        ``rs2.distortion`` member, its integer value, or a name such as ``"inverse_brown_conrady"``,
+        ``"RS2_DISTORTION_INVERSE_BROWN_CONRADY"`` or ``"Inverse Brown Conrady"``.
+        """
+        model = _realsense_model_name(_field(intrinsics, "model", source=source, required=False), source)
+        try:
+            return cls(
+                width=_field(intrinsics, "width", source=source),
+                height=_field(intrinsics, "height", source=source),
+                fx=_field(intrinsics, "fx", source=source),
+                fy=_field(intrinsics, "fy", source=source),
+                cx=_field(intrinsics, "ppx", "cx", source=source),
+                cy=_field(intrinsics, "ppy", "cy", source=source),
+                model=model,
+                coeffs=tuple(_field(intrinsics, "coeffs", source=source, required=False) or (0.0,) * 5),
+            )
+        except (TypeError, ValueError) as exc:
+            raise CameraError(f"malformed RealSense intrinsics ({exc})", source) from None
+        except CameraError as exc:
+            raise CameraError(exc.problem, source) from None
+
+    @classmethod
+    def from_camera_info(cls, msg: Any, source: Any = None) -> "Intrinsics":
+        """From a ROS ``sensor_msgs/CameraInfo`` (ROS 1 ``K``/``D`` or ROS 2 ``k``/``d``) or its dict.
+
+        ``plumb_bob`` becomes ``brown_conrady``; ``rational_polynomial`` is accepted only when its
+        k4..k6 are zero (we model five coefficients) and ``equidistant`` (fisheye) is refused.
+        Uses ``K``, i.e. the intrinsics of the unrectified image the message describes.
+        """
+        k = _field(msg, "K", "k", source=source)
+        d = _field(msg, "D", "d", source=source, required=False)
+        distortion = str(_field(msg, "distortion_model", source=source, required=False) or "").strip().lower()
+        try:
+            k = np.asarray(k, np.float64).reshape(-1)
+            d = np.asarray([] if d is None else d, np.float64).reshape(-1)
+        except (TypeError, ValueError) as exc:
+            raise CameraError(f"malformed CameraInfo K or D ({exc})", source) from None
+        if k.size != 9:
+            raise CameraError(f"CameraInfo K must hold 9 numbers, got {k.size}", source)
+        if distortion in ("", "none") and not d.any():
+            model, coeffs = "none", (0.0,) * 5
+        elif distortion in ("plumb_bob", "rational_polynomial"):
+            if d.size > 5 and d[5:].any():
+                raise CameraError(
+                    f"distortion_model {distortion!r} with non-zero k4..k6 {d[5:].tolist()} is not supported "
+                    "(pomona models k1 k2 p1 p2 k3 only); recalibrate with plumb_bob or undistort the images",
+                    source,
+                )
+            model, coeffs = "brown_conrady", tuple(d[:5])
+        else:
+            raise CameraError(
+                f"unsupported CameraInfo distortion_model {distortion!r} (supported: plumb_bob, "
+                "rational_polynomial with k4..k6 = 0, or none)",
+                source,
+            )
+        try:
+            return cls(
+                width=_field(msg, "width", source=source),
+                height=_field(msg, "height", source=source),
+                fx=k[0], fy=k[4], cx=k[2], cy=k[5], model=model, coeffs=coeffs,
+            )
+        except (TypeError, ValueError) as exc:
+            raise CameraError(f"malformed CameraInfo ({exc})", source) from None
+        except CameraError as exc:
+            raise CameraError(exc.problem, source) from None
+
+    @classmethod
+    def from_open3d(cls, data: Mapping[str, Any], source: Any = None) -> "Intrinsics":
+        """From Open3D's ``PinholeCameraIntrinsic`` JSON: ``width``, ``height`` and the 3x3
+        ``intrinsic_matrix`` stored column-major (``[fx, 0, 0, 0, fy, 0, cx, cy, 1]``)."""
+        try:
+            matrix = np.asarray(_field(data, "intrinsic_matrix", source=source), np.float64).reshape(-1)
+        except (TypeError, ValueError) as exc:
+            raise CameraError(f"malformed intrinsic_matrix ({exc})", source) from None
+        if matrix.size != 9:
+            raise CameraError(f"intrinsic_matrix must hold 9 numbers, got {matrix.size}", source)
+        matrix = matrix.reshape(3, 3).T  # column-major -> row-major K
+        try:
+            return cls(
+                width=_field(data, "width", source=source),
+                height=_field(data, "height", source=source),
+                fx=matrix[0, 0], fy=matrix[1, 1], cx=matrix[0, 2], cy=matrix[1, 2],
+            )
+        except (TypeError, ValueError) as exc:
+            raise CameraError(f"malformed Open3D intrinsics ({exc})", source) from None
+        except CameraError as exc:
+            raise CameraError(exc.problem, source) from None
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any], source: Any = None) -> "Intrinsics":
+        """Recognise which of the supported dict forms ``data`` is and build from it.
+
+        Our own (``fx, fy, cx, cy``), RealSense (``ppx, ppy``), ROS CameraInfo (``K``/``k``) and
+        Open3D (``intrinsic_matrix``). A dict with a single nested object under ``intrinsics``
+        is unwrapped.
+        """
+        if not isinstance(data, Mapping):
+            raise CameraError("intrinsics must be a JSON object", source)
+        if "intrinsic_matrix" in data:
+            return cls.from_open3d(data, source)
+        if ("K" in data or "k" in data) and "fx" not in data:
+            return cls.from_camera_info(data, source)
+        if "ppx" in data:
+            return cls.from_realsense(data, source)
+        if "fx" in data or "cx" in data:
+            return cls.from_dict(data, source)
+        nested = data.get("intrinsics")
+        if isinstance(nested, Mapping):
+            merged = dict(nested)
+            for key in ("width", "height"):
+                if key not in merged and key in data:
+                    merged[key] = data[key]
+            return cls.from_mapping(merged, source)
+        raise CameraError(
+            "unrecognised intrinsics: expected fx/fy/cx/cy (pomona), ppx/ppy (RealSense), K (ROS CameraInfo) "
+            "or intrinsic_matrix (Open3D)",
+            source,
+        )
+
+    @classmethod
+    def from_any_json(cls, path: "os.PathLike[str] | str") -> "Intrinsics":
+        """Read a JSON file in any form :meth:`from_mapping` recognises."""
         try:
             with open(path, "r", encoding="utf-8") as fh:
                 data = json.load(fh)
         except FileNotFoundError:
             raise CameraError("intrinsics file not found", path) from None
+        except IsADirectoryError:
+            raise CameraError("expected an intrinsics JSON file, got a folder", path) from None
         except (OSError, UnicodeDecodeError) as exc:
             raise CameraError(f"cannot read intrinsics ({exc})", path) from None
         except json.JSONDecodeError as exc:
             raise CameraError(f"malformed JSON at line {exc.lineno} column {exc.colno}: {exc.msg}", path) from None
-        if not isinstance(data, dict):
-            raise CameraError("intrinsics JSON must be an object", path)
-        return cls.from_dict(data, source=path)
+        except RecursionError:
+            raise CameraError("malformed JSON (nested too deeply)", path) from None
+        return cls.from_mapping(data, source=path)
+
+    @classmethod
+    def load(cls, path: "os.PathLike[str] | str") -> "Intrinsics":
+        """Read intrinsics JSON: pomona's own form, or a RealSense, ROS CameraInfo or Open3D dict."""
+        return cls.from_any_json(path)
+
+
+# ---------------------------------------------------------------------- distortion polynomials
+_UNDISTORT_MAX_ITERATIONS = 20
+_UNDISTORT_TOLERANCE = 1e-12  # in normalised image coordinates (~1e-9 px)
+
+
+def _radial(r2: np.ndarray, coeffs: Sequence[float]) -> np.ndarray:
+    k1, k2, _, _, k3 = coeffs
+    return 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+
+
+def _brown_conrady(x: np.ndarray, y: np.ndarray, coeffs: Sequence[float]) -> Tuple[np.ndarray, np.ndarray]:
+    """OpenCV's 5-coefficient model: ideal ``(x, y)`` -> distorted, tangential terms on the ideal point."""
+    _, _, p1, p2, _ = coeffs
+    r2 = x * x + y * y
+    radial = _radial(r2, coeffs)
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + 2.0 * p2 * x * y + p1 * (r2 + 2.0 * y * y)
+    return xd, yd
+
+
+def _modified_brown_conrady(x: np.ndarray, y: np.ndarray, coeffs: Sequence[float]) -> Tuple[np.ndarray, np.ndarray]:
+    """librealsense's variant: tangential terms on the radially distorted point, with r^2 of the ideal one."""
+    _, _, p1, p2, _ = coeffs
+    r2 = x * x + y * y
+    radial = _radial(r2, coeffs)
+    xr, yr = x * radial, y * radial
+    xd = xr + 2.0 * p1 * xr * yr + p2 * (r2 + 2.0 * xr * xr)
+    yd = yr + 2.0 * p2 * xr * yr + p1 * (r2 + 2.0 * yr * yr)
+    return xd, yd
+
+
+def _jacobian(distort, x: np.ndarray, y: np.ndarray, coeffs: Sequence[float], h: float = 1e-7):
+    """Central-difference Jacobian ``d(xd, yd) / d(x, y)`` as its four entries."""
+    ax, ay = distort(x + h, y, coeffs)
+    bx, by = distort(x - h, y, coeffs)
+    cx, cy = distort(x, y + h, coeffs)
+    dx, dy = distort(x, y - h, coeffs)
+    return (ax - bx) / (2 * h), (cx - dx) / (2 * h), (ay - by) / (2 * h), (cy - dy) / (2 * h)
+
+
+def _invert(distort, xd: np.ndarray, yd: np.ndarray, coeffs: Sequence[float]) -> Tuple[np.ndarray, np.ndarray]:
+    """Solve ``distort(x, y) = (xd, yd)`` for the ideal point by Newton's method, vectorised.
+
+    Starts at the distorted point (distortion is small near the centre) and uses a central-difference
+    Jacobian, so one solver serves every forward model. Points without a solution on the lens's
+    one-to-one branch (where the polynomial folds back: Jacobian not positive) come back as NaN
+    rather than as a wrong, mirrored ray.
+    """
+    x, y = xd.copy(), yd.copy()
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        for _ in range(_UNDISTORT_MAX_ITERATIONS):
+            fx, fy = distort(x, y, coeffs)
+            rx, ry = fx - xd, fy - yd
+            if not (np.abs(rx) > _UNDISTORT_TOLERANCE).any() and not (np.abs(ry) > _UNDISTORT_TOLERANCE).any():
+                break
+            j11, j12, j21, j22 = _jacobian(distort, x, y, coeffs)
+            det = j11 * j22 - j12 * j21
+            x = x - (j22 * rx - j12 * ry) / det
+            y = y - (j11 * ry - j21 * rx) / det
+        fx, fy = distort(x, y, coeffs)
+        j11, j12, j21, j22 = _jacobian(distort, x, y, coeffs)
+        ok = (np.abs(fx - xd) <= 1e-9) & (np.abs(fy - yd) <= 1e-9) & (j11 * j22 - j12 * j21 > 0) & (j11 > 0) & (j22 > 0)
+    if not ok.all():
+        x = np.where(ok, x, np.nan)
+        y = np.where(ok, y, np.nan)
+    return x, y
+
+
+# ---------------------------------------------------------------------- foreign formats
+#: librealsense ``rs2_distortion`` enum values and names -> our model names (None: not supported).
+REALSENSE_DISTORTIONS = {
+    0: "none",
+    1: "modified_brown_conrady",
+    2: "inverse_brown_conrady",
+    3: None,  # ftheta
+    4: "brown_conrady",
+    5: None,  # kannala_brandt4
+}
+_REALSENSE_NAMES = {
+    "none": "none",
+    "modified_brown_conrady": "modified_brown_conrady",
+    "inverse_brown_conrady": "inverse_brown_conrady",
+    "brown_conrady": "brown_conrady",
+    "ftheta": None,
+    "kannala_brandt4": None,
+}
+
+
+def _realsense_model_name(model: Any, source: Any) -> str:
+    """Map an ``rs2.distortion`` member, its int value or any spelling of its name to ours."""
+    if model is None:
+        return "none"
+    name = getattr(model, "name", None)  # pyrealsense2 enum member
+    if isinstance(name, str):
+        model = name
+    elif not isinstance(model, (str, int, np.integer)) and hasattr(model, "value"):
+        model = model.value
+    if isinstance(model, (int, np.integer)) and not isinstance(model, bool):
+        if int(model) not in REALSENSE_DISTORTIONS:
+            raise CameraError(f"unknown RealSense distortion value {int(model)}", source)
+        ours = REALSENSE_DISTORTIONS[int(model)]
+        key = str(int(model))
+    else:
+        key = str(model).strip().lower().replace(" ", "_").replace("-", "_")
+        for prefix in ("rs2_distortion_", "distortion."):
+            if key.startswith(prefix):
+                key = key[len(prefix):]
+        if key not in _REALSENSE_NAMES:
+            raise CameraError(f"unknown RealSense distortion model {model!r}", source)
+        ours = _REALSENSE_NAMES[key]
+    if ours is None:
+        raise CameraError(f"the RealSense distortion model {key!r} (fisheye) is not supported", source)
+    return ours
+
+
+def _field(obj: Any, *names: str, source: Any = None, required: bool = True) -> Any:
+    """``obj[name]`` or ``obj.name`` for the first of ``names`` present."""
+    for name in names:
+        if isinstance(obj, Mapping):
+            if name in obj:
+                return obj[name]
+        elif hasattr(obj, name):
+            return getattr(obj, name)
+    if required:
+        raise CameraError(f"intrinsics lack the field {names[0]!r}", source)
+    return None

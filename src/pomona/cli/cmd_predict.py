@@ -1,0 +1,130 @@
+"""`pomona predict`: masks (from a model or a file) + RGB-D -> picking points, JSON + overlay per frame."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import time
+from pathlib import Path
+from typing import Any, Dict, List
+
+from pomona.cli._common import add_json_flag, emit
+from pomona.errors import ConfigError
+
+ORDER = 60
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "predict",
+        help="localize picking points in RGB-D frames (model or given masks); JSON + overlay per frame",
+        description=(
+            "For each frame: segment apples with --model (or take --masks), decide which are pickable "
+            "(enclosing-circle IoU, centre on the apple, depth) and compute 3D picking points. Writes "
+            "<out>/<frame>.json (schema pomona.picking/1) and <out>/<frame>_overlay.png (blue = pickable, "
+            "red = not)."
+        ),
+    )
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--model", metavar="CKPT", help="checkpoint written by `pomona train`")
+    src.add_argument(
+        "--masks",
+        metavar="MASKS",
+        help="masks instead of a model: 'gt' (the input dataset's own), a COCO json (or any dataset) "
+        "matched by file name, or a label PNG (one id per instance) for a single frame",
+    )
+    p.add_argument("inputs", nargs="+", metavar="INPUT", help="colour image(s), frame folder(s) or dataset(s)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--depth", action="append", metavar="D", help="depth image for an image INPUT (one per image)")
+    p.add_argument("--depth-unit", default=None, help="unit of integer depth files (default mm)")
+    p.add_argument("--intrinsics", metavar="J", help="intrinsics JSON of the colour camera")
+    p.add_argument("--method", choices=("paper", "robust"), default="robust", help="depth read-out (default robust)")
+    p.add_argument("--sphere-fit", action="store_true", help="fit a sphere for fruit centre and diameter")
+    p.add_argument("--approach", choices=("ray", "normal"), default="ray", help="approach direction")
+    p.add_argument("--iou-threshold", type=float, default=0.5, help="mask/circle IoU of a pickable apple")
+    p.add_argument("--max-depth", type=float, default=1.2, help="metres; farther apples are out_of_range")
+    p.add_argument("--min-area", type=int, default=100, help="pixels; smaller masks are too_small")
+    p.add_argument("--score-threshold", type=float, default=0.5, help="model detections below are dropped")
+    p.add_argument("--device", default="cpu", help="torch device for --model")
+    p.add_argument("--no-overlay", action="store_true", help="write only the JSON")
+    add_json_flag(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pomona.localize import LocalizeConfig, localize
+    from pomona.predict import ExternalMasks, iter_input_frames, load_predictor, picking_result, write_overlay
+    from pomona.utils.io import atomic_write_text
+
+    config = LocalizeConfig(
+        method=args.method,
+        sphere_fit=args.sphere_fit,
+        approach=args.approach,
+        iou_threshold=args.iou_threshold,
+        max_depth_m=args.max_depth if args.max_depth > 0 else None,
+        min_area_px=args.min_area,
+    )
+    if not 0.0 <= args.score_threshold <= 1.0:
+        raise ConfigError(f"--score-threshold must lie in [0, 1], got {args.score_threshold}")
+    predictor = external = None
+    if args.model:
+        predictor = load_predictor(
+            args.model, device=args.device, score_threshold=args.score_threshold, localize_config=config
+        )
+    else:
+        external = ExternalMasks(args.masks)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary: List[Dict[str, Any]] = []
+    used_names: Dict[str, int] = {}
+    for item in iter_input_frames(args.inputs, args.depth, args.intrinsics, args.depth_unit):
+        frame = item.frame
+        if predictor is not None:
+            result, apples, masks = predictor.predict_frame(frame)
+        else:
+            masks, scores, description = external.masks_for(item)
+            start = time.perf_counter()
+            apples = localize(masks, frame, scores, config)
+            timings = {"localize": (time.perf_counter() - start) * 1e3}
+            result = picking_result(frame, apples, external.name, config, timings)
+            result["mask_source"] = description
+        stem = _unique_stem(frame.frame_id or Path(item.source).stem, used_names)
+        json_path = out / f"{stem}.json"
+        atomic_write_text(json_path, json.dumps(result, indent=2) + "\n")
+        entry = {
+            "frame_id": frame.frame_id,
+            "num_apples": result["num_apples"],
+            "num_pickable": result["num_pickable"],
+            "timings_ms": result["timings_ms"],
+            "json": os.fspath(json_path),
+        }
+        if not args.no_overlay:
+            overlay_path = out / f"{stem}_overlay.png"
+            from pomona.localize import resize_masks
+
+            write_overlay(frame, apples, overlay_path, resize_masks(masks, frame.height, frame.width) if len(masks) else None)
+            entry["overlay"] = os.fspath(overlay_path)
+        summary.append(entry)
+    emit(args, {"out": os.fspath(out), "frames": summary}, _text)
+    return 0
+
+
+def _unique_stem(name: str, used: Dict[str, int]) -> str:
+    stem = re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "frame"
+    count = used.get(stem, 0)
+    used[stem] = count + 1
+    return stem if count == 0 else f"{stem}_{count}"
+
+
+def _text(data: Dict[str, Any]) -> str:
+    lines = []
+    for f in data["frames"]:
+        t = f["timings_ms"]
+        lines.append(
+            f"{f['frame_id']}: {f['num_apples']} apples, {f['num_pickable']} pickable "
+            f"(model {t['model']:.1f} ms, localize {t['localize']:.1f} ms) -> {f['json']}"
+        )
+    lines.append(f"{len(data['frames'])} frame(s) written to {data['out']}")
+    return "\n".join(lines)

@@ -1,0 +1,58 @@
+"""`pomona train CONFIG.yaml [key=value ...] [--resume] [--out DIR]` (also under torchrun)."""
+
+from __future__ import annotations
+
+import argparse
+
+from pomona.cli._common import add_json_flag, emit
+
+ORDER = 40
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "train",
+        help="train a model from a YAML config (single process, or DDP under torchrun)",
+        description="Train a model. Overrides are dotted keys, e.g. solver.base_lr=0.005 data.train.limit=50. "
+                    "Multi-GPU / multi-node: torchrun --nproc_per_node N -m pomona train CONFIG.yaml",
+    )
+    parser.add_argument("config", help="YAML config (may use _base_: other.yaml)")
+    parser.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+    parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint_last.pt exactly")
+    parser.add_argument("--out", metavar="DIR", help="run folder (default: output_dir of the config)")
+    add_json_flag(parser)
+    parser.set_defaults(func=run)
+
+
+def _text(result) -> str:
+    lines = [
+        f"run folder:   {result['output_dir']}",
+        f"checkpoint:   {result['checkpoint']}",
+        f"iterations:   {result['iteration']} / {result['total_iterations']} (epoch {result['epoch']})"
+        + ("  [stopped early]" if result["stopped_early"] else ""),
+        f"train time:   {result['train_time_s']:.1f} s ({result['images_per_s'] or 0:.2f} images/s, "
+        f"{result['world_size']} process(es))",
+    ]
+    if result.get("last_losses"):
+        lines.append("last losses:  " + ", ".join(f"{k}={v:.4f}" for k, v in result["last_losses"].items()))
+    metrics = result.get("metrics")
+    if metrics:
+        from pomona.cli.cmd_val import summary_lines
+
+        lines += ["", "validation:"] + ["  " + ln for ln in summary_lines(metrics)]
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pomona.engine import distributed as D
+    from pomona.engine.config import load_config
+    from pomona.engine.train import train
+
+    config = load_config(args.config, args.overrides)
+    try:
+        result = train(config, resume=args.resume, out_dir=args.out)
+        if D.is_main_process():
+            emit(args, result, _text)
+    finally:
+        D.cleanup_distributed()
+    return 0

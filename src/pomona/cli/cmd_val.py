@@ -1,0 +1,118 @@
+"""`pomona val CONFIG_OR_CKPT [key=value ...] [--data PATH] [--json] [--out DIR]`."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any, Dict, List
+
+from pomona.cli._common import add_json_flag, emit
+from pomona.errors import CheckpointError, ConfigError
+
+ORDER = 41
+
+_CHECKPOINT_SUFFIXES = (".pt", ".pth", ".ckpt")
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "val",
+        help="evaluate a checkpoint: COCO AP/AR, P/R/F1/mIoU, sizes, Params, FLOPs, FPS",
+        description="Evaluate a trained model. Give a checkpoint (.pt) or the YAML config of a run "
+                    "(its eval.checkpoint, else OUTPUT_DIR/checkpoint_last.pt is used).",
+    )
+    parser.add_argument("target", metavar="CONFIG_OR_CKPT", help="checkpoint file or YAML config")
+    parser.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides (eval.*, data.val.*)")
+    parser.add_argument("--data", metavar="PATH", help="dataset to evaluate on (any format pomona reads)")
+    parser.add_argument("--out", metavar="DIR", help="where to write metrics.json, predictions.json, plots")
+    parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: the config's train.device)")
+    add_json_flag(parser)
+    parser.set_defaults(func=run)
+
+
+def _fmt(value: Any, pct: bool = True) -> str:
+    if value is None:
+        return "-"
+    return f"{100 * value:.1f}" if pct else f"{value:.3g}"
+
+
+def summary_lines(m: Dict[str, Any]) -> List[str]:
+    """Human-readable lines of an :func:`pomona.engine.evaluate.evaluate` result."""
+    paper = m["paper"]
+    lines = [f"images {m['num_images']}, ground truth {m['num_gt']}, predictions {m['num_predictions']}"]
+    for kind in ("segm", "bbox"):
+        s = m.get(kind)
+        if s:
+            lines.append(f"{'mask' if kind == 'segm' else 'box '} AP {_fmt(s['AP'])}  AP50 {_fmt(s['AP50'])}  "
+                         f"AP75 {_fmt(s['AP75'])}  APs/m/l {_fmt(s['AP_small'])}/{_fmt(s['AP_medium'])}/"
+                         f"{_fmt(s['AP_large'])}  AR100 {_fmt(s['AR100'])}")
+    lines.append(
+        f"paper ({m['iou_type']}, IoU>={paper['iou_threshold']}, score>={paper['score_threshold']:.3f} "
+        f"[{paper['threshold_source']}]): P {_fmt(paper['precision'])}  R {_fmt(paper['recall'])}  "
+        f"F1 {_fmt(paper['f1'])}  mIoU(TP/(TP+FP+FN)) {_fmt(paper['miou_paper'])}  "
+        f"mean matched IoU {_fmt(paper['mean_matched_iou'])}  (TP {paper['tp']}, FP {paper['fp']}, FN {paper['fn']})")
+    for size, c in paper["per_size"].items():
+        lines.append(f"  {size:<6} gt {c['num_gt']:>4}  P {_fmt(c['precision'])}  R {_fmt(c['recall'])}  "
+                     f"F1 {_fmt(c['f1'])}")
+    flops = m.get("flops") or {}
+    t = m["timing"]
+    lines.append(f"params {m['params'] / 1e6:.3f} M   GFLOPs {_fmt(flops.get('gflops'), False)} "
+                 f"(GMACs {_fmt(flops.get('gmacs'), False)}) at {flops.get('input_hw')}")
+    if t.get("images_timed"):
+        lines.append(f"time per image: model {t['model_ms_per_image']:.1f} ms + post-processing "
+                     f"{t['postprocess_ms_per_image']:.1f} ms -> FPS {t['fps_model']:.2f} (model) / "
+                     f"{t['fps_total']:.2f} (total), {t['images_timed']} images timed")
+    if m.get("files"):
+        lines.append(f"written: {m['files']['metrics']}")
+    return lines
+
+
+def _resolve(args: argparse.Namespace):
+    """-> (config, checkpoint path)."""
+    from pomona.engine.checkpoint import load_checkpoint
+    from pomona.engine.config import load_config
+    from pomona.engine.train import LAST_CHECKPOINT
+
+    target = Path(args.target)
+    if target.suffix.lower() in _CHECKPOINT_SUFFIXES:
+        stored = load_checkpoint(target).get("config") or {}
+        config = load_config(None, args.overrides, base=stored)
+        return config, target
+    config = load_config(target, args.overrides)
+    ckpt = config["eval"]["checkpoint"] or str(Path(config["output_dir"]) / LAST_CHECKPOINT)
+    if not Path(ckpt).is_file():
+        raise CheckpointError("no checkpoint to evaluate (set eval.checkpoint=PATH or train first)", ckpt)
+    return config, Path(ckpt)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pomona.engine.checkpoint import load_checkpoint, load_model
+    from pomona.engine.data import build_dataset
+    from pomona.engine.evaluate import evaluate
+    from pomona.engine.train import import_config_modules
+
+    config, ckpt_path = _resolve(args)
+    import_config_modules(config)
+    if args.data:
+        dataset = build_dataset({"source": "folder", "path": args.data, "kwargs": {}}, "--data")
+    else:
+        dataset = build_dataset(config["data"]["val"], "data.val")
+    if dataset is None:
+        raise ConfigError("no evaluation data: pass --data PATH or set data.val.source", "data.val")
+    limit = config["eval"]["limit"]
+    if limit is not None:
+        dataset = dataset[:limit] if not hasattr(dataset, "subset") else dataset.subset(range(min(limit, len(dataset))))
+    device = args.device or ("cpu" if config["train"]["device"] == "auto" else config["train"]["device"])
+    if device == "auto" or device is None:
+        device = "cpu"
+    model = load_model(ckpt_path, device=device)
+    categories = load_checkpoint(ckpt_path).get("categories")
+    ev = config["eval"]
+    out_dir = Path(args.out) if args.out else ckpt_path.parent / "eval"
+    metrics = evaluate(model, dataset, device=device, categories=categories, iou_threshold=ev["iou_threshold"],
+                       score_threshold=ev["score_threshold"], mask_threshold=ev["mask_threshold"],
+                       batch_size=ev["batch_size"], out_dir=out_dir, max_overlays=ev["max_overlays"],
+                       flops=ev["flops"], fps_warmup=ev["fps_warmup"])
+    metrics["checkpoint"] = str(ckpt_path)
+    emit(args, metrics, lambda m: "\n".join(summary_lines(m)))
+    return 0

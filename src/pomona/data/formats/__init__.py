@@ -1,0 +1,71 @@
+"""Dataset formats: read COCO, Labelme, Pascal VOC, YOLO and instance label PNGs; write COCO.
+
+One line loads any of them::
+
+    from pomona.data.formats import load_dataset, write_coco
+    ds = load_dataset("../shared/data/applebbch81/val.json")            # format detected
+    ds = load_dataset("labels/", box_to_mask="ellipse")                 # box labels -> ellipse masks
+    write_coco(ds, "out.json", categories=ds.categories)
+
+Every reader returns an :class:`~pomona.data.sample.AnnotatedDataset` whose ``records`` hold sizes,
+boxes and labels (images and masks are decoded lazily), plus ``dataset.format``, ``dataset.warnings``
+and ``dataset.category_ids`` (the source's category id of each label, for COCO round trips).
+
+Conventions shared by all readers:
+
+- boxes are ``x1 y1 x2 y2`` in pixel-edge coordinates (a box covering pixels 0..9 is ``0, 0, 10, 10``);
+- coordinates overshooting the image by at most :data:`CLIP_TOLERANCE_PX` pixels are clipped silently,
+  further out raises :class:`~pomona.errors.AnnotationError`; boxes left with zero area are skipped
+  and counted in ``dataset.warnings``;
+- ``has_masks`` is true only when every instance has a mask (or ``box_to_mask`` fills the gaps);
+- a missing image raises :class:`~pomona.errors.ImageReadError` naming it when its sample is loaded.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Optional, Sequence, Union
+
+from pomona.data.formats._common import CLIP_TOLERANCE_PX
+from pomona.data.formats.coco import read_coco, write_coco
+from pomona.data.formats.detect import FORMATS, detect_format
+from pomona.data.sample import AnnotatedDataset
+from pomona.errors import DataError
+
+__all__ = ["load_dataset", "write_coco", "detect_format", "FORMATS", "CLIP_TOLERANCE_PX", "read_coco"]
+
+
+def load_dataset(
+    path: Union[str, os.PathLike],
+    fmt: Optional[str] = None,
+    *,
+    image_root: Optional[Union[str, os.PathLike]] = None,
+    box_to_mask: Optional[str] = None,
+    categories: Optional[Sequence[str]] = None,
+    split: Optional[str] = None,
+) -> AnnotatedDataset:
+    """Load an annotated dataset in any supported format.
+
+    Args:
+        path: a COCO ``.json``; a Labelme ``.json`` or folder of them; a VOC ``.xml`` or folder of them
+            (or a VOC tree with ``Annotations/``); a YOLO data ``.yaml`` or a folder with ``labels/``;
+            a label-PNG folder (``images/`` + ``masks/``, or ``*_instances.png`` beside colour images).
+        fmt: one of :data:`FORMATS`; detected from ``path`` when ``None``.
+        image_root: folder the images are found in, when it is not the format's usual place.
+        box_to_mask: ``"ellipse"``: give box-only instances the inscribed ellipse as mask; the dataset's
+            ``masks_derived`` is then ``"ellipse"`` and each such instance has ``attributes["mask_derived"]``.
+        categories: class names to use (labels index this list); names not in it raise
+            :class:`~pomona.errors.AnnotationError` (unknown category).
+        split: for YOLO data yaml: ``"train"`` (default), ``"val"`` or ``"test"``.
+    Returns:
+        :class:`~pomona.data.sample.AnnotatedDataset`.
+    """
+    path = Path(path)
+    fmt = fmt or detect_format(path)
+    if fmt not in FORMATS:
+        raise DataError(f"unknown dataset format {fmt!r}; expected one of {list(FORMATS)}", path)
+    kwargs = dict(image_root=image_root, box_to_mask=box_to_mask, categories=categories)
+    if fmt == "yolo":
+        kwargs["split"] = split
+    return FORMATS[fmt](path, **kwargs)

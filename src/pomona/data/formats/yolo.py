@@ -1,0 +1,220 @@
+"""YOLO txt labels (Ultralytics layout): boxes ``cls cx cy w h`` and segmentation polygons
+``cls x1 y1 x2 y2 ...``, all normalised to 0..1, with the data yaml (``path``, ``train``/``val``/``test``,
+``names``).
+
+Layout: the label of ``<root>/images/<sub>/<stem>.<ext>`` is ``<root>/labels/<sub>/<stem>.txt``; where the
+path has no ``images`` folder the txt lies beside the image. An image without a label file is a
+background image (no instances), as in Ultralytics. A split entry of the yaml is a folder of images, a
+``.txt`` list of image paths, or a list of either; relative entries are relative to ``path``, which is
+itself relative to the yaml's folder.
+
+Image sizes are read from the image headers when the dataset is opened (YOLO coordinates are
+normalised), so a missing image listed in a split file raises :class:`ImageReadError` then.
+Category names: the yaml's ``names``; for a bare folder ``classes.txt`` (one name a line) or
+``categories``; otherwise ``class0, class1, ...`` up to the largest id found.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+import yaml
+
+from pomona.data.formats._common import (
+    IMAGE_EXTENSIONS,
+    RecordLoader,
+    as_int,
+    as_number,
+    build_dataset,
+    check_box,
+    check_points,
+    finish_record,
+    image_size,
+    polygons_box,
+    read_text,
+    safe_relpath,
+)
+from pomona.data.sample import AnnotatedDataset
+from pomona.errors import AnnotationError, ConfigError, DataError, EmptyDatasetError, ImageReadError
+
+__all__ = ["read_yolo", "read_yolo_yaml"]
+
+
+def read_yolo(
+    path: Union[str, os.PathLike],
+    *,
+    image_root: Optional[Union[str, os.PathLike]] = None,
+    box_to_mask: Optional[str] = None,
+    categories: Optional[Sequence[str]] = None,
+    split: Optional[str] = None,
+) -> AnnotatedDataset:
+    """Read a YOLO data yaml (``split`` default ``"train"``) or a folder of images + labels."""
+    path = Path(path)
+    loader = RecordLoader(path, box_to_mask)
+    if path.is_dir():
+        yamls = sorted(p for p in path.iterdir() if p.suffix.lower() in (".yaml", ".yml"))
+        if len(yamls) > 1 and not (path / "labels").is_dir():
+            raise DataError(f"the folder holds {len(yamls)} yaml files; pass the data yaml itself", path)
+        if len(yamls) == 1:
+            return read_yolo(yamls[0], image_root=image_root, box_to_mask=box_to_mask, categories=categories,
+                             split=split)
+        root = path
+        images = _images_in(path / "images" if (path / "images").is_dir() else path, recursive=True)
+        names = categories if categories is not None else _classes_txt(path)
+    else:
+        root, images, names = read_yolo_yaml(path, split or "train")
+        if categories is not None:
+            names = _check_names(names, categories, path)
+    if image_root is not None:
+        root = Path(image_root)
+    if not images:
+        raise EmptyDatasetError("no images found", path)
+    records = []
+    max_class = -1
+    for image_id, image_path in enumerate(images, start=1):
+        record, top = _read_label(image_path, root, image_id, names)
+        max_class = max(max_class, top)
+        records.append(record)
+    if names is None:
+        names = [f"class{i}" for i in range(max_class + 1)] or ["class0"]
+    return build_dataset(list(names), records, loader, path, "yolo")
+
+
+def _check_names(names: List[str], categories: Sequence[str], path: Path) -> List[str]:
+    if list(names) != list(categories):
+        raise AnnotationError(f"the yaml names {list(names)} differ from the requested categories {list(categories)}",
+                              path)
+    return list(names)
+
+
+def read_yolo_yaml(yaml_path: Path, split: str) -> Tuple[Path, List[Path], Optional[List[str]]]:
+    """Data yaml -> ``(root, image paths of split, names)``."""
+    text = read_text(yaml_path, "data yaml")
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1} column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise AnnotationError(f"malformed YAML{where}: {problem}", yaml_path) from None
+    except RecursionError:
+        raise AnnotationError("malformed YAML: nested too deeply", yaml_path) from None
+    if not isinstance(data, dict):
+        raise AnnotationError("YOLO data yaml must be a mapping with names and train/val", yaml_path)
+    names = _names(data.get("names"), data.get("nc"), yaml_path)
+    base = data.get("path")
+    if base is not None and not isinstance(base, str):
+        raise AnnotationError("'path' must be a string", yaml_path)
+    root = yaml_path.parent / base if base else yaml_path.parent
+    if split not in data or data[split] is None:
+        raise ConfigError(f"the data yaml has no {split!r} split (has: {[k for k in ('train', 'val', 'test') if data.get(k)]})",
+                          yaml_path)
+    entries = data[split] if isinstance(data[split], list) else [data[split]]
+    images: List[Path] = []
+    for entry in entries:
+        if not isinstance(entry, str):
+            raise AnnotationError(f"{split!r} entries must be paths, got {entry!r}", yaml_path)
+        images += _split_images(root / entry, root, yaml_path)
+    return root, images, names
+
+
+def _names(names: Any, nc: Any, yaml_path: Path) -> List[str]:
+    if isinstance(names, dict):
+        try:
+            ids = sorted(int(k) for k in names)
+        except (TypeError, ValueError):
+            raise AnnotationError("'names' keys must be class ids", yaml_path) from None
+        if ids != list(range(len(ids))):
+            raise AnnotationError(f"'names' ids must be 0..{len(ids) - 1}, got {ids}", yaml_path)
+        names = [names[k] if k in names else names[str(k)] for k in ids]
+    if not isinstance(names, list) or not names or not all(isinstance(n, (str, int)) for n in names):
+        raise AnnotationError("'names' must be a non-empty list (or id -> name mapping) of class names", yaml_path)
+    if nc is not None and as_int(nc, "'nc'", yaml_path) != len(names):
+        raise AnnotationError(f"'nc' is {nc} but 'names' lists {len(names)} classes", yaml_path)
+    return [str(n) for n in names]
+
+
+def _split_images(entry: Path, root: Path, yaml_path: Path) -> List[Path]:
+    if entry.is_dir():
+        return _images_in(entry, recursive=True)
+    if entry.suffix.lower() == ".txt" and entry.is_file():
+        lines = [ln.strip() for ln in read_text(entry, "image list").splitlines() if ln.strip()]
+        return [Path(ln) if Path(ln).is_absolute() else root / ln.lstrip("./") for ln in lines]
+    if entry.suffix.lower() in IMAGE_EXTENSIONS:
+        return [entry]
+    raise AnnotationError(f"split entry {entry} is not a folder, image list or image", yaml_path)
+
+
+def _images_in(folder: Path, recursive: bool) -> List[Path]:
+    pattern = folder.rglob("*") if recursive else folder.iterdir()
+    return sorted(p for p in pattern if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
+
+
+def _classes_txt(folder: Path) -> Optional[List[str]]:
+    path = folder / "classes.txt"
+    if not path.is_file():
+        return None
+    names = [ln.strip() for ln in read_text(path, "classes file").splitlines() if ln.strip()]
+    return names or None
+
+
+def label_path_for(image_path: Path) -> Path:
+    """``.../images/a/b.jpg`` -> ``.../labels/a/b.txt`` (the last ``images`` part); else beside the image."""
+    parts = list(image_path.parts)
+    for i in range(len(parts) - 2, -1, -1):
+        if parts[i] == "images":
+            return Path(*parts[:i], "labels", *parts[i + 1 :]).with_suffix(".txt")
+    return image_path.with_suffix(".txt")
+
+
+def _read_label(image_path: Path, root: Path, image_id: int, names: Optional[Sequence[str]]) -> Tuple[dict, int]:
+    width, height = image_size(image_path)
+    label_path = label_path_for(image_path)
+    record: Dict[str, Any] = {
+        "file_name": safe_relpath(image_path, root), "image_path": image_path, "width": width, "height": height,
+        "image_id": image_id, "annotation_file": label_path, "meta": {"annotation_file": os.fspath(label_path)},
+    }
+    boxes, labels, attrs, segs = [], [], [], []
+    top = -1
+    lines = read_text(label_path, "label file").splitlines() if label_path.is_file() else []
+    for n, line in enumerate(lines, start=1):
+        tokens = line.split()
+        if not tokens:
+            continue
+        parsed = _parse_line(tokens, n, width, height, label_path)
+        cls, box, seg = parsed
+        if names is not None and cls >= len(names):
+            raise AnnotationError(f"line {n}: unknown category id {cls} (the dataset has {len(names)})", label_path)
+        top = max(top, cls)
+        if box is None:
+            continue
+        boxes.append(box)
+        labels.append(cls)
+        attrs.append({})
+        segs.append(seg)
+    return finish_record(record, boxes, labels, attrs, segs), top
+
+
+def _parse_line(tokens: List[str], n: int, width: int, height: int, label_path: Path):
+    cls = as_int(tokens[0], f"line {n} class id", label_path)
+    if cls < 0:
+        raise AnnotationError(f"line {n}: negative class id {cls}", label_path)
+    values = np.array([as_number(t, f"line {n} coordinate", label_path) for t in tokens[1:]], np.float64)
+    scale = np.array([width, height], np.float64)
+    if len(values) == 4:
+        cx, cy, w, h = values * np.tile(scale, 2)
+        if w < 0 or h < 0:
+            raise AnnotationError(f"line {n}: negative box width or height", label_path)
+        box = check_box((cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2), width, height, f"line {n} box", label_path)
+        return cls, box, None
+    if len(values) >= 6 and len(values) % 2 == 0:
+        pts = check_points(values.reshape(-1, 2) * scale, width, height, f"line {n} polygon", label_path)
+        polygon = pts.reshape(-1).tolist()
+        box = check_box(tuple(polygons_box([polygon])), width, height, f"line {n} polygon", label_path)
+        return cls, box, {"polygons": [polygon]}
+    raise AnnotationError(
+        f"line {n}: expected 'cls cx cy w h' or 'cls x1 y1 x2 y2 x3 y3 ...', got {len(tokens)} values", label_path
+    )

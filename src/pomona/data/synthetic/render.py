@@ -1,0 +1,362 @@
+"""Vectorised ray casting of a :class:`~pomona.data.synthetic.scene.Scene`.
+
+Every pixel's ray leaves the camera centre with direction ``(x_n, y_n, 1)`` (the normalised image
+coordinates from :meth:`Intrinsics.deproject` at ``z = 1``), so the ray parameter of a hit *is*
+its depth along the optical axis. Objects are culled to the pixel rectangle their bounding box
+projects to; all objects of one kind are intersected at once over a flat list of (object, pixel)
+fragments, and the nearest fragment per pixel wins (``np.minimum.at`` as the z-buffer).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import List, Tuple
+
+import numpy as np
+
+from pomona.camera import Intrinsics
+from pomona.data.synthetic.scene import Scene
+
+__all__ = [
+    "SKY",
+    "GROUND",
+    "HEDGE",
+    "RayTable",
+    "pixel_rays",
+    "bounding_rects",
+    "rect_fragments",
+    "intersect_ellipsoids",
+    "intersect_leaves",
+    "leaf_planes",
+    "leaf_outline",
+    "intersect_capsules",
+    "Geometry",
+    "cast_scene",
+]
+
+#: Background ids in :attr:`Geometry.object_id` (objects have ids >= 0).
+SKY, GROUND, HEDGE = -1, -2, -3  # hedge k has id HEDGE - k
+
+_NEAR = 0.05  # nothing is rendered nearer than this (m)
+
+
+@dataclasses.dataclass(frozen=True)
+class RayTable:
+    """``float32[H*W]`` normalised image coordinates of every pixel (row-major)."""
+
+    x: np.ndarray
+    y: np.ndarray
+    width: int
+    height: int
+
+
+def pixel_rays(intrinsics: Intrinsics) -> RayTable:
+    """Per-pixel ray directions ``(x, y, 1)`` for pixel centres (distortion handled by ``deproject``)."""
+    w, h = intrinsics.width, intrinsics.height
+    if intrinsics.model == "none":
+        xs = ((np.arange(w) - intrinsics.cx) / intrinsics.fx).astype(np.float32)
+        ys = ((np.arange(h) - intrinsics.cy) / intrinsics.fy).astype(np.float32)
+        x = np.broadcast_to(xs[None, :], (h, w)).ravel()
+        y = np.broadcast_to(ys[:, None], (h, w)).ravel()
+    else:
+        u, v = np.meshgrid(np.arange(w), np.arange(h))
+        xyz = intrinsics.deproject(u, v, 1.0)
+        x, y = xyz[..., 0].astype(np.float32).ravel(), xyz[..., 1].astype(np.float32).ravel()
+    return RayTable(np.ascontiguousarray(x), np.ascontiguousarray(y), w, h)
+
+
+def bounding_rects(lo: np.ndarray, hi: np.ndarray, intrinsics: Intrinsics, pad: int = 1) -> Tuple[np.ndarray, np.ndarray]:
+    """Pixel rectangles covering the projection of axis-aligned boxes.
+
+    Args:
+        lo, hi: ``float[N, 3]`` box corners in the camera frame.
+        intrinsics: the camera.
+        pad: pixels added on each side (rounding; distortion bends box edges slightly).
+
+    Returns:
+        ``int64[N, 4]`` inclusive ``u0, v0, u1, v1`` clipped to the image, and ``bool[N]`` for
+        boxes that are in front of the camera and overlap the image.
+    """
+    n = len(lo)
+    if n == 0:
+        return np.zeros((0, 4), np.int64), np.zeros(0, bool)
+    corners = np.stack(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij"), -1).reshape(8, 3)
+    pts = np.where(corners[None].astype(bool), hi[:, None, :], lo[:, None, :])  # [N, 8, 3]
+    in_front = lo[:, 2] > _NEAR
+    pts[..., 2] = np.maximum(pts[..., 2], _NEAR)
+    uv = intrinsics.project(pts)
+    umin, vmin = np.floor(uv[..., 0].min(1)) - pad, np.floor(uv[..., 1].min(1)) - pad
+    umax, vmax = np.ceil(uv[..., 0].max(1)) + pad, np.ceil(uv[..., 1].max(1)) + pad
+    w, h = intrinsics.width, intrinsics.height
+    valid = in_front & (umax >= 0) & (vmax >= 0) & (umin <= w - 1) & (vmin <= h - 1)
+    rects = np.stack([np.clip(umin, 0, w - 1), np.clip(vmin, 0, h - 1), np.clip(umax, 0, w - 1),
+                      np.clip(vmax, 0, h - 1)], 1)
+    rects = np.where(valid[:, None], rects, 0).astype(np.int64)
+    return rects, valid
+
+
+def rect_fragments(rects: np.ndarray, valid: np.ndarray, width: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """All (object, pixel) pairs inside the rectangles, in row-major order per rectangle.
+
+    Returns:
+        ``obj int64[F]``, ``pix int64[F]`` (flat pixel index) and ``start int64[N + 1]`` so that
+        fragments ``start[i]:start[i+1]`` are rectangle i (reshape to ``(v1-v0+1, u1-u0+1)``).
+    """
+    widths = np.where(valid, rects[:, 2] - rects[:, 0] + 1, 0)
+    heights = np.where(valid, rects[:, 3] - rects[:, 1] + 1, 0)
+    counts = widths * heights
+    start = np.concatenate([[0], np.cumsum(counts)])
+    total = int(start[-1])
+    obj = np.repeat(np.arange(len(rects)), counts)
+    local = np.arange(total, dtype=np.int64) - start[obj]
+    row_w = widths[obj]
+    ly = local // row_w
+    lx = local - ly * row_w
+    pix = (rects[obj, 1] + ly) * width + rects[obj, 0] + lx
+    return obj, pix, start
+
+
+def intersect_ellipsoids(dx: np.ndarray, dy: np.ndarray, centres: np.ndarray, world_to_local: np.ndarray) -> np.ndarray:
+    """First hit of rays ``(dx, dy, 1)`` from the origin with ellipsoids.
+
+    Args:
+        dx, dy: ``float32[F]`` ray directions.
+        centres: ``float32[F, 3]`` ellipsoid centre per ray.
+        world_to_local: ``float32[F, 3, 3]`` M with ``|M (p - c)| = 1`` on the surface.
+
+    Returns:
+        ``float32[F]`` depth z of the first hit, ``inf`` where the ray misses.
+    """
+    origin = -np.einsum("nij,nj->ni", world_to_local, centres)  # the camera in the unit-sphere frame
+    return _ellipsoid_hits(dx, dy, origin, world_to_local)
+
+
+def _ellipsoid_hits(dx, dy, origin, m) -> np.ndarray:
+    """Ray ``o' + t M d`` against the unit sphere; ``origin`` = ``-M c`` per ray."""
+    ox, oy, oz = origin[:, 0], origin[:, 1], origin[:, 2]
+    ddx = m[:, 0, 0] * dx + m[:, 0, 1] * dy + m[:, 0, 2]
+    ddy = m[:, 1, 0] * dx + m[:, 1, 1] * dy + m[:, 1, 2]
+    ddz = m[:, 2, 0] * dx + m[:, 2, 1] * dy + m[:, 2, 2]
+    a = ddx * ddx + ddy * ddy + ddz * ddz
+    b = ox * ddx + oy * ddy + oz * ddz
+    c = ox * ox + oy * oy + oz * oz - 1.0
+    disc = b * b - a * c
+    with np.errstate(invalid="ignore"):
+        t = (-b - np.sqrt(disc)) / a
+    return np.where((disc >= 0) & (t > _NEAR), t, np.inf).astype(np.float32)
+
+
+def leaf_outline(s: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Inside test of the leaf outline in local coordinates (``s`` base -1 -> tip +1, ``w`` across).
+
+    A lens whose widest part sits towards the base, pointed at the tip.
+    """
+    profile = (1.0 - s * s) * (1.0 - 0.3 * s) * 1.12
+    return (np.abs(s) <= 1.0) & (np.abs(w) <= profile)
+
+
+def leaf_planes(centres: np.ndarray, axis_length: np.ndarray, axis_width: np.ndarray, half_length: np.ndarray,
+                half_width: np.ndarray) -> np.ndarray:
+    """Per-leaf constants ``float32[11, N]`` for :func:`intersect_leaves`: normal (3), n.c, scaled
+    length axis (3), its offset, scaled width axis (3)... (rows, so each gathers contiguously)."""
+    normal = np.cross(axis_length, axis_width)
+    length = axis_length / half_length[:, None]
+    width = axis_width / half_width[:, None]
+    rows = [normal[:, 0], normal[:, 1], normal[:, 2], (normal * centres).sum(1),
+            length[:, 0], length[:, 1], length[:, 2], (length * centres).sum(1),
+            width[:, 0], width[:, 1], width[:, 2], (width * centres).sum(1)]
+    return np.ascontiguousarray(np.stack(rows), dtype=np.float32)
+
+
+def intersect_leaves(dx: np.ndarray, dy: np.ndarray, planes: np.ndarray, obj: np.ndarray
+                     ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Hits of rays ``(dx, dy, 1)`` with planar leaves.
+
+    Args:
+        dx, dy: ``float32[F]``.
+        planes: :func:`leaf_planes` of all leaves.
+        obj: ``int[F]`` the leaf of each ray.
+
+    Returns:
+        ``float32[F]`` depth (``inf`` = miss) and the local coordinates ``s``, ``w`` of the hit
+        (normalised by the half length / width).
+    """
+    p = [row[obj] for row in planes]
+    denom = p[0] * dx + p[1] * dy + p[2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = p[3] / denom
+        s = t * (p[4] * dx + p[5] * dy + p[6]) - p[7]
+        w = t * (p[8] * dx + p[9] * dy + p[10]) - p[11]
+        hit = leaf_outline(s, w) & (t > _NEAR) & (t < 1e4)
+    return np.where(hit, t, np.inf).astype(np.float32), s, w
+
+
+def intersect_capsules(
+    dx: np.ndarray, dy: np.ndarray, start: np.ndarray, end: np.ndarray, radius: np.ndarray
+) -> np.ndarray:
+    """First hit of rays ``(dx, dy, 1)`` with capsules (segment ``start``-``end`` swept by ``radius``).
+
+    Args are per ray (``[F, 3]`` and ``[F]``). Returns ``float32[F]`` depth, ``inf`` where the ray misses.
+    """
+    ba = end - start
+    consts = np.stack([ba[:, 0], ba[:, 1], ba[:, 2], start[:, 0], start[:, 1], start[:, 2], end[:, 0], end[:, 1],
+                       end[:, 2], (ba * ba).sum(1), -(ba * start).sum(1), (start * start).sum(1), radius * radius])
+    return _capsule_hits(dx, dy, consts)
+
+
+def capsule_constants(start: np.ndarray, end: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """Per-capsule constants ``float32[13, N]`` for the batched intersection."""
+    ba = end - start
+    return np.ascontiguousarray(np.stack([ba[:, 0], ba[:, 1], ba[:, 2], start[:, 0], start[:, 1], start[:, 2],
+                                          end[:, 0], end[:, 1], end[:, 2], (ba * ba).sum(1), -(ba * start).sum(1),
+                                          (start * start).sum(1), radius * radius]), dtype=np.float32)
+
+
+def _capsule_hits(dx: np.ndarray, dy: np.ndarray, k) -> np.ndarray:
+    bax, bay, baz, sx, sy, sz, ex, ey, ez, baba, baoa, oaoa, r2 = k
+    bard = bax * dx + bay * dy + baz
+    rdoa = -(sx * dx + sy * dy + sz)  # oa = -start: the camera is the origin
+    rdrd = dx * dx + dy * dy + 1.0
+    # Infinite cylinder: |oa + t d|^2 - (ba.(oa + t d))^2 / |ba|^2 = r^2, multiplied by |ba|^2.
+    a = baba * rdrd - bard * bard
+    b = baba * rdoa - baoa * bard
+    c = baba * oaoa - baoa * baoa - r2 * baba
+    h = b * b - a * c
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t_body = (-b - np.sqrt(h)) / a
+        along = baoa + t_body * bard
+        body = (h >= 0) & (along > 0) & (along < baba)
+        # Otherwise the nearer end cap (a sphere) decides.
+        at_start = along <= 0
+        ocx, ocy, ocz = np.where(at_start, -sx, -ex), np.where(at_start, -sy, -ey), np.where(at_start, -sz, -ez)
+        bc = dx * ocx + dy * ocy + ocz
+        cc = ocx * ocx + ocy * ocy + ocz * ocz - r2
+        hc = bc * bc - rdrd * cc
+        t_cap = (-bc - np.sqrt(hc)) / rdrd
+    t = np.where(body, t_body, np.where((h >= 0) & (hc >= 0), t_cap, np.inf))
+    return np.where(t > _NEAR, t, np.inf).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------- z-buffer
+@dataclasses.dataclass
+class Geometry:
+    """What the rays hit.
+
+    Attributes:
+        depth: ``float32[H, W]`` z of the nearest hit (``inf`` for sky).
+        object_id: ``int32[H, W]``: apples ``0..Na-1``, leaves ``leaf_base..``, capsules
+            ``capsule_base..``; :data:`SKY`, :data:`GROUND`, ``HEDGE - k``.
+        leaf_base, capsule_base: id offsets.
+        apple_rects: ``int64[Na, 4]`` inclusive pixel rectangles (``apple_valid`` false = culled).
+        apple_amodal: per apple ``bool[h, w]`` crop of the pixels its surface covers (``None`` if culled).
+        leaf_local: ``float32[H, W, 2]`` leaf coordinates ``(s, w)`` where a leaf is visible.
+    """
+
+    depth: np.ndarray
+    object_id: np.ndarray
+    leaf_base: int
+    capsule_base: int
+    apple_rects: np.ndarray
+    apple_valid: np.ndarray
+    apple_amodal: List[np.ndarray | None]
+    leaf_local: np.ndarray
+
+
+def _background(scene: Scene, rays: RayTable, hedge_visible) -> Tuple[np.ndarray, np.ndarray]:
+    """Depth and ids of ground, foliage walls and sky for every pixel."""
+    up, fwd = scene.up, scene.forward
+    d_up = rays.x * up[0] + rays.y * up[1] + up[2]
+    d_fwd = rays.x * fwd[0] + rays.y * fwd[1] + fwd[2]
+    with np.errstate(divide="ignore"):
+        depth = np.where(d_up < -1e-6, -scene.camera_height / d_up, np.inf).astype(np.float32)
+    ids = np.where(np.isfinite(depth), GROUND, SKY).astype(np.int32)
+    for k, hedge in enumerate(scene.hedges):
+        with np.errstate(divide="ignore"):
+            t = np.where(d_fwd > 1e-6, hedge.distance / d_fwd, np.inf).astype(np.float32)
+        closer = t < depth
+        idx = np.flatnonzero(closer)
+        hit = hedge_visible(hedge, idx, t[idx])
+        idx = idx[hit]
+        depth[idx] = t[idx]
+        ids[idx] = HEDGE - k
+    return depth, ids
+
+
+def cast_scene(scene: Scene, intrinsics: Intrinsics, rays: RayTable | None = None, hedge_visible=None) -> Geometry:
+    """Cast every pixel's ray into the scene.
+
+    Args:
+        scene: the scene (camera frame).
+        intrinsics: the camera.
+        rays: precomputed :func:`pixel_rays` (recomputed when ``None``).
+        hedge_visible: ``(hedge, pixel_index, depth) -> bool`` mask of foliage-wall hits
+            (the ragged top and gaps are texture driven, so the shading module supplies it).
+
+    Returns:
+        :class:`Geometry`.
+    """
+    rays = rays or pixel_rays(intrinsics)
+    h, w = intrinsics.height, intrinsics.width
+    if hedge_visible is None:
+        hedge_visible = lambda hedge, idx, t: np.ones(len(idx), bool)  # noqa: E731
+    depth, ids = _background(scene, rays, hedge_visible)
+
+    apples, leaves, caps = scene.apples, scene.leaves, scene.capsules
+    leaf_base, capsule_base = len(apples), len(apples) + len(leaves)
+    frag_pix: List[np.ndarray] = []
+    frag_t: List[np.ndarray] = []
+    frag_id: List[np.ndarray] = []
+
+    # Apples: bounding box of the bounding sphere (largest semi-axis).
+    r = apples.semi_axes.max(1)[:, None]
+    a_rects, a_valid = bounding_rects(apples.centres - r, apples.centres + r, intrinsics)
+    obj, pix, start = rect_fragments(a_rects, a_valid, w)
+    m = apples.world_to_local
+    origin = -np.einsum("nij,nj->ni", m, apples.centres)
+    t = _ellipsoid_hits(rays.x[pix], rays.y[pix], origin[obj], m[obj])
+    amodal: List[np.ndarray | None] = []
+    for i in range(len(apples)):
+        if not a_valid[i]:
+            amodal.append(None)
+            continue
+        u0, v0, u1, v1 = a_rects[i]
+        amodal.append(np.isfinite(t[start[i]:start[i + 1]]).reshape(v1 - v0 + 1, u1 - u0 + 1))
+    hit = np.isfinite(t)
+    frag_pix.append(pix[hit]), frag_t.append(t[hit]), frag_id.append(obj[hit])
+
+    # Leaves: exact box of the planar ellipse that bounds the outline.
+    extent = np.sqrt((leaves.axis_length * leaves.half_length[:, None]) ** 2
+                     + (leaves.axis_width * leaves.half_width[:, None] * 1.05) ** 2)
+    l_rects, l_valid = bounding_rects(leaves.centres - extent, leaves.centres + extent, intrinsics)
+    obj, pix, _ = rect_fragments(l_rects, l_valid, w)
+    planes = leaf_planes(leaves.centres, leaves.axis_length, leaves.axis_width, leaves.half_length,
+                         leaves.half_width)
+    t, s, lw = intersect_leaves(rays.x[pix], rays.y[pix], planes, obj)
+    hit = np.isfinite(t)
+    leaf_pix, leaf_s, leaf_w = pix[hit], s[hit], lw[hit]
+    frag_pix.append(leaf_pix), frag_t.append(t[hit]), frag_id.append(obj[hit] + leaf_base)
+
+    # Capsules: box of the segment grown by the radius.
+    rad = caps.radius[:, None]
+    c_rects, c_valid = bounding_rects(np.minimum(caps.start, caps.end) - rad, np.maximum(caps.start, caps.end) + rad,
+                                      intrinsics)
+    obj, pix, _ = rect_fragments(c_rects, c_valid, w)
+    consts = capsule_constants(caps.start, caps.end, caps.radius)
+    t = _capsule_hits(rays.x[pix], rays.y[pix], [row[obj] for row in consts])
+    hit = np.isfinite(t)
+    frag_pix.append(pix[hit]), frag_t.append(t[hit]), frag_id.append(obj[hit] + capsule_base)
+
+    all_pix = np.concatenate(frag_pix)
+    all_t = np.concatenate(frag_t)
+    all_id = np.concatenate(frag_id).astype(np.int32)
+    np.minimum.at(depth, all_pix, all_t)
+    winner = all_t <= depth[all_pix]
+    ids[all_pix[winner]] = all_id[winner]
+
+    leaf_local = np.zeros((h * w, 2), np.float32)
+    leaf_frag_id = frag_id[1]
+    on_top = ids[leaf_pix] == leaf_frag_id
+    leaf_local[leaf_pix[on_top], 0] = leaf_s[on_top]
+    leaf_local[leaf_pix[on_top], 1] = leaf_w[on_top]
+    return Geometry(depth.reshape(h, w), ids.reshape(h, w), leaf_base, capsule_base, a_rects, a_valid, amodal,
+                    leaf_local.reshape(h, w, 2))

@@ -1,0 +1,310 @@
+"""Materials and lights: turns the ray-cast :class:`Geometry` into a colour image.
+
+Shading is Lambert diffuse + Blinn-Phong specular with procedural texture noise. Colours are
+linear RGB in 0..1 until :func:`to_srgb8`. Textures are two fixed, tileable noise images built once
+per process from a constant seed, so colour depends only on the scene.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Dict, Tuple
+
+import numpy as np
+
+from pomona.data.synthetic.render import GROUND, HEDGE, SKY, Geometry, RayTable
+from pomona.data.synthetic.scene import BRANCH, Hedge, Scene
+
+__all__ = ["noise_texture", "sample_texture", "hedge_visible", "shade_scene", "to_srgb8"]
+
+_TEX = 512
+
+
+@functools.lru_cache(maxsize=None)
+def noise_texture(kind: str) -> np.ndarray:
+    """``float32[512, 512]`` tileable noise in about 0..1: ``coarse`` (smooth fBm) or ``fine`` (grainy)."""
+    beta = {"coarse": 1.7, "fine": 0.7}[kind]
+    rng = np.random.default_rng(20261214 + (kind == "fine"))
+    spectrum = np.fft.fft2(rng.normal(size=(_TEX, _TEX)))
+    f = np.hypot(*np.meshgrid(np.fft.fftfreq(_TEX), np.fft.fftfreq(_TEX)))
+    f[0, 0] = np.inf
+    field = np.real(np.fft.ifft2(spectrum / f ** beta))
+    field = (field - field.mean()) / field.std()
+    return np.clip(0.5 + 0.2 * field, 0.0, 1.0).astype(np.float32)
+
+
+def sample_texture(kind: str, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Bilinear lookup of :func:`noise_texture` at texel coordinates (wrapping)."""
+    tex = noise_texture(kind)
+    u0, v0 = np.floor(u), np.floor(v)
+    fu, fv = (u - u0).astype(np.float32), (v - v0).astype(np.float32)
+    iu, iv = u0.astype(np.int64) & (_TEX - 1), v0.astype(np.int64) & (_TEX - 1)
+    ju, jv = (iu + 1) & (_TEX - 1), (iv + 1) & (_TEX - 1)
+    top = tex[iv, iu] * (1 - fu) + tex[iv, ju] * fu
+    bottom = tex[jv, iu] * (1 - fu) + tex[jv, ju] * fu
+    return top * (1 - fv) + bottom * fv
+
+
+def _smoothstep(lo: float, hi: float, x: np.ndarray) -> np.ndarray:
+    t = np.clip((x - lo) / (hi - lo), 0.0, 1.0)
+    return t * t * (3 - 2 * t)
+
+
+def _world_coords(scene: Scene, points: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Camera-frame points -> world (along row, height above ground, away from camera)."""
+    rot = scene.world_to_camera
+    world = points @ rot
+    return world[:, 0], world[:, 1] + scene.camera_height, world[:, 2]
+
+
+def hedge_visible(scene: Scene, rays: RayTable):
+    """The foliage-wall hit test for :func:`~pomona.data.synthetic.render.cast_scene`: a ragged top and gaps."""
+
+    def visible(hedge: Hedge, idx: np.ndarray, t: np.ndarray) -> np.ndarray:
+        points = np.stack([rays.x[idx] * t, rays.y[idx] * t, t], 1)
+        x, height, _ = _world_coords(scene, points)
+        ou, ov = hedge.texture_offset
+        top = hedge.top_height + 0.9 * (sample_texture("coarse", x * 25 + ou, ov) - 0.5) \
+            + 0.25 * (sample_texture("fine", x * 60 + ou, ov + 7) - 0.5)
+        gaps = sample_texture("coarse", x * 60 + ou, height * 60 + ov) > hedge.gap_threshold
+        return (height < top) & (height > 0) & ~gaps
+
+    return visible
+
+
+# ---------------------------------------------------------------------------------------- materials
+_APPLE_COLOURS = {
+    # variety: (base, second colour) in linear RGB
+    "red": ((0.30, 0.018, 0.016), (0.20, 0.012, 0.02)),
+    "green": ((0.22, 0.40, 0.05), (0.33, 0.45, 0.09)),
+    "bicolour": ((0.55, 0.32, 0.05), (0.38, 0.03, 0.02)),
+    "blushed": ((0.50, 0.48, 0.09), (0.48, 0.07, 0.05)),
+}
+_VARIETY_ORDER = ("red", "green", "bicolour", "blushed")
+
+
+def _apple_material(scene: Scene, obj: np.ndarray, points: np.ndarray):
+    """Albedo, normal, specular strength and shininess on visible apple pixels."""
+    ap = scene.apples
+    local = np.einsum("nij,nj->ni", ap.world_to_local[obj], points - ap.centres[obj])
+    normal = np.einsum("nij,nj->ni", ap.rotations[obj], local / ap.semi_axes[obj])
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    q = local / np.linalg.norm(local, axis=1, keepdims=True)
+    lon = np.arctan2(q[:, 1], q[:, 0])
+    lat = q[:, 2]
+    off = ap.texture_offset[obj]
+    streak = sample_texture("coarse", lon * 70 + off[:, 0], lat * 6 + off[:, 1])
+    mottle = sample_texture("coarse", lon * 12 + off[:, 0], lat * 12 + off[:, 1] + 100)
+    dots = sample_texture("fine", lon * 160 + off[:, 0], lat * 160 + off[:, 1])
+    sun_side = (q * ap.blush[obj]).sum(1)
+    variety = ap.variety[obj]
+    base = np.zeros_like(points)
+    second = np.zeros_like(points)
+    amount = np.zeros(len(obj), np.float32)
+    for k, name in enumerate(_VARIETY_ORDER):
+        sel = variety == k
+        base[sel], second[sel] = _APPLE_COLOURS[name]
+        if name == "red":
+            amount[sel] = np.clip(0.6 + (streak[sel] - 0.5) * 2.0, 0, 1)  # darker streaks
+            yellow = _smoothstep(-0.5, -0.95, sun_side[sel]) * 0.6
+            base[sel] = base[sel] * (1 - yellow[:, None]) + np.array([0.35, 0.25, 0.04]) * yellow[:, None]
+        elif name == "green":
+            amount[sel] = _smoothstep(0.3, 0.9, sun_side[sel]) * 0.6 + (mottle[sel] - 0.5)
+        elif name == "bicolour":
+            amount[sel] = np.clip((sun_side[sel] + 0.4) * 1.3 + (streak[sel] - 0.5) * 2.5, 0, 1)
+        else:
+            amount[sel] = _smoothstep(0.0, 0.8, sun_side[sel]) * (0.55 + 0.8 * (mottle[sel] - 0.5))
+    amount = np.clip(amount, 0, 1)[:, None]
+    albedo = base * (1 - amount) + second * amount
+    albedo *= np.exp(0.12 * ap.colour_jitter[obj])
+    albedo *= (0.85 + 0.3 * mottle)[:, None]
+    lenticel = _smoothstep(0.72, 0.8, dots)[:, None]
+    albedo = albedo * (1 - 0.5 * lenticel) + np.array([0.45, 0.42, 0.25]) * 0.5 * lenticel
+    # Stalk cavity and calyx are darker and browner.
+    cavity = (_smoothstep(0.9, 0.99, lat) + _smoothstep(-0.93, -0.99, lat))[:, None]
+    albedo = albedo * (1 - 0.7 * cavity) + np.array([0.08, 0.07, 0.02]) * 0.7 * cavity
+    spec = np.full(len(obj), 0.35, np.float32)
+    return albedo.astype(np.float32), normal.astype(np.float32), spec, 45.0
+
+
+def _leaf_material(scene: Scene, obj: np.ndarray, local_sw: np.ndarray, view: np.ndarray):
+    lv = scene.leaves
+    normal = lv.normals[obj]
+    facing = (normal * view).sum(1)
+    back = facing < 0
+    normal[back] *= -1
+    s, w = local_sw[:, 0], local_sw[:, 1]
+    off = lv.texture_offset[obj]
+    veins = sample_texture("fine", s * 40 + off[:, 0], np.abs(w) * 25 - s * 18 + off[:, 1])
+    blotch = sample_texture("coarse", s * 15 + off[:, 0], w * 8 + off[:, 1])
+    albedo = lv.shade[obj] * (0.75 + 0.5 * blotch + 0.25 * (veins - 0.5))[:, None]
+    midrib = _smoothstep(0.09, 0.02, np.abs(w))[:, None]
+    albedo = albedo * (1 - 0.5 * midrib) + np.array([0.12, 0.2, 0.05]) * 0.5 * midrib
+    # The underside of apple leaves is paler and greyer (hairy).
+    albedo[back] = albedo[back] * 0.6 + np.array([0.06, 0.09, 0.05]) * 0.8
+    spec = np.where(back, 0.03, 0.16).astype(np.float32)
+    return albedo.astype(np.float32), normal.astype(np.float32), spec, 18.0
+
+
+def _capsule_material(scene: Scene, obj: np.ndarray, points: np.ndarray):
+    cp = scene.capsules
+    a, b = cp.start[obj], cp.end[obj]
+    ba = b - a
+    along = np.clip(((points - a) * ba).sum(1) / (ba * ba).sum(1), 0, 1)
+    axis_point = a + along[:, None] * ba
+    normal = points - axis_point
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-9)
+    length = np.linalg.norm(ba, axis=1)
+    off = cp.texture_offset[obj]
+    ang = np.arctan2(normal[:, 1], normal[:, 0])
+    bark = sample_texture("fine", along * length * 300 + off[:, 0], ang * 6 + off[:, 1])
+    albedo = cp.shade[obj] * (0.6 + 0.8 * bark)[:, None]
+    is_wire = cp.kind[obj] != BRANCH
+    spec = np.where(is_wire, 0.5, 0.04).astype(np.float32)
+    return albedo.astype(np.float32), normal.astype(np.float32), spec, 30.0
+
+
+def _ground_material(scene: Scene, points: np.ndarray):
+    x, _, z = _world_coords(scene, points)
+    patches = sample_texture("coarse", x * 8, z * 8)
+    grain = sample_texture("fine", x * 90, z * 90)
+    grass = np.array([0.07, 0.11, 0.025])
+    soil = np.array([0.13, 0.095, 0.06])
+    # The tractor alley is mown grass; bare soil in the tree line (world Z near the rows).
+    soil_amount = np.clip(_smoothstep(0.55, 0.7, patches) + _smoothstep(0.3, 0.0, np.abs(z - scene.row_distance)),
+                          0, 1)[:, None]
+    albedo = (grass * (1 - soil_amount) + soil * soil_amount) * (0.6 + 0.8 * grain)[:, None]
+    normal = np.broadcast_to(scene.up, points.shape).copy()
+    return albedo.astype(np.float32), normal, np.zeros(len(points), np.float32), 1.0
+
+
+def _hedge_material(scene: Scene, points: np.ndarray, hedge: Hedge):
+    x, height, _ = _world_coords(scene, points)
+    ou, ov = hedge.texture_offset
+    leaves = sample_texture("fine", x * 150 + ou, height * 150 + ov)
+    clumps = sample_texture("coarse", x * 30 + ou, height * 30 + ov)
+    albedo = np.asarray(hedge.shade) * (0.35 + 1.3 * clumps * (0.5 + leaves))[:, None]
+    normal = -np.broadcast_to(scene.forward, points.shape) + 0.6 * (np.stack([leaves, clumps, leaves * 0], 1) - 0.4)
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    return albedo.astype(np.float32), normal.astype(np.float32), np.full(len(points), 0.05, np.float32), 10.0
+
+
+def _sky(scene: Scene, dirs: np.ndarray) -> np.ndarray:
+    unit = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    elevation = np.clip(unit @ scene.up, -1, 1)
+    kind = scene.lighting.kind
+    if kind == "night-flash":
+        return np.broadcast_to(np.array([0.004, 0.004, 0.007], np.float32), dirs.shape)
+    cloud = sample_texture("coarse", unit[:, 0] * 300, elevation * 400)
+    if kind == "overcast":
+        grey = (0.75 + 0.25 * elevation + 0.15 * (cloud - 0.5))[:, None]
+        return (np.array([0.85, 0.87, 0.9]) * grey).astype(np.float32)
+    mix = np.clip(elevation * 1.8, 0, 1)[:, None]
+    blue = np.array([0.62, 0.72, 0.85]) * (1 - mix) + np.array([0.2, 0.38, 0.78]) * mix
+    white = _smoothstep(0.5, 0.75, cloud)[:, None] * 0.7
+    return (blue * (1 - white) + np.array([0.9, 0.9, 0.92]) * white).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------- lights
+def _light(scene: Scene, points: np.ndarray, normal: np.ndarray, view: np.ndarray, albedo: np.ndarray,
+           spec: np.ndarray, shininess: float, canopy: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Radiance and the specular term (for the sensor's specular dropouts) of shaded points."""
+    light = scene.lighting
+    up = scene.up
+    n_up = normal @ up
+    if light.kind == "night-flash":
+        direction = view
+        dist2 = (points * points).sum(1)
+        # The flash sits at the camera: inverse-square falloff; 1 at 0.8 m.
+        irradiance = light.intensity * 0.64 / np.maximum(dist2, 0.04)
+        diffuse = irradiance * np.clip((normal * direction).sum(1), 0, 1) + 0.004
+        spec_strength = irradiance
+    elif light.kind == "sun":
+        direction = np.broadcast_to(light.sun_direction, points.shape)
+        x, height, z = _world_coords(scene, points)
+        dapple = sample_texture("coarse", x * 18 + z * 9, height * 18 + 50)
+        shadow = np.where(canopy, 0.12 + 0.88 * _smoothstep(0.42, 0.58, dapple), 1.0)
+        depth_in = np.clip(points[:, 2] - scene.row_distance + 0.1, 0, None)
+        inner = np.where(canopy & (points[:, 2] < scene.row_distance + 0.6), np.clip(1 - 1.6 * depth_in, 0.25, 1), 1)
+        direct = light.intensity * 1.1 * np.clip((normal * direction).sum(1), 0, 1) * shadow * inner
+        diffuse = direct + (0.2 + 0.1 * n_up) * inner
+        spec_strength = light.intensity * shadow * inner
+    else:  # overcast: the whole sky is the light; soft, from above
+        direction = np.broadcast_to(up, points.shape)
+        depth_in = np.clip(points[:, 2] - scene.row_distance + 0.1, 0, None)
+        inner = np.where(canopy & (points[:, 2] < scene.row_distance + 0.6), np.clip(1 - 1.3 * depth_in, 0.3, 1), 1)
+        diffuse = light.intensity * (0.55 + 0.3 * n_up) * inner
+        spec_strength = 0.35 * light.intensity * inner
+    half = direction + view
+    half = half / np.maximum(np.linalg.norm(half, axis=1, keepdims=True), 1e-9)
+    spec_term = np.clip((normal * half).sum(1), 0, 1) ** shininess * spec * spec_strength
+    radiance = albedo * diffuse[:, None] + spec_term[:, None] * np.array([1.0, 0.98, 0.95], np.float32)
+    return radiance.astype(np.float32), spec_term.astype(np.float32)
+
+
+def shade_scene(scene: Scene, geometry: Geometry, rays: RayTable) -> Dict[str, np.ndarray]:
+    """Colour every pixel.
+
+    Returns:
+        ``{"radiance": float32[H, W, 3] linear, "specular": float32[H, W]}``.
+    """
+    h, w = geometry.depth.shape
+    ids = geometry.object_id.ravel()
+    depth = geometry.depth.ravel()
+    radiance = np.zeros((h * w, 3), np.float32)
+    specular = np.zeros(h * w, np.float32)
+    n_apples, leaf_base, cap_base = len(scene.apples), geometry.leaf_base, geometry.capsule_base
+
+    groups = {
+        "apple": np.flatnonzero((ids >= 0) & (ids < leaf_base)),
+        "leaf": np.flatnonzero((ids >= leaf_base) & (ids < cap_base)),
+        "capsule": np.flatnonzero(ids >= cap_base),
+        "ground": np.flatnonzero(ids == GROUND),
+    }
+    for k, hedge in enumerate(scene.hedges):
+        groups[f"hedge{k}"] = np.flatnonzero(ids == HEDGE - k)
+    for name, idx in groups.items():
+        if len(idx) == 0:
+            continue
+        t = depth[idx]
+        dirs = np.stack([rays.x[idx], rays.y[idx], np.ones(len(idx), np.float32)], 1)
+        points = dirs * t[:, None]
+        view = -dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+        canopy = np.ones(len(idx), bool)
+        if name == "apple":
+            albedo, normal, spec, shininess = _apple_material(scene, ids[idx], points)
+        elif name == "leaf":
+            albedo, normal, spec, shininess = _leaf_material(scene, ids[idx] - leaf_base,
+                                                             geometry.leaf_local.reshape(-1, 2)[idx], view)
+        elif name == "capsule":
+            albedo, normal, spec, shininess = _capsule_material(scene, ids[idx] - cap_base, points)
+        elif name == "ground":
+            albedo, normal, spec, shininess = _ground_material(scene, points)
+            canopy[:] = False
+        else:
+            albedo, normal, spec, shininess = _hedge_material(scene, points, scene.hedges[int(name[5:])])
+        radiance[idx], specular[idx] = _light(scene, points, normal, view, albedo, spec, shininess, canopy)
+    sky = np.flatnonzero(ids == SKY)
+    if len(sky):
+        dirs = np.stack([rays.x[sky], rays.y[sky], np.ones(len(sky), np.float32)], 1)
+        radiance[sky] = _sky(scene, dirs)
+    del n_apples
+    return {"radiance": radiance.reshape(h, w, 3), "specular": specular.reshape(h, w)}
+
+
+def to_srgb8(radiance: np.ndarray, exposure: float, rng: np.random.Generator) -> np.ndarray:
+    """Linear radiance -> ``uint8[H, W, 3]`` RGB with a soft shoulder, vignetting and sensor noise."""
+    import cv2
+
+    h, w = radiance.shape[:2]
+    yy, xx = np.ogrid[:h, :w]
+    r2 = ((xx - w / 2) / (w / 2)) ** 2 + ((yy - h / 2) / (h / 2)) ** 2
+    vignette = (1.0 - 0.12 * r2).astype(np.float32)
+    exposed = radiance * (exposure * 1.6) * vignette[..., None]
+    tone = 1.0 - np.exp(-exposed)  # soft shoulder: highlights saturate gracefully
+    # A slight optical blur hides the aliasing of the exact ray cast.
+    tone = cv2.GaussianBlur(tone, (3, 3), 0.6)
+    srgb = np.where(tone <= 0.0031308, 12.92 * tone, 1.055 * np.power(np.maximum(tone, 1e-8), 1 / 2.4) - 0.055)
+    noise = rng.normal(0.0, 1.0, (h, w, 1)).astype(np.float32) * 0.008 + rng.normal(0.0, 0.006, (h, w, 3)).astype(
+        np.float32)
+    return np.clip((srgb + noise) * 255.0 + 0.5, 0, 255).astype(np.uint8)

@@ -1,0 +1,156 @@
+"""Per-apple ground truth from the ray cast: masks, 3D centre and size, occluders, picking point.
+
+The pickability rule is the segmentation paper's (section 2.2), computed here from the *true*
+visible mask, independently of :mod:`pomona.localize` (which applies it to predicted masks).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Dict, List, Tuple
+
+import cv2
+import numpy as np
+
+from pomona.camera import Intrinsics
+from pomona.data.synthetic.render import Geometry, intersect_ellipsoids
+from pomona.data.synthetic.scene import BRANCH, VARIETIES, Scene
+
+__all__ = ["paper_pickable", "apple_truths", "OCCLUDER_TYPES"]
+
+#: Names of what can hide an apple.
+OCCLUDER_TYPES = ("leaf", "branch", "wire", "fruit")
+
+
+def paper_pickable(mask: np.ndarray, iou_threshold: float = 0.5) -> Dict[str, Any]:
+    """The segmentation paper's rule on one visible mask.
+
+    The minimum enclosing circle of the mask's pixel centres (``cv2.minEnclosingCircle`` on their
+    convex hull) must overlap the mask with IoU >= ``iou_threshold``, and the pixel under the
+    circle's centre must belong to the mask. The circle's area is counted in whole pixels
+    (pixel centres inside the circle) and is not clipped at the image border, so an apple cut by
+    the border counts as occluded.
+
+    Args:
+        mask: ``bool[H, W]``.
+        iou_threshold: 0.5 in the paper.
+
+    Returns:
+        ``{"pickable": bool, "circle": [u, v, r] | None, "iou": float, "centre_on_mask": bool}``.
+    """
+    mask = np.asarray(mask, bool)
+    points = cv2.findNonZero(mask.astype(np.uint8))
+    if points is None:
+        return {"pickable": False, "circle": None, "iou": 0.0, "centre_on_mask": False}
+    (cu, cv), radius = cv2.minEnclosingCircle(cv2.convexHull(points))
+    u0, v0 = int(np.floor(cu - radius)), int(np.floor(cv - radius))
+    u1, v1 = int(np.ceil(cu + radius)), int(np.ceil(cv + radius))
+    uu, vv = np.meshgrid(np.arange(u0, u1 + 1), np.arange(v0, v1 + 1))
+    in_circle = (uu - cu) ** 2 + (vv - cv) ** 2 <= radius * radius + 1e-6
+    h, w = mask.shape
+    inside_image = (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
+    on_mask = np.zeros_like(in_circle)
+    on_mask[inside_image] = mask[vv[inside_image], uu[inside_image]]
+    intersection = int((in_circle & on_mask).sum())
+    union = int(mask.sum()) + int(in_circle.sum()) - intersection
+    iou = intersection / union if union else 0.0
+    pu, pv = int(round(cu)), int(round(cv))
+    centre_on_mask = bool(0 <= pu < w and 0 <= pv < h and mask[pv, pu])
+    return {
+        "pickable": bool(iou >= iou_threshold and centre_on_mask),
+        "circle": [float(cu), float(cv), float(radius)],
+        "iou": float(iou),
+        "centre_on_mask": centre_on_mask,
+    }
+
+
+def _occluder_name(scene: Scene, geometry: Geometry, object_id: np.ndarray) -> np.ndarray:
+    """Object ids -> index into :data:`OCCLUDER_TYPES` (-1 for none of them)."""
+    out = np.full(object_id.shape, -1, np.int64)
+    out[(object_id >= 0) & (object_id < geometry.leaf_base)] = 3
+    out[(object_id >= geometry.leaf_base) & (object_id < geometry.capsule_base)] = 0
+    caps = object_id >= geometry.capsule_base
+    kind = scene.capsules.kind[object_id[caps] - geometry.capsule_base]
+    out[caps] = np.where(kind == BRANCH, 1, 2)
+    return out
+
+
+def _r(x: Any, nd: int = 6):
+    """Round floats (and nested lists of them) for compact, stable JSON."""
+    if isinstance(x, (list, tuple, np.ndarray)):
+        return [_r(v, nd) for v in x]
+    return round(float(x), nd)
+
+
+def _picking_point(scene: Scene, index: int, intrinsics: Intrinsics) -> Tuple[np.ndarray, np.ndarray]:
+    """The first surface point on the ray through the fruit centre, and that ray's pixel."""
+    ap = scene.apples
+    centre = ap.centres[index].astype(np.float64)
+    direction = centre / centre[2]
+    t = intersect_ellipsoids(np.array([direction[0]], np.float32), np.array([direction[1]], np.float32),
+                             ap.centres[index:index + 1], ap.world_to_local[index:index + 1])[0]
+    return direction * float(t), intrinsics.project(centre)
+
+
+def apple_truths(scene: Scene, geometry: Geometry, intrinsics: Intrinsics) -> Tuple[np.ndarray, List[Dict[str, Any]]]:
+    """Truth of every apple with at least one visible pixel.
+
+    Returns:
+        ``bool[N, H, W]`` visible masks and one JSON-able attribute dict per apple (plus the
+        amodal mask as ``bool[H, W]`` under ``amodal_mask``).
+    """
+    h, w = geometry.depth.shape
+    ap = scene.apples
+    masks: List[np.ndarray] = []
+    records: List[Dict[str, Any]] = []
+    for i in range(len(ap)):
+        amodal = geometry.apple_amodal[i]
+        if amodal is None:
+            continue
+        u0, v0, u1, v1 = (int(x) for x in geometry.apple_rects[i])
+        ids = geometry.object_id[v0:v1 + 1, u0:u1 + 1]
+        visible = ids == i
+        visible_area = int(visible.sum())
+        if visible_area == 0:
+            continue
+        amodal_area = int(amodal.sum())
+        hidden = amodal & ~visible
+        kinds = _occluder_name(scene, geometry, ids[hidden])
+        counts = np.bincount(kinds[kinds >= 0], minlength=len(OCCLUDER_TYPES))
+        full_visible = np.zeros((h, w), bool)
+        full_visible[v0:v1 + 1, u0:u1 + 1] = visible
+        full_amodal = np.zeros((h, w), bool)
+        full_amodal[v0:v1 + 1, u0:u1 + 1] = amodal
+        point, pixel = _picking_point(scene, i, intrinsics)
+        pu, pv = int(round(pixel[0])), int(round(pixel[1]))
+        point_visible = bool(0 <= pu < w and 0 <= pv < h and geometry.object_id[pv, pu] == i)
+        rule = paper_pickable(full_visible)
+        truncated = bool((u0 == 0 and amodal[:, 0].any()) or (v0 == 0 and amodal[0].any())
+                         or (u1 == w - 1 and amodal[:, -1].any()) or (v1 == h - 1 and amodal[-1].any()))
+        semi = ap.semi_axes[i]
+        records.append({
+            "apple_index": i,
+            "background_row": bool(ap.background_row[i]),
+            "variety": VARIETIES[int(ap.variety[i])],
+            "centre_m": _r(ap.centres[i]),
+            "radius_m": _r(float(np.mean(semi))),
+            "semi_axes_m": _r(semi),
+            "axes": _r(ap.rotations[i]),
+            "diameter_mm": _r(2000.0 * float(np.mean(semi)), 2),
+            "visible_area": visible_area,
+            "amodal_area": amodal_area,
+            "visible_fraction": _r(visible_area / amodal_area),
+            "truncated": truncated,
+            "occluder_types": [OCCLUDER_TYPES[k] for k in range(len(OCCLUDER_TYPES)) if counts[k]],
+            "occluder_pixels": {OCCLUDER_TYPES[k]: int(counts[k]) for k in range(len(OCCLUDER_TYPES)) if counts[k]},
+            "picking_point_m": _r(point),
+            "picking_point_px": _r(pixel, 3),
+            "picking_point_visible": point_visible,
+            "pickable": rule["pickable"],
+            "enclosing_circle": None if rule["circle"] is None else _r(rule["circle"], 3),
+            "circle_iou": _r(rule["iou"], 4),
+            "amodal_mask": full_amodal,
+        })
+        masks.append(full_visible)
+    stacked = np.stack(masks) if masks else np.zeros((0, h, w), bool)
+    return stacked, records
+

@@ -1,0 +1,370 @@
+"""The training loop: one process or torch.distributed DDP (launched by torchrun), resumable exactly.
+
+:func:`train` is a plain function (``config -> result dict``) so experiment runners and tests call
+it directly; ``pomona train`` is a thin face over it.
+
+Exact resume: the data order of epoch ``e`` is a permutation seeded by ``seed + e`` and the
+augmentation of image ``i`` in epoch ``e`` is drawn from a generator seeded by ``(seed, e, i)``;
+the data loader gets its own generator so it never draws from the global RNG. A checkpoint
+therefore needs only the model, optimizer, scheduler (and AMP scaler) states, the position
+``(epoch, iteration within the epoch)`` and the global python / numpy / torch RNG states (one per
+process), and a resumed run repeats the uninterrupted one bit for bit on the same hardware.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import math
+import random
+import signal
+import time
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional, Sequence
+
+import numpy as np
+import torch
+import torch.nn as nn
+from torch.utils.data import DataLoader
+
+from pomona.data.sample import Sample
+from pomona.data.transforms import TrainAugmentation
+from pomona.engine import checkpoint as ckpt
+from pomona.engine import distributed as D
+from pomona.engine.config import dump_config
+from pomona.engine.data import AugmentedDataset, ShardedBatchSampler, build_dataset, collate, dataset_categories
+from pomona.engine.logging import MetricLogger
+from pomona.errors import CheckpointError, ConfigError, EmptyDatasetError, ModelError
+from pomona.utils.io import atomic_write_text
+
+__all__ = ["train", "lr_factor", "build_model_from_config", "build_optimizer", "build_scheduler",
+           "import_config_modules", "LAST_CHECKPOINT"]
+
+LAST_CHECKPOINT = "checkpoint_last.pt"
+
+
+def import_config_modules(config: Mapping[str, Any]) -> None:
+    """Import the config's ``imports`` (modules that register custom models or datasets)."""
+    for module in config.get("imports", []):
+        try:
+            importlib.import_module(module)
+        except ImportError as exc:
+            raise ConfigError(f"cannot import module {module!r} listed in imports ({exc})", "imports") from None
+
+
+def build_model_from_config(config: Mapping[str, Any]) -> nn.Module:
+    """Build ``model.name`` with ``num_classes`` and ``model.kwargs``; record the identity for checkpoints."""
+    from pomona.models import build_model
+
+    spec = config["model"]
+    if not spec.get("name"):
+        raise ConfigError("model.name is not set", "model.name")
+    kwargs = {"num_classes": int(spec["num_classes"]), **dict(spec.get("kwargs") or {})}
+    try:
+        model = build_model(spec["name"], **kwargs)
+    except TypeError as exc:
+        raise ConfigError(f"bad arguments for model {spec['name']!r}: {exc}", "model.kwargs") from None
+    ckpt.attach_identity(model, spec["name"], kwargs)
+    if spec.get("weights"):
+        state = ckpt.load_checkpoint(spec["weights"])
+        ckpt.load_state_into(model, state["model"], spec["weights"])
+    return model
+
+
+def build_optimizer(model: nn.Module, solver: Mapping[str, Any]) -> torch.optim.Optimizer:
+    params = [p for p in model.parameters() if p.requires_grad]
+    return torch.optim.SGD(params, lr=solver["base_lr"], momentum=solver["momentum"],
+                           weight_decay=solver["weight_decay"])
+
+
+def lr_factor(iteration: int, iters_per_epoch: int, solver: Mapping[str, Any]) -> float:
+    """Multiplier of ``base_lr`` at a (0-based) iteration: linear warmup x step decay at epoch milestones.
+
+    Warmup rises linearly from ``warmup_factor`` at iteration 0 to 1 at ``warmup_iters``; the lr is
+    multiplied by ``gamma`` once for every milestone epoch already reached.
+    """
+    epoch = iteration // max(1, iters_per_epoch)
+    decay = solver["gamma"] ** sum(1 for m in solver["milestones"] if epoch >= m)
+    warmup_iters = solver["warmup_iters"]
+    if iteration >= warmup_iters or warmup_iters == 0:
+        return decay
+    alpha = iteration / warmup_iters
+    return decay * (solver["warmup_factor"] * (1 - alpha) + alpha)
+
+
+def build_scheduler(optimizer: torch.optim.Optimizer, iters_per_epoch: int, solver: Mapping[str, Any]):
+    """A per-iteration ``LambdaLR`` following :func:`lr_factor`."""
+    solver = dict(solver)
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda it: lr_factor(it, iters_per_epoch, solver))
+
+
+def _seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2 ** 32)
+    torch.manual_seed(seed)
+
+
+def _autocast(amp: str, device: torch.device):
+    if amp == "none":
+        return contextlib.nullcontext()
+    if amp == "fp16" and device.type != "cuda":
+        raise ConfigError("solver.amp=fp16 needs a CUDA device; use bf16 on the CPU", "solver.amp")
+    dtype = torch.bfloat16 if amp == "bf16" else torch.float16
+    return torch.autocast(device_type=device.type, dtype=dtype)
+
+
+class _StopFlag:
+    """First Ctrl-C: finish the current iteration, write a checkpoint, stop. Second: stop at once."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous = None
+
+    def __enter__(self) -> "_StopFlag":
+        try:
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        except ValueError:  # not the main thread: no signal handling
+            self._previous = None
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def __exit__(self, *exc) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+
+
+class _Trainer:
+    """State and steps of one run; :func:`train` drives it."""
+
+    def __init__(self, config: Dict[str, Any], info: D.DistInfo, out_dir: Path,
+                 train_dataset: Sequence[Sample], resume: bool):
+        self.config, self.info, self.out_dir = config, info, out_dir
+        self.solver, self.run_cfg = config["solver"], config["train"]
+        self.device = torch.device(info.device)
+        seed = int(config["seed"])
+        _seed_everything(seed)  # identical initial weights on every process
+        self.model = build_model_from_config(config).to(self.device)
+        self.identity = ckpt.model_identity(self.model)
+        self.sampler = ShardedBatchSampler(len(train_dataset), self.solver["batch_size"], info.rank,
+                                           info.world_size, seed=seed, shuffle=True)
+        self.dataset = AugmentedDataset(train_dataset, TrainAugmentation.from_config(config["augment"]), seed)
+        self.loader = DataLoader(self.dataset, batch_sampler=self.sampler, collate_fn=collate,
+                                 num_workers=config["data"]["num_workers"],
+                                 generator=torch.Generator().manual_seed(seed))
+        self.iters_per_epoch = self.sampler.iters_per_epoch
+        self.total_iters = self.iters_per_epoch * self.solver["epochs"]
+        self.optimizer = build_optimizer(self.model, self.solver)
+        self.scheduler = build_scheduler(self.optimizer, self.iters_per_epoch, self.solver)
+        self.scaler = torch.amp.GradScaler("cuda") if self.solver["amp"] == "fp16" else None
+        self.epoch, self.epoch_iter, self.iteration = 0, 0, 0
+        torch.manual_seed(seed + info.rank)  # per-process stream for model randomness (sampling, dropout)
+        if resume:
+            self._resume()
+        self.ddp_model: nn.Module = self.model
+        if info.distributed:
+            self.ddp_model = nn.parallel.DistributedDataParallel(
+                self.model, device_ids=[self.device.index] if self.device.type == "cuda" else None,
+                find_unused_parameters=bool(self.run_cfg["find_unused_parameters"]))
+        self.categories = dataset_categories(train_dataset, config["model"]["num_classes"])
+
+    # -- checkpoints -------------------------------------------------------------------------
+    def checkpoint_path(self) -> Path:
+        return self.out_dir / LAST_CHECKPOINT
+
+    def _resume(self) -> None:
+        path = self.checkpoint_path()
+        data = ckpt.load_checkpoint(path)
+        if data.get("model_name") != self.identity[0]:
+            raise CheckpointError(f"checkpoint holds model {data.get('model_name')!r}, the config builds "
+                                  f"{self.identity[0]!r}", path)
+        ckpt.load_state_into(self.model, data["model"], path)
+        self.optimizer.load_state_dict(data["optimizer"])
+        self.scheduler.load_state_dict(data["scheduler"])
+        if self.scaler is not None and data.get("scaler"):
+            self.scaler.load_state_dict(data["scaler"])
+        if data.get("iters_per_epoch") != self.iters_per_epoch:
+            raise CheckpointError(f"the checkpoint has {data.get('iters_per_epoch')} iterations per epoch, this run "
+                                  f"{self.iters_per_epoch} (dataset or batch size changed)", path)
+        self.epoch, self.epoch_iter, self.iteration = data["epoch"], data["epoch_iter"], data["iteration"]
+        rng_states = data.get("rng") or []
+        if len(rng_states) == self.info.world_size:
+            ckpt.restore_rng_state(rng_states[self.info.rank])
+        else:  # a different number of processes: data order still resumes exactly, model RNG re-seeded
+            torch.manual_seed(int(self.config["seed"]) + self.iteration * 1000 + self.info.rank)
+
+    def save(self, name: str = LAST_CHECKPOINT) -> Optional[Path]:
+        rng = D.all_gather_object(ckpt.capture_rng_state())  # collective: every rank takes part
+        if not self.info.is_main:
+            return None
+        return ckpt.save_checkpoint(
+            self.out_dir / name, self.model, self.optimizer, self.scheduler,
+            model_name=self.identity[0], model_kwargs=self.identity[1],
+            scaler=self.scaler.state_dict() if self.scaler is not None else None,
+            epoch=self.epoch, epoch_iter=self.epoch_iter, iteration=self.iteration,
+            iters_per_epoch=self.iters_per_epoch, world_size=self.info.world_size,
+            rng=rng, config=self.config, categories=self.categories,
+        )
+
+    # -- one step ------------------------------------------------------------------------------
+    def step(self, images: List[torch.Tensor], targets: List[Dict[str, torch.Tensor]]) -> Dict[str, float]:
+        images = [im.to(self.device, non_blocking=True) for im in images]
+        targets = [{k: v.to(self.device, non_blocking=True) for k, v in t.items()} for t in targets]
+        with _autocast(self.solver["amp"], self.device):
+            losses = self.ddp_model(images, targets)
+        if not isinstance(losses, Mapping) or not losses:
+            raise ModelError("the model returned no loss dict in training mode", self.identity[0])
+        total = sum(v.float() for v in losses.values())
+        if not torch.isfinite(total):
+            values = ", ".join(f"{k}={float(v):.4g}" for k, v in losses.items())
+            raise ModelError(f"non-finite loss at iteration {self.iteration} ({values}); lower solver.base_lr or "
+                             f"set solver.clip_grad_norm", self.out_dir)
+        self.optimizer.zero_grad(set_to_none=True)
+        lr = self.optimizer.param_groups[0]["lr"]  # the lr this iteration uses (before the scheduler steps)
+        if self.scaler is not None:
+            self.scaler.scale(total).backward()
+            self.scaler.unscale_(self.optimizer)
+        else:
+            total.backward()
+        if self.solver["clip_grad_norm"]:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.solver["clip_grad_norm"])
+        if self.scaler is not None:
+            self.scaler.step(self.optimizer)
+            self.scaler.update()
+        else:
+            self.optimizer.step()
+        self.scheduler.step()
+        out = {k: float(v.detach()) for k, v in losses.items()}
+        out["loss"] = float(total.detach())
+        out["lr"] = lr
+        return out
+
+
+def _progress(trainer: _Trainer):
+    if not (trainer.info.is_main and trainer.run_cfg["progress"]):
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=trainer.total_iters, initial=trainer.iteration, unit="it", dynamic_ncols=True,
+                desc="train", leave=True)
+
+
+def _run_epochs(trainer: _Trainer, logger: MetricLogger, stop: _StopFlag) -> Dict[str, Any]:
+    cfg = trainer.run_cfg
+    stop_after = cfg["stop_after_iters"]
+    bar = _progress(trainer)
+    window: Dict[str, List[float]] = {}
+    images_seen, t_start, stopped = 0, time.perf_counter(), False
+    last: Dict[str, float] = {}
+    try:
+        while trainer.epoch < trainer.solver["epochs"] and not stopped:
+            trainer.sampler.set_epoch(trainer.epoch, trainer.epoch_iter)
+            trainer.dataset.set_epoch(trainer.epoch)
+            trainer.model.train()
+            for images, targets in trainer.loader:
+                losses = trainer.step(images, targets)
+                lr = losses.pop("lr")
+                trainer.iteration += 1
+                trainer.epoch_iter += 1
+                images_seen += len(images) * trainer.info.world_size
+                for k, v in losses.items():
+                    window.setdefault(k, []).append(v)
+                if trainer.iteration % cfg["log_every"] == 0 or trainer.epoch_iter == trainer.iters_per_epoch:
+                    last = D.all_reduce_mean({k: float(np.mean(v)) for k, v in window.items()}, "cpu")
+                    window = {}
+                    logger.log({"iteration": trainer.iteration, "epoch": trainer.epoch, "lr": lr,
+                                "time_s": time.perf_counter() - t_start, **last})
+                    if bar is not None:
+                        bar.set_postfix({**{k: f"{v:.3f}" for k, v in last.items()}, "lr": f"{lr:.2e}"})
+                if bar is not None:
+                    bar.update(1)
+                every = cfg["checkpoint_every_iters"]
+                if every and trainer.iteration % every == 0 and trainer.epoch_iter < trainer.iters_per_epoch:
+                    trainer.save()
+                if (stop_after is not None and trainer.iteration >= stop_after) or stop.requested:
+                    stopped = True
+                    break
+            if trainer.epoch_iter >= trainer.iters_per_epoch:
+                trainer.epoch += 1
+                trainer.epoch_iter = 0
+                trainer.save()
+                if cfg["keep_epoch_checkpoints"]:
+                    trainer.save(f"checkpoint_epoch{trainer.epoch:03d}.pt")
+            elif stopped:
+                trainer.save()  # mid-epoch: iteration-level resume point
+            D.barrier()
+    finally:
+        if bar is not None:
+            bar.close()
+    elapsed = time.perf_counter() - t_start
+    return {"stopped_early": stopped, "train_time_s": elapsed,
+            "images_per_s": images_seen / elapsed if elapsed > 0 else None, "last_losses": last}
+
+
+def train(
+    config: Dict[str, Any],
+    *,
+    train_dataset: Optional[Sequence[Sample]] = None,
+    val_dataset: Optional[Sequence[Sample]] = None,
+    resume: bool = False,
+    out_dir: Optional[Any] = None,
+) -> Dict[str, Any]:
+    """Train the model a validated config describes (see :func:`pomona.engine.config.load_config`).
+
+    Args:
+        config: the complete config.
+        train_dataset, val_dataset: datasets to use instead of ``data.train`` / ``data.val``.
+        resume: continue from ``<out_dir>/checkpoint_last.pt``.
+        out_dir: the run folder (default ``config["output_dir"]``).
+
+    Returns:
+        ``output_dir``, ``checkpoint`` (last), ``epoch``, ``iteration``, ``total_iterations``,
+        ``stopped_early``, ``train_time_s``, ``images_per_s``, ``last_losses``, ``world_size`` and
+        ``metrics`` (evaluation on the validation set, or None).
+    """
+    import_config_modules(config)
+    info = D.init_distributed(config["train"]["device"])
+    out = Path(out_dir if out_dir is not None else config["output_dir"])
+    if resume and not (out / LAST_CHECKPOINT).is_file():
+        raise CheckpointError("--resume: no checkpoint to resume from", out / LAST_CHECKPOINT)
+    train_dataset = train_dataset if train_dataset is not None else build_dataset(config["data"]["train"])
+    if train_dataset is None:
+        raise ConfigError("no training data: set data.train.source", "data.train")
+    if len(train_dataset) == 0:
+        raise EmptyDatasetError("the training set is empty", "data.train")
+    if info.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out / "config.yaml", dump_config(config))
+    trainer = _Trainer(config, info, out, train_dataset, resume)
+    logger = MetricLogger(out, enabled=info.is_main, tensorboard=config["train"]["tensorboard"],
+                          resume_iteration=trainer.iteration if resume else None)
+    try:
+        with _StopFlag() as stop:
+            summary = _run_epochs(trainer, logger, stop)
+    finally:
+        logger.close()
+    result = {"output_dir": str(out), "checkpoint": str(trainer.checkpoint_path()), "epoch": trainer.epoch,
+              "iteration": trainer.iteration, "total_iterations": trainer.total_iters,
+              "world_size": info.world_size, "metrics": None, **summary}
+    finished = trainer.iteration >= trainer.total_iters
+    if finished and config["train"]["evaluate"]:
+        result["metrics"] = _final_evaluation(config, trainer, val_dataset, out)
+    D.barrier()
+    return result
+
+
+def _final_evaluation(config: Dict[str, Any], trainer: _Trainer, val_dataset, out: Path):
+    val = val_dataset if val_dataset is not None else build_dataset(config["data"]["val"], "data.val")
+    if val is None or not trainer.info.is_main:
+        return None
+    from pomona.engine.evaluate import evaluate
+
+    ev = config["eval"]
+    metrics = evaluate(trainer.model, val, device=trainer.device, categories=trainer.categories,
+                       iou_threshold=ev["iou_threshold"], score_threshold=ev["score_threshold"],
+                       mask_threshold=ev["mask_threshold"], batch_size=ev["batch_size"], out_dir=out / "eval",
+                       max_overlays=ev["max_overlays"], flops=ev["flops"], fps_warmup=ev["fps_warmup"])
+    return metrics

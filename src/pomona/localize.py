@@ -1,0 +1,398 @@
+"""Instance masks + an RGB-D frame -> apples with a pickable decision and a 3D picking point.
+
+Two methods, switched by :class:`LocalizeConfig`:
+
+``method="paper"`` is section 2.2 of the segmentation paper, step by step: OpenCV's minimum
+enclosing circle of the mask; keep apples with IoU(mask, circle) >= 0.5 (less occluded);
+the circle centre pixel must lie on the mask (not on a leaf or branch); ``z`` is the depth at
+that single pixel, and ``(x, y)`` follow from Eq. 12-13 through ``Intrinsics.deproject``
+(which also undoes lens distortion when the intrinsics carry it).
+
+``method="robust"`` keeps the same 2-D checks (plus: at least ``centre_coverage`` of the
+central disc must be mask) but reads depth as the median of the valid depth of the mask pixels
+in the central disc (radius ``disc_fraction`` x circle radius), falling back to all mask pixels
+when the disc has fewer than ``min_valid_px`` readings, so holes at the centre pixel and
+single flying pixels do not matter.
+
+In both methods the picking point is the circle centre deprojected at that depth: a point on
+the *visible surface* of the fruit (the point the gripper meets first), not the fruit centre.
+The fruit centre and diameter come from a RANSAC sphere fit to the mask's 3D points when
+``sphere_fit=True`` (radius gated to ``radius_range_m``); otherwise (or when the fit fails)
+from the circle: a sphere whose image circle has radius r px and whose apex lies at depth
+z has radius ``R = t z (t + sqrt(1 + t^2))`` with ``t = r / f``; the centre is R behind the
+picking point along the ray.
+
+Picking order: pickable apples first; among them front-most first, in depth layers of
+``order_depth_bin_m`` (5 cm), and within a layer the least occluded (highest circle IoU)
+first; remaining ties by score. Non-pickable apples get ``order=None``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+import cv2
+import numpy as np
+
+from pomona.data.frame import RGBDFrame
+from pomona.errors import CameraError, ConfigError, SizeMismatchError
+from pomona.ops.geometry import (
+    Circle,
+    fit_sphere_in_cone,
+    fit_sphere_ransac,
+    mask_bbox,
+    mask_circle_iou,
+    min_enclosing_circle,
+    robust_disc_depth,
+    sphere_radius_from_circle,
+    circle_mask,
+)
+
+__all__ = ["LocalizeConfig", "Apple", "localize", "resize_masks", "picking_order", "REASONS"]
+
+#: Why an apple is not pickable, in the order the checks run (the first failing one is reported).
+REASONS = ("too_small", "occluded", "centre_off_apple", "no_valid_depth", "out_of_range")
+METHODS = ("paper", "robust")
+SPHERE_MODELS = ("cone", "free")
+APPROACHES = ("ray", "normal")
+
+Vec3 = Tuple[float, float, float]
+
+
+@dataclasses.dataclass(frozen=True)
+class LocalizeConfig:
+    """Options of :func:`localize`.
+
+    Attributes:
+        method: ``"paper"`` (single centre pixel depth) or ``"robust"`` (median over the central disc).
+        iou_threshold: minimum IoU(mask, enclosing circle) of a pickable apple (paper: 0.5).
+        min_area_px: masks with fewer pixels are ``too_small``.
+        max_depth_m: apples farther than this are ``out_of_range`` (``None``: no limit). Depth 0
+            means "no reading" and is never confused with "too far".
+        disc_fraction: radius of the central disc as a fraction of the circle radius (robust).
+        min_valid_px: fewest valid depth pixels the disc must hold before falling back to the mask (robust).
+        centre_coverage: fraction of the central disc that must be mask (robust; 0 disables).
+        depth_statistic: ``"median"`` or ``"trimmed"`` (interquartile mean) (robust).
+        sphere_fit: fit a sphere to the mask's 3D points for fruit centre and diameter.
+        sphere_model: ``"free"``: RANSAC + least squares over all four sphere parameters;
+            ``"cone"``: the sphere inscribed in the silhouette's viewing cone, placed along the
+            ray by the median of per-point closed-form distances (one unknown; robust to the
+            grazing-angle depth bias of time-of-flight cameras; relies on the focal length).
+        radius_range_m: physical gate on the fitted radius (metres).
+        ransac_threshold_m: inlier distance of the sphere fit.
+        ransac_iterations: hypotheses tried.
+        sphere_erode_px: mask pixels this close to the mask edge are left out of the fit (mixed depth).
+        approach: ``"ray"`` (along the camera ray through the picking point) or ``"normal"``
+            (along the fitted surface normal, pointing into the fruit).
+        order_depth_bin_m: width of the depth layers used for the picking order.
+    """
+
+    method: str = "robust"
+    iou_threshold: float = 0.5
+    min_area_px: int = 100
+    max_depth_m: Optional[float] = 1.2
+    disc_fraction: float = 0.3
+    min_valid_px: int = 5
+    centre_coverage: float = 0.5
+    depth_statistic: str = "median"
+    sphere_fit: bool = False
+    sphere_model: str = "free"
+    radius_range_m: Tuple[float, float] = (0.025, 0.060)
+    ransac_threshold_m: float = 0.003
+    ransac_iterations: int = 100
+    sphere_erode_px: int = 2
+    approach: str = "ray"
+    order_depth_bin_m: float = 0.05
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ConfigError(f"unknown localization method {self.method!r}; expected one of {METHODS}")
+        if self.approach not in APPROACHES:
+            raise ConfigError(f"unknown approach {self.approach!r}; expected one of {APPROACHES}")
+        if self.sphere_model not in SPHERE_MODELS:
+            raise ConfigError(f"unknown sphere model {self.sphere_model!r}; expected one of {SPHERE_MODELS}")
+        if self.depth_statistic not in ("median", "trimmed"):
+            raise ConfigError(f"unknown depth statistic {self.depth_statistic!r}; expected 'median' or 'trimmed'")
+        if not 0.0 <= self.iou_threshold <= 1.0:
+            raise ConfigError(f"iou_threshold must lie in [0, 1], got {self.iou_threshold}")
+        if not 0.0 < self.disc_fraction <= 1.0:
+            raise ConfigError(f"disc_fraction must lie in (0, 1], got {self.disc_fraction}")
+        lo, hi = self.radius_range_m
+        if not 0 < lo < hi:
+            raise ConfigError(f"radius_range_m must be (low, high) with 0 < low < high, got {self.radius_range_m}")
+        if self.max_depth_m is not None and self.max_depth_m <= 0:
+            raise ConfigError(f"max_depth_m must be positive or None, got {self.max_depth_m}")
+
+
+@dataclasses.dataclass
+class Apple:
+    """One localized apple. Pixels in the frame's image, 3D in metres in the colour camera frame.
+
+    Attributes:
+        index: position of its mask in the input.
+        score: detection score (``None`` for ground-truth masks).
+        pickable: ``reason is None``.
+        reason: ``None`` or one of :data:`REASONS`.
+        centre_px: ``(u, v)`` of the minimum enclosing circle; ``radius_px`` its radius.
+        circle_iou: IoU(mask, circle).
+        area_px: mask pixels.
+        depth_m: surface depth used for the picking point; ``depth_source`` says where it came
+            from (``"centre_pixel"``, ``"disc"``, ``"mask"``) and ``depth_pixels`` how many readings.
+        picking_point: ``(x, y, z)`` on the visible surface, or ``None`` without depth.
+        fruit_centre, diameter_m: from the sphere fit or the circle (``size_source``).
+        approach: unit vector of the gripper's travel towards the fruit.
+        order: rank in the picking order (0 first) for pickable apples, else ``None``.
+    """
+
+    index: int
+    score: Optional[float]
+    pickable: bool
+    reason: Optional[str]
+    centre_px: Optional[Tuple[float, float]]
+    radius_px: Optional[float]
+    circle_iou: float
+    area_px: int
+    depth_m: Optional[float] = None
+    depth_source: Optional[str] = None
+    depth_pixels: int = 0
+    picking_point: Optional[Vec3] = None
+    fruit_centre: Optional[Vec3] = None
+    diameter_m: Optional[float] = None
+    size_source: Optional[str] = None
+    approach: Optional[Vec3] = None
+    order: Optional[int] = None
+
+    def to_dict(self) -> Dict[str, Any]:
+        """JSON-ready dict (tuples become lists, numbers plain floats)."""
+        out = dataclasses.asdict(self)
+        for key, value in out.items():
+            if isinstance(value, tuple):
+                out[key] = [float(x) for x in value]
+        return out
+
+
+# ---------------------------------------------------------------------------- public API
+def localize(
+    masks: np.ndarray,
+    frame: RGBDFrame,
+    scores: Optional[Sequence[float]] = None,
+    config: Optional[LocalizeConfig] = None,
+) -> List[Apple]:
+    """Localize every masked apple of one frame.
+
+    Args:
+        masks: ``bool[N, H', W']`` instance masks; when ``(H', W')`` differs from the frame's
+            size they are resized to it with nearest-neighbour interpolation (same aspect
+            ratio required).
+        frame: the RGB-D frame (depth in metres, 0 = none; intrinsics of the colour camera).
+            Without depth every apple that passes the 2-D checks is ``no_valid_depth``.
+        scores: ``float[N]`` detection scores, or ``None``.
+        config: :class:`LocalizeConfig` (default: robust method, no sphere fit).
+    Returns:
+        One :class:`Apple` per mask, in input order (``order`` gives the picking order).
+        Empty input -> ``[]``.
+    """
+    config = config or LocalizeConfig()
+    masks = np.asarray(masks)
+    if masks.ndim == 2:
+        masks = masks[None]
+    if masks.ndim != 3:
+        raise SizeMismatchError(f"masks must be [N, H, W], got shape {masks.shape}", frame.frame_id)
+    if scores is not None and len(scores) != len(masks):
+        raise SizeMismatchError(f"{len(masks)} masks but {len(scores)} scores", frame.frame_id)
+    if len(masks) == 0:
+        return []
+    if frame.depth is not None and frame.intrinsics is None:
+        raise CameraError("the frame has depth but no intrinsics, so points cannot be deprojected", frame.frame_id)
+    masks = resize_masks(masks, frame.height, frame.width, source=frame.frame_id)
+    apples = [
+        _localize_one(i, masks[i], frame, None if scores is None else float(scores[i]), config)
+        for i in range(len(masks))
+    ]
+    picking_order(apples, config.order_depth_bin_m)
+    return apples
+
+
+def resize_masks(masks: np.ndarray, height: int, width: int, source: Any = None) -> np.ndarray:
+    """``[N, h, w]`` masks -> ``bool[N, height, width]`` by nearest-neighbour resize (a no-op when
+    the size already matches). Raises :class:`SizeMismatchError` when the aspect ratios differ
+    by more than 2 %, which means a crop rather than a rescale."""
+    masks = np.asarray(masks)
+    n, h, w = masks.shape
+    if (h, w) == (height, width):
+        return masks.astype(bool, copy=False)
+    if h == 0 or w == 0 or abs((w / h) / (width / height) - 1.0) > 0.02:
+        raise SizeMismatchError(f"masks are {w}x{h}, which is not a rescale of the {width}x{height} frame", source)
+    out = np.empty((n, height, width), bool)
+    for i in range(n):
+        out[i] = cv2.resize(masks[i].astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST) > 0
+    return out
+
+
+def picking_order(apples: List[Apple], depth_bin_m: float = 0.05) -> List[Apple]:
+    """Set ``order`` on the pickable apples (in place) and return them sorted: front-most depth
+    layer first (layers ``depth_bin_m`` thick), then highest circle IoU, then highest score."""
+    pickable = [a for a in apples if a.pickable]
+    for a in apples:
+        a.order = None
+
+    def key(a: Apple):
+        layer = np.floor(a.depth_m / depth_bin_m) if a.depth_m is not None else np.inf
+        return (layer, -a.circle_iou, -(a.score if a.score is not None else 0.0), a.index)
+
+    ranked = sorted(pickable, key=key)
+    for rank, apple in enumerate(ranked):
+        apple.order = rank
+    return ranked
+
+
+# ---------------------------------------------------------------------------- one apple
+def _localize_one(index: int, mask: np.ndarray, frame: RGBDFrame, score: Optional[float], cfg: LocalizeConfig) -> Apple:
+    bbox = mask_bbox(mask)
+    if bbox is None:
+        return Apple(index, score, False, "too_small", None, None, 0.0, 0)
+    bx, by, bw, bh = bbox
+    circle = min_enclosing_circle(mask[by : by + bh, bx : bx + bw], offset=(bx, by))
+    # Work in the window of the circle (it encloses the whole mask), clipped to the image.
+    x0, y0 = max(int(np.floor(circle.u - circle.radius)), 0), max(int(np.floor(circle.v - circle.radius)), 0)
+    x1 = min(int(np.ceil(circle.u + circle.radius)) + 1, frame.width)
+    y1 = min(int(np.ceil(circle.v + circle.radius)) + 1, frame.height)
+    local_mask = mask[y0:y1, x0:x1]
+    local_circle = Circle(circle.u - x0, circle.v - y0, circle.radius)
+    area = int(np.count_nonzero(local_mask))
+    iou = mask_circle_iou(local_mask, local_circle)
+    apple = Apple(index, score, False, None, (circle.u, circle.v), circle.radius, iou, area)
+
+    reasons: List[str] = []
+    if area < cfg.min_area_px:
+        reasons.append("too_small")
+    if iou < cfg.iou_threshold:
+        reasons.append("occluded")
+    if not _centre_on_mask(local_mask, local_circle, cfg):
+        reasons.append("centre_off_apple")
+
+    local_depth = None if frame.depth is None else frame.depth[y0:y1, x0:x1]
+    if local_depth is not None:
+        _read_depth(apple, local_mask, local_depth, local_circle, "centre_off_apple" in reasons, cfg)
+    if apple.depth_m is None:
+        reasons.append("no_valid_depth")
+    elif cfg.max_depth_m is not None and apple.depth_m > cfg.max_depth_m:
+        reasons.append("out_of_range")
+
+    if apple.depth_m is not None:
+        intr = frame.intrinsics
+        point = intr.deproject(circle.u, circle.v, apple.depth_m)
+        apple.picking_point = _vec(point)
+        _fruit_geometry(apple, point, local_mask, local_depth, (x0, y0), frame, cfg)
+
+    for reason in REASONS:  # report the first failing check in the documented order
+        if reason in reasons:
+            apple.reason = reason
+            break
+    apple.pickable = apple.reason is None
+    return apple
+
+
+def _centre_on_mask(mask: np.ndarray, circle: Circle, cfg: LocalizeConfig) -> bool:
+    """Paper step 4: the circle centre pixel is on the apple. The robust method also wants
+    ``centre_coverage`` of the central disc on the apple (a thin branch across the centre)."""
+    u, v = int(round(circle.u)), int(round(circle.v))
+    h, w = mask.shape
+    if not (0 <= u < w and 0 <= v < h) or not mask[v, u]:
+        return False
+    if cfg.method == "paper" or cfg.centre_coverage <= 0:
+        return True
+    disc = circle_mask(h, w, Circle(circle.u, circle.v, max(circle.radius * cfg.disc_fraction, 1.0)))
+    return np.count_nonzero(mask & disc) >= cfg.centre_coverage * np.count_nonzero(disc)
+
+
+def _read_depth(
+    apple: Apple, mask: np.ndarray, depth: np.ndarray, circle: Circle, centre_off: bool, cfg: LocalizeConfig
+) -> None:
+    if cfg.method == "paper":
+        # The paper reads the single pixel under the circle centre; off the apple it would be
+        # the depth of whatever covers the centre, so it is not read at all.
+        if centre_off:
+            return
+        z = float(depth[int(round(circle.v)), int(round(circle.u))])
+        if z > 0:
+            apple.depth_m, apple.depth_source, apple.depth_pixels = z, "centre_pixel", 1
+        return
+    z, used, source = robust_disc_depth(
+        depth, mask, circle, cfg.disc_fraction, cfg.min_valid_px, cfg.depth_statistic
+    )
+    if z is not None:
+        apple.depth_m, apple.depth_source, apple.depth_pixels = z, source, used
+
+
+def _fruit_geometry(
+    apple: Apple,
+    picking_point: np.ndarray,
+    mask: np.ndarray,
+    depth: np.ndarray,
+    offset: Tuple[int, int],
+    frame: RGBDFrame,
+    cfg: LocalizeConfig,
+) -> None:
+    """Fruit centre, diameter and approach direction of an apple that has a picking point."""
+    intr = frame.intrinsics
+    ray = picking_point / np.linalg.norm(picking_point)
+    fit = _fit_sphere(mask, depth, offset, intr, apple, cfg) if cfg.sphere_fit else None
+    if fit is not None:
+        centre, radius, apple.size_source = fit.centre, fit.radius, "sphere_fit"
+    else:
+        focal = 0.5 * (intr.fx + intr.fy)
+        radius = sphere_radius_from_circle(apple.radius_px, focal, apple.depth_m)
+        centre, apple.size_source = picking_point + ray * radius, "circle"
+    apple.fruit_centre = _vec(centre)
+    apple.diameter_m = float(2.0 * radius)
+    approach = ray
+    if cfg.approach == "normal" and fit is not None:
+        inward = centre - picking_point
+        if np.linalg.norm(inward) > 1e-9:
+            approach = inward / np.linalg.norm(inward)
+    apple.approach = _vec(approach)
+
+
+def _fit_sphere(mask, depth, offset, intr, apple: Apple, cfg: LocalizeConfig):
+    core = mask
+    if cfg.sphere_erode_px > 0:
+        kernel = np.ones((3, 3), np.uint8)
+        core = cv2.erode(mask.astype(np.uint8), kernel, iterations=cfg.sphere_erode_px) > 0
+    valid = core & (depth > 0)
+    if cfg.max_depth_m is not None:
+        valid &= depth <= cfg.max_depth_m
+    vs, us = np.nonzero(valid)
+    if len(us) < 20:
+        return None
+    points = intr.deproject(us + offset[0], vs + offset[1], depth[vs, us])
+    if cfg.sphere_model == "cone":
+        ray, half_angle = _silhouette_cone(intr, apple.centre_px, apple.radius_px)
+        fit = fit_sphere_in_cone(points, ray, half_angle)
+        lo, hi = cfg.radius_range_m
+        return fit if fit is not None and lo <= fit.radius <= hi else None
+    return fit_sphere_ransac(
+        points,
+        radius_range=cfg.radius_range_m,
+        inlier_threshold=cfg.ransac_threshold_m,
+        iterations=cfg.ransac_iterations,
+    )
+
+
+def _silhouette_cone(intr, centre_px, radius_px) -> Tuple[np.ndarray, float]:
+    """Unit ray through the circle centre and the cone half-angle, averaged over four rim points
+    (deprojected, so lens distortion is accounted for)."""
+    u, v = centre_px
+    rim_u = np.array([u + radius_px, u - radius_px, u, u])
+    rim_v = np.array([v, v, v + radius_px, v - radius_px])
+    ray = intr.deproject(u, v, 1.0)
+    ray = ray / np.linalg.norm(ray)
+    rims = intr.deproject(rim_u, rim_v, np.ones(4))
+    rims = rims / np.linalg.norm(rims, axis=1, keepdims=True)
+    half_angle = float(np.mean(np.arccos(np.clip(rims @ ray, -1.0, 1.0))))
+    return ray, half_angle
+
+
+def _vec(x: np.ndarray) -> Vec3:
+    return (float(x[0]), float(x[1]), float(x[2]))

@@ -1,0 +1,84 @@
+"""Named SOLOv2 builders (registered with :func:`pomona.models.register_model`).
+
+Every builder takes ``num_classes`` (foreground categories, default 1), ``weights_path`` (a local
+state dict for the backbone; None = random init), ``backbone_kwargs`` (a dict for the backbone
+builder) and any :func:`build_solov2` option as keywords.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+from pomona.models.backbones import build_backbone
+from pomona.models.registry import register_model
+from pomona.models.solov2.model import SOLOv2, build_solov2
+
+__all__ = [
+    "solov2_r50",
+    "solov2_effv2s",
+    "solov2_effv2s_att",
+    "solov2_effv2s_att_mask",
+    "solov2_effv2s_att_kernel",
+    "solov2_r18_lite",
+    "solov2_mbv3_att",
+]
+
+# CPU variants: narrower heads, fewer stacked convs, a smaller input.
+_LITE = dict(fpn_channels=128, mask_feat_channels=64, mask_out_channels=128, head_channels=128, head_convs=2,
+             min_size=480, max_size=640)
+
+
+def _build(backbone_name: str, *, num_classes: int, weights_path, backbone_kwargs: Optional[dict] = None,
+           defaults: Optional[dict] = None, **kwargs) -> SOLOv2:
+    """``backbone_kwargs`` go to the backbone builder (e.g. ``norm_eval``, ``frozen_stages``)."""
+    options = dict(defaults or {})
+    options.update(kwargs)
+    backbone = build_backbone(backbone_name, weights_path=weights_path, **(backbone_kwargs or {}))
+    return build_solov2(backbone, num_classes=num_classes, **options)
+
+
+@register_model("solov2_r50")
+def solov2_r50(*, num_classes: int = 1, weights_path=None, **kwargs) -> SOLOv2:
+    """SOLOv2-R50 (the paper's baseline, 46.23M params with one class)."""
+    return _build("resnet50", num_classes=num_classes, weights_path=weights_path, **kwargs)
+
+
+@register_model("solov2_effv2s")
+def solov2_effv2s(*, num_classes: int = 1, weights_path=None, **kwargs) -> SOLOv2:
+    """SOLOv2 with an EfficientNetV2-S backbone (ablation row "+EfficientNetV2")."""
+    return _build("efficientnet_v2_s", num_classes=num_classes, weights_path=weights_path, **kwargs)
+
+
+@register_model("solov2_effv2s_att")
+def solov2_effv2s_att(*, num_classes: int = 1, weights_path=None, **kwargs) -> SOLOv2:
+    """The paper's improved SOLOv2: EfficientNetV2-S + Att-Blocks in both branches."""
+    kwargs.setdefault("attention", "both")
+    return _build("efficientnet_v2_s", num_classes=num_classes, weights_path=weights_path, **kwargs)
+
+
+@register_model("solov2_effv2s_att_mask")
+def solov2_effv2s_att_mask(*, num_classes: int = 1, weights_path=None, **kwargs) -> SOLOv2:
+    """Ablation row: EfficientNetV2-S + Att-Blocks in the mask-feature branch only."""
+    kwargs.setdefault("attention", "mask_feature")
+    return _build("efficientnet_v2_s", num_classes=num_classes, weights_path=weights_path, **kwargs)
+
+
+@register_model("solov2_effv2s_att_kernel")
+def solov2_effv2s_att_kernel(*, num_classes: int = 1, weights_path=None, **kwargs) -> SOLOv2:
+    """Ablation row: EfficientNetV2-S + Att-Blocks in the kernel branch only."""
+    kwargs.setdefault("attention", "kernel")
+    return _build("efficientnet_v2_s", num_classes=num_classes, weights_path=weights_path, **kwargs)
+
+
+@register_model("solov2_r18_lite")
+def solov2_r18_lite(*, num_classes: int = 1, weights_path=None, **kwargs) -> SOLOv2:
+    """CPU variant: ResNet-18, 128-channel FPN and heads with 2 convs, 480/640 input."""
+    return _build("resnet18", num_classes=num_classes, weights_path=weights_path, defaults=_LITE, **kwargs)
+
+
+@register_model("solov2_mbv3_att")
+def solov2_mbv3_att(*, num_classes: int = 1, weights_path=None, **kwargs) -> SOLOv2:
+    """CPU variant with the paper's Att-Blocks in both branches on MobileNetV3-Large."""
+    kwargs.setdefault("attention", "both")
+    return _build("mobilenet_v3_large", num_classes=num_classes, weights_path=weights_path, defaults=_LITE,
+                  **kwargs)

@@ -1,0 +1,110 @@
+"""SOLOv2's kernel and category branches over S x S grids."""
+
+from __future__ import annotations
+
+import math
+from typing import List, Sequence, Tuple
+
+import torch.nn as nn
+import torch.nn.functional as F
+import torch
+from torch import Tensor
+
+from pomona.errors import ModelError
+from pomona.models.attention import ConvGNReLU, conv_block
+from pomona.models.solov2.neck import coordinate_channels
+
+__all__ = ["SOLOv2Head", "resize_level_features"]
+
+
+def resize_level_features(feats: Sequence[Tensor]) -> List[Tensor]:
+    """SOLOv2's level resizing: the finest level is halved, the coarsest brought to the next one.
+
+    With P2..P6 this makes the strides the heads see ``[8, 8, 16, 32, 32]``.
+    """
+    out = list(feats)
+    if len(out) < 3:
+        return out
+    out[0] = F.interpolate(out[0], size=out[1].shape[-2:], mode="bilinear", align_corners=False)
+    out[-1] = F.interpolate(out[-1], size=out[-2].shape[-2:], mode="bilinear", align_corners=False)
+    return out
+
+
+def head_strides(level_strides: Sequence[int]) -> List[int]:
+    """The strides the heads see after :func:`resize_level_features`."""
+    strides = list(level_strides)
+    if len(strides) >= 3:
+        strides[0], strides[-1] = strides[1], strides[-2]
+    return strides
+
+
+class SOLOv2Head(nn.Module):
+    """Category and dynamic-kernel predictions per level on ``S_i x S_i`` grids.
+
+    Args:
+        in_channels: channels of the level features (FPN width).
+        num_classes: foreground categories (sigmoid outputs, no background channel).
+        kernel_channels: E, the length of each dynamic 1x1 kernel (= mask-feature channels).
+        num_grids: S per level.
+        feat_channels: width of both towers (512).
+        num_convs: stacked 3x3 blocks per tower (4).
+        attention: the paper's Att-Block (regular conv + strip attention) in the kernel tower.
+        attention_kernel_size: K of the strip attention (default: whole column/row at max(S)).
+        prior_prob: initial foreground probability of the category output.
+
+    ``forward(level feats) -> (cate_logits: list [B, C, S, S], kernels: list [B, E, S, S])``.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        num_classes: int,
+        kernel_channels: int,
+        num_grids: Sequence[int],
+        *,
+        feat_channels: int = 512,
+        num_convs: int = 4,
+        attention: bool = False,
+        attention_kernel_size: int | None = None,
+        attention_mid_channels: int = 1,
+        num_groups: int = 32,
+        prior_prob: float = 0.01,
+    ):
+        super().__init__()
+        if num_classes < 1:
+            raise ModelError(f"num_classes must be at least 1, got {num_classes}")
+        self.num_classes = num_classes
+        self.num_grids = tuple(int(s) for s in num_grids)
+        k = attention_kernel_size if attention_kernel_size is not None else 2 * max(self.num_grids) - 1
+        kernel_tower, cate_tower = [], []
+        for index in range(num_convs):
+            cin = feat_channels if index > 0 else in_channels
+            kernel_tower.append(
+                conv_block(cin + (2 if index == 0 else 0), feat_channels, attention=attention, separable=False,
+                           kernel_size=k, mid_channels=attention_mid_channels, num_groups=num_groups)
+            )
+            cate_tower.append(ConvGNReLU(cin, feat_channels, 3, num_groups))
+        self.kernel_tower = nn.Sequential(*kernel_tower)
+        self.cate_tower = nn.Sequential(*cate_tower)
+        self.kernel_out = nn.Conv2d(feat_channels, kernel_channels, 3, padding=1)
+        self.cate_out = nn.Conv2d(feat_channels, num_classes, 3, padding=1)
+        self._init_weights(prior_prob)
+
+    def _init_weights(self, prior_prob: float) -> None:
+        for module in self.modules():
+            if isinstance(module, nn.Conv2d):
+                nn.init.normal_(module.weight, std=0.01)
+                if module.bias is not None:
+                    nn.init.zeros_(module.bias)
+        nn.init.constant_(self.cate_out.bias, -math.log((1 - prior_prob) / prior_prob))
+
+    def forward(self, feats: Sequence[Tensor]) -> Tuple[List[Tensor], List[Tensor]]:
+        if len(feats) != len(self.num_grids):
+            raise ModelError(f"the head has {len(self.num_grids)} grids but got {len(feats)} levels")
+        cate_logits, kernels = [], []
+        for x, grid in zip(resize_level_features(feats), self.num_grids):
+            x = torch.cat([x, coordinate_channels(x)], 1)
+            x = F.interpolate(x, size=(grid, grid), mode="bilinear", align_corners=False)
+            kernels.append(self.kernel_out(self.kernel_tower(x)))
+            cate_logits.append(self.cate_out(self.cate_tower(x[:, :-2])))
+        return cate_logits, kernels

@@ -1,0 +1,403 @@
+"""Model + localization over RGB-D frames, with a versioned JSON result and a Fig. 12 overlay.
+
+The JSON written per frame (schema ``"pomona.picking/1"``; all 3D values in metres in the colour
+camera frame, x right, y down, z along the optical axis; pixels with the centre of the top-left
+pixel at (0, 0))::
+
+    {
+      "schema": "pomona.picking/1",
+      "frame_id": str | null, "timestamp": float | null,
+      "image": {"width": int, "height": int},
+      "intrinsics": {width, height, fx, fy, cx, cy, model, coeffs} | null,
+      "model": str,                      # registry name, or "masks:<file>" for external masks
+      "localization": {...},             # the LocalizeConfig used (method, thresholds, ...)
+      "timings_ms": {"model": float, "postprocess": float, "localize": float},
+      "num_apples": int, "num_pickable": int,
+      "picking_order": [int, ...],       # apple indices, first to pick first
+      "apples": [                        # one per mask, in mask order
+        {"index", "score", "pickable", "reason", "centre_px": [u, v], "radius_px", "circle_iou",
+         "area_px", "depth_m", "depth_source", "depth_pixels", "picking_point": [x, y, z] | null,
+         "fruit_centre": [x, y, z] | null, "diameter_m", "size_source", "approach": [dx, dy, dz] | null,
+         "order": int | null}
+      ]
+    }
+
+``reason`` is null or one of ``too_small, occluded, centre_off_apple, no_valid_depth, out_of_range``;
+``picking_point`` lies on the visible fruit surface (see :mod:`pomona.localize`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+
+import cv2
+import numpy as np
+
+from pomona.data.frame import RGBDFrame
+from pomona.errors import ImageReadError, ModelError
+from pomona.localize import Apple, LocalizeConfig, localize
+from pomona.utils.io import atomic_write_bytes
+
+__all__ = [
+    "SCHEMA",
+    "Predictor",
+    "picking_result",
+    "write_overlay",
+    "load_predictor",
+    "InputFrame",
+    "iter_input_frames",
+    "ExternalMasks",
+]
+
+SCHEMA = "pomona.picking/1"
+PathLike = Union[str, "os.PathLike[str]"]
+
+
+def load_predictor(checkpoint: PathLike, device: str = "cpu", **kwargs: Any) -> "Predictor":
+    """A :class:`Predictor` for a checkpoint written by ``pomona train`` (the one place models load)."""
+    from pomona.engine.checkpoint import load_model
+
+    model = load_model(checkpoint, device=device, eval_mode=True)
+    kwargs.setdefault("model_name", getattr(model, "pomona_name", None) or type(model).__name__)
+    return Predictor(model, device=device, **kwargs)
+
+
+class Predictor:
+    """Runs a model that follows the detection contract, then :func:`~pomona.localize.localize`.
+
+    Args:
+        model: ``model(list[Tensor[3, H, W]]) -> list[dict]`` in eval mode, each dict with
+            ``scores float[N]`` and ``masks float[N, 1, H, W]`` in 0..1 (an ``nn.Module`` or any callable).
+        device: where images are sent.
+        score_threshold: detections below it are dropped before localization.
+        mask_threshold: soft masks are binarised at it.
+        localize_config: :class:`LocalizeConfig` (default: robust).
+        model_name: written into the JSON.
+    """
+
+    def __init__(
+        self,
+        model: Any,
+        device: str = "cpu",
+        score_threshold: float = 0.5,
+        mask_threshold: float = 0.5,
+        localize_config: Optional[LocalizeConfig] = None,
+        model_name: Optional[str] = None,
+    ):
+        self.model = model
+        self.device = device
+        self.score_threshold = float(score_threshold)
+        self.mask_threshold = float(mask_threshold)
+        self.localize_config = localize_config or LocalizeConfig()
+        self.model_name = model_name or getattr(model, "pomona_name", None) or type(model).__name__
+
+    def segment(self, rgb: np.ndarray) -> Tuple[np.ndarray, np.ndarray, Dict[str, float]]:
+        """``uint8[H, W, 3]`` -> (``bool[N, H, W]`` masks, ``float32[N]`` scores, timings in ms).
+
+        Model time is measured around the forward pass alone (synchronised on CUDA);
+        post-processing covers thresholding and the copy back to numpy.
+        """
+        import torch
+
+        image = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).to(self.device).float().div_(255.0)
+        if hasattr(self.model, "eval"):
+            self.model.eval()
+        start = time.perf_counter()
+        with torch.inference_mode():
+            outputs = self.model([image])
+        if str(self.device).startswith("cuda"):
+            torch.cuda.synchronize()
+        model_ms = (time.perf_counter() - start) * 1e3
+        start = time.perf_counter()
+        masks, scores = self._postprocess(outputs, rgb.shape[:2])
+        post_ms = (time.perf_counter() - start) * 1e3
+        return masks, scores, {"model": model_ms, "postprocess": post_ms}
+
+    def _postprocess(self, outputs: Any, size: Tuple[int, int]) -> Tuple[np.ndarray, np.ndarray]:
+        if not isinstance(outputs, (list, tuple)) or len(outputs) != 1 or not isinstance(outputs[0], dict):
+            raise ModelError(f"model {self.model_name} must return a list with one dict per image in eval mode")
+        out = outputs[0]
+        if "masks" not in out:
+            raise ModelError(f"model {self.model_name} gives no masks; localization needs an instance-mask model")
+        scores = out["scores"].detach().float().cpu().numpy().reshape(-1)
+        keep = np.flatnonzero(scores >= self.score_threshold)
+        soft = out["masks"]
+        if soft.ndim == 4:
+            soft = soft[:, 0]
+        if len(keep) == 0:
+            return np.zeros((0,) + tuple(size), bool), np.zeros((0,), np.float32)
+        masks = (soft[keep] >= self.mask_threshold).cpu().numpy()
+        return masks, scores[keep].astype(np.float32)
+
+    def predict_frame(self, frame: RGBDFrame) -> Tuple[Dict[str, Any], List[Apple], np.ndarray]:
+        """One frame -> (JSON-ready result in schema :data:`SCHEMA`, apples, ``bool[N, H, W]`` masks)."""
+        masks, scores, timings = self.segment(frame.rgb)
+        start = time.perf_counter()
+        apples = localize(masks, frame, scores, self.localize_config)
+        timings["localize"] = (time.perf_counter() - start) * 1e3
+        return picking_result(frame, apples, self.model_name, self.localize_config, timings), apples, masks
+
+
+def picking_result(
+    frame: RGBDFrame,
+    apples: Sequence[Apple],
+    model_name: str,
+    config: LocalizeConfig,
+    timings_ms: Optional[Dict[str, float]] = None,
+) -> Dict[str, Any]:
+    """The per-frame JSON dict (schema :data:`SCHEMA`, see the module docstring)."""
+    timings = {"model": 0.0, "postprocess": 0.0, "localize": 0.0}
+    timings.update({k: round(float(v), 3) for k, v in (timings_ms or {}).items()})
+    order = sorted((a for a in apples if a.order is not None), key=lambda a: a.order)
+    return {
+        "schema": SCHEMA,
+        "frame_id": frame.frame_id,
+        "timestamp": frame.timestamp,
+        "image": {"width": frame.width, "height": frame.height},
+        "intrinsics": None if frame.intrinsics is None else frame.intrinsics.to_dict(),
+        "model": model_name,
+        "localization": _config_dict(config),
+        "timings_ms": timings,
+        "num_apples": len(apples),
+        "num_pickable": sum(1 for a in apples if a.pickable),
+        "picking_order": [a.index for a in order],
+        "apples": [a.to_dict() for a in apples],
+    }
+
+
+def _config_dict(config: LocalizeConfig) -> Dict[str, Any]:
+    out = dataclasses.asdict(config)
+    out["radius_range_m"] = list(config.radius_range_m)
+    return out
+
+
+# ---------------------------------------------------------------------------- overlay
+PICKABLE_BGR = (255, 0, 0)  # blue, as in the paper's Fig. 12
+NOT_PICKABLE_BGR = (0, 0, 255)  # red
+
+
+def write_overlay(
+    frame: RGBDFrame, apples: Sequence[Apple], path: PathLike, masks: Optional[np.ndarray] = None
+) -> None:
+    """Draw the paper's Fig. 12 style picture and write it as PNG (atomically).
+
+    Blue circle = pickable, red = not; pickable apples are labelled ``#order (x, y, z) mm``,
+    the others with their reason. ``masks`` (``bool[N, H, W]`` at the frame size), when given,
+    are tinted underneath.
+    """
+    image = cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR)
+    if masks is not None and len(masks):
+        tint = np.zeros_like(image)
+        for apple in apples:
+            colour = PICKABLE_BGR if apple.pickable else NOT_PICKABLE_BGR
+            tint[masks[apple.index]] = colour
+        covered = tint.any(axis=2)
+        image[covered] = (0.65 * image[covered] + 0.35 * tint[covered]).astype(np.uint8)
+    scale = max(frame.width, frame.height) / 1000.0
+    thickness = max(1, int(round(2 * scale)))
+    font_scale = max(0.35, 0.3 * scale)
+    for apple in apples:
+        if apple.centre_px is None:
+            continue
+        colour = PICKABLE_BGR if apple.pickable else NOT_PICKABLE_BGR
+        centre = (int(round(apple.centre_px[0])), int(round(apple.centre_px[1])))
+        cv2.circle(image, centre, int(round(apple.radius_px)), colour, thickness, cv2.LINE_AA)
+        cv2.circle(image, centre, thickness + 1, colour, -1, cv2.LINE_AA)
+        _label(image, _label_text(apple), centre, int(round(apple.radius_px)), colour, font_scale, thickness)
+    ok, encoded = cv2.imencode(".png", image)
+    if not ok:  # pragma: no cover - cv2 encodes any uint8 BGR image
+        raise ImageReadError("cannot encode the overlay as PNG", path)
+    atomic_write_bytes(path, encoded.tobytes())
+
+
+def _label_text(apple: Apple) -> str:
+    if apple.pickable and apple.picking_point is not None:
+        x, y, z = (1000.0 * c for c in apple.picking_point)
+        return f"#{apple.order} ({x:.0f}, {y:.0f}, {z:.0f}) mm"
+    return apple.reason or ""
+
+
+def _label(image, text, centre, radius, colour, font_scale, thickness) -> None:
+    if not text:
+        return
+    (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, font_scale, 1)
+    x = int(np.clip(centre[0] - w // 2, 0, max(image.shape[1] - w, 0)))
+    y = centre[1] - radius - 4
+    if y - h < 0:
+        y = centre[1] + radius + h + 4
+    y = int(np.clip(y, h, image.shape[0] - base))
+    cv2.rectangle(image, (x - 1, y - h - 2), (x + w + 1, y + base), (255, 255, 255), -1)
+    cv2.putText(image, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, font_scale, colour, 1, cv2.LINE_AA)
+
+
+# ---------------------------------------------------------------------------- inputs and external masks
+@dataclasses.dataclass
+class InputFrame:
+    """A frame to predict on, with the ground truth when it came from an annotated dataset."""
+
+    frame: RGBDFrame
+    source: str
+    truth: Optional[Any] = None  # pomona.data.sample.Instances
+    file_name: Optional[str] = None
+
+
+def iter_input_frames(
+    inputs: Sequence[PathLike],
+    depth: Optional[Sequence[PathLike]] = None,
+    intrinsics: Optional[PathLike] = None,
+    depth_unit: Optional[str] = None,
+):
+    """Frames from a mix of inputs, lazily, as :class:`InputFrame`.
+
+    Each input is one of: a colour image (its depth from ``depth``, one per image input, in
+    order, and ``intrinsics``); a frame folder (:func:`pomona.data.io.read_frame_folder`:
+    ``color/`` + ``depth/`` or ``*_color.png`` + ``*_depth.png``, with its ``intrinsics.json``); an
+    annotated dataset (file or folder in any format :func:`pomona.data.formats.load_dataset`
+    reads; its ground truth rides along for ``--masks gt``); or a folder of plain images.
+    """
+    from pomona.data.io import COLOR_EXTENSIONS, load_frame
+
+    images = [p for p in inputs if os.path.isfile(p) and os.path.splitext(str(p))[1].lower() in COLOR_EXTENSIONS]
+    depth = list(depth or [])
+    if depth and len(depth) != len(images):
+        raise ImageReadError(f"{len(depth)} --depth files for {len(images)} image inputs (give one per image)")
+    depth_of = dict(zip(map(str, images), depth))
+    for path in inputs:
+        if not os.path.exists(path):
+            raise ImageReadError("input not found", path)
+        if path in images:
+            frame = load_frame(path, depth_of.get(str(path)), intrinsics, depth_unit=depth_unit)
+            yield InputFrame(frame, os.fspath(path), file_name=os.path.basename(path))
+        elif os.path.isdir(path):
+            yield from _iter_folder(path, intrinsics, depth_unit)
+        else:
+            yield from _iter_dataset(path, intrinsics)
+
+
+def _iter_folder(path: PathLike, intrinsics: Optional[PathLike], depth_unit: Optional[str]):
+    from pomona.data.io import COLOR_EXTENSIONS, load_frame, read_frame_folder
+    from pomona.errors import DataError, EmptyDatasetError
+
+    try:
+        folder = read_frame_folder(path, intrinsics=intrinsics, depth_unit=depth_unit, require_depth=False)
+    except EmptyDatasetError:
+        folder = None
+    if folder is not None:
+        for (frame_id, color, _), frame in zip(folder.pairs, folder):
+            yield InputFrame(frame, os.fspath(color), file_name=os.path.basename(color))
+        return
+    try:
+        yield from _iter_dataset(path, intrinsics)
+        return
+    except DataError:
+        pass
+    plain = sorted(p for p in os.listdir(path) if os.path.splitext(p)[1].lower() in COLOR_EXTENSIONS)
+    if not plain:
+        raise EmptyDatasetError("no frames, dataset or images found in the folder", path)
+    for name in plain:
+        full = os.path.join(path, name)
+        yield InputFrame(load_frame(full, None, intrinsics), full, file_name=name)
+
+
+def _iter_dataset(path: PathLike, intrinsics: Optional[PathLike]):
+    from pomona.camera import Intrinsics
+    from pomona.data.formats import load_dataset
+
+    dataset = load_dataset(path)
+    override = Intrinsics.load(intrinsics) if intrinsics is not None else None
+    for sample in dataset:
+        frame = RGBDFrame(
+            sample.image,
+            sample.depth,
+            override or sample.intrinsics,
+            frame_id=os.path.splitext(os.path.basename(sample.file_name))[0] or str(sample.image_id),
+        )
+        yield InputFrame(frame, os.fspath(path), truth=sample.instances, file_name=sample.file_name)
+
+
+class ExternalMasks:
+    """Masks that come from a file instead of a model (ground truth or another tool).
+
+    ``source`` is ``"gt"`` (the input dataset's own masks), a label PNG (one id per instance,
+    0 = background; mask ``i`` is the ``i``-th smallest id; for a single input frame) or an
+    annotated dataset (e.g. a COCO json), whose images are matched to frames by file name.
+    """
+
+    def __init__(self, source: PathLike):
+        self.source = os.fspath(source)
+        self._label_ids: List[int] = []
+        self._label_masks: Optional[np.ndarray] = None
+        self._dataset = None
+        self._used_label_png = False
+        if self.source == "gt":
+            return
+        if not os.path.exists(self.source):
+            raise ImageReadError("masks file not found", self.source)
+        if self.source.lower().endswith(".png"):
+            from pomona.data.formats._common import read_label_image
+
+            labels = read_label_image(self.source)
+            self._label_ids = [int(i) for i in np.unique(labels) if i != 0]
+            self._label_masks = (
+                np.stack([labels == i for i in self._label_ids]) if self._label_ids else np.zeros((0,) + labels.shape, bool)
+            )
+        else:
+            from pomona.data.formats import load_dataset
+
+            self._dataset = load_dataset(self.source)
+            self._by_name: Dict[str, int] = {}
+            for i, record in enumerate(self._dataset.records):
+                name = str(record["file_name"])
+                self._by_name.setdefault(name, i)
+                self._by_name.setdefault(os.path.basename(name), i)
+                self._by_name.setdefault(_strip_colour_suffix(os.path.splitext(os.path.basename(name))[0]), i)
+
+    @property
+    def name(self) -> str:
+        return "masks:gt" if self.source == "gt" else f"masks:{os.path.basename(self.source)}"
+
+    def masks_for(self, item: InputFrame) -> Tuple[np.ndarray, Optional[np.ndarray], Dict[str, Any]]:
+        """-> (``bool[N, H, W]`` masks, scores or ``None``, a description for the JSON)."""
+        if self.source == "gt":
+            truth = item.truth
+            if truth is None or truth.masks is None:
+                raise ImageReadError("--masks gt needs an annotated dataset with masks as input", item.source)
+            return truth.masks, None, {"path": "gt"}
+        if self._label_masks is not None:
+            if self._used_label_png:
+                raise ImageReadError("a label PNG holds the masks of one frame, but several frames were given", self.source)
+            self._used_label_png = True
+            return self._label_masks, None, {"path": self.source, "label_ids": self._label_ids}
+        index = self._match(item)
+        record = self._dataset.records[index]
+        loader = getattr(self._dataset, "_loader", None)
+        if hasattr(loader, "load_instances"):  # decode masks without reading the image again
+            instances = loader.load_instances(record)
+        else:
+            instances = self._dataset[index].instances
+        if instances.masks is None:
+            raise ImageReadError(f"the annotations of {record['file_name']} carry no masks", self.source)
+        return instances.masks, None, {"path": self.source, "image": str(record["file_name"])}
+
+    def _match(self, item: InputFrame) -> int:
+        names = [item.file_name or "", os.path.basename(item.file_name or "")]
+        names.append(_strip_colour_suffix(os.path.splitext(os.path.basename(item.file_name or ""))[0]))
+        names.append(item.frame.frame_id or "")
+        for name in names:
+            if name and name in self._by_name:
+                return self._by_name[name]
+        if len(self._dataset.records) == 1:
+            return 0
+        raise ImageReadError(f"no image in the masks file matches the frame {item.frame.frame_id!r}", self.source)
+
+
+def _strip_colour_suffix(stem: str) -> str:
+    from pomona.data.io import COLOR_SUFFIXES
+
+    for suffix in COLOR_SUFFIXES:
+        if stem.endswith(suffix) and len(stem) > len(suffix):
+            return stem[: -len(suffix)]
+    return stem

@@ -1,0 +1,276 @@
+"""Intrinsics: projection, distortion models, constructors from foreign formats, JSON forms."""
+
+from __future__ import annotations
+
+import json
+import types
+
+import cv2
+import numpy as np
+import pytest
+
+from pomona.camera import DISTORTION_MODELS, Intrinsics
+from pomona.errors import CameraError, PomonaError
+
+COEFFS = (0.12, -0.06, 0.004, -0.003, 0.015)
+
+
+def camera(model: str = "none", coeffs=COEFFS) -> Intrinsics:
+    return Intrinsics(640, 480, 612.5, 608.25, 318.4, 243.7, model, coeffs if model != "none" else (0,) * 5)
+
+
+# ---------------------------------------------------------------- independent arithmetic (written here)
+def opencv_polynomial(x, y, c):
+    k1, k2, p1, p2, k3 = c
+    r2 = x * x + y * y
+    radial = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3
+    return x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x), y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+
+
+def realsense_forward_polynomial(x, y, c):
+    """librealsense's project() for the modified / inverse models: tangential on the radially distorted point."""
+    k1, k2, p1, p2, k3 = c
+    r2 = x * x + y * y
+    f = 1 + k1 * r2 + k2 * r2 * r2 + k3 * r2 * r2 * r2
+    x, y = x * f, y * f
+    return x + 2 * p1 * x * y + p2 * (r2 + 2 * x * x), y + 2 * p2 * x * y + p1 * (r2 + 2 * y * y)
+
+
+def grid_pixels(n=7):
+    u, v = np.meshgrid(np.linspace(0, 639, n), np.linspace(0, 479, n))
+    return u.ravel(), v.ravel()
+
+
+# ---------------------------------------------------------------- pinhole
+def test_pinhole_deproject_and_project_match_the_textbook_formula():
+    cam = camera()
+    u, v = grid_pixels()
+    z = np.linspace(0.3, 4.0, u.size)
+    xyz = cam.deproject(u, v, z)
+    assert xyz.shape == (u.size, 3)
+    np.testing.assert_allclose(xyz[:, 0], (u - 318.4) * z / 612.5, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(xyz[:, 1], (v - 243.7) * z / 608.25, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(xyz[:, 2], z)
+    uv = cam.project(xyz)
+    np.testing.assert_allclose(uv[:, 0], 612.5 * xyz[:, 0] / xyz[:, 2] + 318.4, atol=1e-9)
+    np.testing.assert_allclose(uv[:, 1], 608.25 * xyz[:, 1] / xyz[:, 2] + 243.7, atol=1e-9)
+
+
+def test_deproject_broadcasts_and_project_checks_shape():
+    cam = camera("brown_conrady")
+    xyz = cam.deproject(np.arange(5.0)[None, :], np.arange(3.0)[:, None], 1.5)
+    assert xyz.shape == (3, 5, 3)
+    assert cam.project(xyz).shape == (3, 5, 2)
+    with pytest.raises(CameraError, match=r"\(\.\.\., 3\)"):
+        cam.project(np.zeros((4, 2)))
+
+
+# ---------------------------------------------------------------- distortion
+def test_brown_conrady_project_is_the_opencv_polynomial_and_cv2_projectpoints():
+    cam = camera("brown_conrady")
+    rng = np.random.default_rng(1)
+    xyz = np.column_stack([rng.uniform(-0.6, 0.6, 40), rng.uniform(-0.45, 0.45, 40), rng.uniform(0.5, 3.0, 40)])
+    uv = cam.project(xyz)
+    xd, yd = opencv_polynomial(xyz[:, 0] / xyz[:, 2], xyz[:, 1] / xyz[:, 2], COEFFS)
+    np.testing.assert_allclose(uv, np.column_stack([612.5 * xd + 318.4, 608.25 * yd + 243.7]), atol=1e-9)
+    cv_uv, _ = cv2.projectPoints(xyz, np.zeros(3), np.zeros(3), cam.K, np.array(COEFFS))
+    np.testing.assert_allclose(uv, cv_uv[:, 0, :], atol=1e-6)
+
+
+@pytest.mark.parametrize("model", ["inverse_brown_conrady", "modified_brown_conrady"])
+def test_realsense_models_project_with_the_librealsense_polynomial(model):
+    cam = camera(model)
+    u, v = grid_pixels()
+    xyz = np.column_stack([(u - 320) / 700, (v - 240) / 700, np.full(u.size, 2.0)])
+    xd, yd = realsense_forward_polynomial(xyz[:, 0] / 2.0, xyz[:, 1] / 2.0, COEFFS)
+    np.testing.assert_allclose(cam.project(xyz), np.column_stack([612.5 * xd + 318.4, 608.25 * yd + 243.7]), atol=1e-9)
+
+
+@pytest.mark.parametrize("model", DISTORTION_MODELS)
+def test_round_trip_project_deproject_for_every_model(model):
+    cam = camera(model)
+    u, v = grid_pixels(9)
+    z = np.linspace(0.25, 6.0, u.size)
+    xyz = cam.deproject(u, v, z)
+    assert np.isfinite(xyz).all()
+    np.testing.assert_allclose(xyz[:, 2], z)
+    np.testing.assert_allclose(cam.project(xyz), np.column_stack([u, v]), atol=1e-6)
+    # and the other way round
+    np.testing.assert_allclose(cam.deproject(*cam.project(xyz).T, z), xyz, atol=1e-9)
+
+
+@pytest.mark.parametrize("model", ["brown_conrady", "inverse_brown_conrady"])
+def test_deprojected_ray_distorts_back_to_the_pixel(model):
+    """deproject inverts the forward polynomial: checked with the polynomial written in this test."""
+    cam = camera(model)
+    forward = opencv_polynomial if model == "brown_conrady" else realsense_forward_polynomial
+    u, v = grid_pixels()
+    xyz = cam.deproject(u, v, 1.0)
+    xd, yd = forward(xyz[:, 0], xyz[:, 1], COEFFS)
+    np.testing.assert_allclose(612.5 * xd + 318.4, u, atol=1e-7)
+    np.testing.assert_allclose(608.25 * yd + 243.7, v, atol=1e-7)
+    assert np.abs(xyz[:, 0] - (u - 318.4) / 612.5).max() > 1e-3  # distortion really did something
+
+
+def test_deproject_gives_nan_where_the_polynomial_cannot_be_inverted():
+    # k1 strongly negative folds the image: far off-centre pixels have no ideal ray.
+    cam = Intrinsics(640, 480, 300, 300, 320, 240, "brown_conrady", (-0.9, 0, 0, 0, 0))
+    xyz = cam.deproject(np.array([320.0, 3000.0]), np.array([240.0, 240.0]), 1.0)
+    np.testing.assert_allclose(xyz[0], [0, 0, 1])
+    assert np.isnan(xyz[1, 0])
+
+
+# ---------------------------------------------------------------- scaled
+def test_scaled_keeps_the_field_of_view_and_pixel_centres():
+    cam = camera("brown_conrady")
+    half = cam.scaled(320, 240)
+    assert (half.width, half.height, half.model, half.coeffs) == (320, 240, cam.model, cam.coeffs)
+    assert half.fx == pytest.approx(612.5 / 2) and half.fy == pytest.approx(608.25 / 2)
+    assert half.cx == pytest.approx((318.4 + 0.5) / 2 - 0.5) and half.cy == pytest.approx((243.7 + 0.5) / 2 - 0.5)
+    # the same 3D point lands on the same place of the image, in the other resolution's pixels
+    xyz = cam.deproject(np.array([100.0, 500.0]), np.array([50.0, 400.0]), 2.0)
+    full_uv, half_uv = cam.project(xyz), half.project(xyz)
+    np.testing.assert_allclose((half_uv + 0.5) * 2 - 0.5, full_uv, atol=1e-9)
+    back = half.scaled(640, 480)
+    np.testing.assert_allclose([back.fx, back.fy, back.cx, back.cy], [cam.fx, cam.fy, cam.cx, cam.cy])
+
+
+# ---------------------------------------------------------------- constructors
+def test_from_realsense_dict_accepts_enum_names_and_values():
+    base = dict(width=640, height=480, fx=600.0, fy=601.0, ppx=320.5, ppy=240.5, coeffs=list(COEFFS))
+    for model, ours in [
+        ("RS2_DISTORTION_INVERSE_BROWN_CONRADY", "inverse_brown_conrady"),
+        ("Modified Brown Conrady", "modified_brown_conrady"),
+        ("distortion.brown_conrady", "brown_conrady"),
+        (2, "inverse_brown_conrady"),
+        (0, "none"),
+    ]:
+        cam = Intrinsics.from_realsense({**base, "model": model})
+        assert cam.model == ours
+        assert (cam.cx, cam.cy, cam.fx, cam.coeffs) == (320.5, 240.5, 600.0, COEFFS)
+    with pytest.raises(CameraError, match="not supported"):
+        Intrinsics.from_realsense({**base, "model": "kannala_brandt4"})
+    with pytest.raises(CameraError, match="unknown RealSense distortion"):
+        Intrinsics.from_realsense({**base, "model": "fisheye_magic"})
+    with pytest.raises(CameraError, match="'ppy'"):
+        Intrinsics.from_realsense({k: v for k, v in base.items() if k != "ppy"})
+
+
+def test_from_camera_info_ros1_dict_and_ros2_object():
+    k = [610.0, 0.0, 321.0, 0.0, 611.0, 239.0, 0.0, 0.0, 1.0]
+    cam = Intrinsics.from_camera_info(
+        {"width": 640, "height": 480, "K": k, "D": list(COEFFS), "distortion_model": "plumb_bob"}
+    )
+    assert (cam.fx, cam.fy, cam.cx, cam.cy, cam.model, cam.coeffs) == (610, 611, 321, 239, "brown_conrady", COEFFS)
+    msg = types.SimpleNamespace(width=640, height=480, k=np.array(k), d=np.array(list(COEFFS) + [0, 0, 0]),
+                                distortion_model="rational_polynomial")
+    assert Intrinsics.from_camera_info(msg) == cam
+    rectified = Intrinsics.from_camera_info({"width": 640, "height": 480, "K": k, "D": [], "distortion_model": ""})
+    assert rectified.model == "none"
+
+
+def test_from_camera_info_refuses_what_it_cannot_represent():
+    info = {"width": 640, "height": 480, "K": [600, 0, 320, 0, 600, 240, 0, 0, 1]}
+    with pytest.raises(CameraError, match="k4..k6"):
+        Intrinsics.from_camera_info({**info, "D": [0.1, 0, 0, 0, 0, 0.2, 0, 0], "distortion_model": "rational_polynomial"})
+    with pytest.raises(CameraError, match="equidistant"):
+        Intrinsics.from_camera_info({**info, "D": [0.1, 0, 0, 0], "distortion_model": "equidistant"})
+    with pytest.raises(CameraError, match="9 numbers"):
+        Intrinsics.from_camera_info({**info, "K": [600, 320, 240], "distortion_model": "plumb_bob"})
+
+
+def test_from_open3d_reads_the_matrix_column_major():
+    data = {"width": 1280, "height": 720, "intrinsic_matrix": [900.0, 0, 0, 0, 901.0, 0, 640.5, 360.5, 1]}
+    cam = Intrinsics.from_open3d(data)
+    assert (cam.fx, cam.fy, cam.cx, cam.cy, cam.size) == (900, 901, 640.5, 360.5, (1280, 720))
+
+
+# ---------------------------------------------------------------- JSON forms
+def test_load_recognises_every_json_form(tmp_path):
+    expected = Intrinsics(640, 480, 600.0, 601.0, 320.5, 240.5, "brown_conrady", COEFFS)
+    forms = {
+        "ours.json": expected.to_dict(),
+        "realsense.json": dict(width=640, height=480, fx=600.0, fy=601.0, ppx=320.5, ppy=240.5,
+                               model="RS2_DISTORTION_BROWN_CONRADY", coeffs=list(COEFFS)),
+        "ros.json": {"width": 640, "height": 480, "K": [600, 0, 320.5, 0, 601, 240.5, 0, 0, 1],
+                     "D": list(COEFFS), "distortion_model": "plumb_bob"},
+        "nested.json": {"width": 640, "height": 480, "intrinsics": expected.to_dict()},
+    }
+    for name, data in forms.items():
+        (tmp_path / name).write_text(json.dumps(data))
+        assert Intrinsics.load(tmp_path / name) == expected, name
+    (tmp_path / "o3d.json").write_text(json.dumps({"width": 640, "height": 480,
+                                                   "intrinsic_matrix": [600, 0, 0, 0, 601, 0, 320.5, 240.5, 1]}))
+    assert Intrinsics.load(tmp_path / "o3d.json") == Intrinsics(640, 480, 600, 601, 320.5, 240.5)
+
+
+def test_save_load_round_trip(tmp_path):
+    cam = camera("inverse_brown_conrady")
+    cam.save(tmp_path / "sub" / "intrinsics.json")
+    assert Intrinsics.load(tmp_path / "sub" / "intrinsics.json") == cam
+
+
+def test_load_errors_name_the_file(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"width": 640,')
+    with pytest.raises(CameraError, match="bad.json: malformed JSON"):
+        Intrinsics.load(bad)
+    bad.write_text('{"focal": 3}')
+    with pytest.raises(CameraError, match="bad.json: unrecognised intrinsics"):
+        Intrinsics.load(bad)
+    bad.write_text('[1, 2]')
+    with pytest.raises(CameraError, match="JSON object"):
+        Intrinsics.load(bad)
+    bad.write_text('{"width": -4, "height": 480, "fx": 1, "fy": 1, "cx": 0, "cy": 0}')
+    with pytest.raises(CameraError, match="bad.json: image size must be positive"):
+        Intrinsics.load(bad)
+    with pytest.raises(CameraError, match="not found"):
+        Intrinsics.load(tmp_path / "absent.json")
+
+
+def test_real_azure_kinect_intrinsics_load(shared_data):
+    path = shared_data / "azure-kinect-orchard" / "intrinsics.json"
+    raw = json.loads(path.read_text())
+    cam = Intrinsics.load(path)
+    # The file's caution: fx/fy are factory defaults, distortion unknown -> loaded as given, pinhole.
+    assert cam.size == (1920, 1080) and cam.model == "none"
+    assert (cam.fx, cam.fy, cam.cx, cam.cy) == (raw["fx"], raw["fy"], raw["cx"], raw["cy"])
+
+
+# ---------------------------------------------------------------- parity with the RealSense SDK
+def _rs():
+    try:
+        import pyrealsense2 as rs
+    except ImportError as exc:  # also libusb missing: "libusb-1.0.so.0: cannot open shared object file"
+        pytest.skip(f"pyrealsense2 is not importable ({exc}); install libusb-1.0-0 and pip install pyrealsense2")
+    return rs
+
+
+@pytest.mark.parametrize("model", ["none", "brown_conrady", "inverse_brown_conrady", "modified_brown_conrady"])
+def test_parity_with_librealsense(model):
+    rs = _rs()
+    intr = rs.intrinsics()
+    intr.width, intr.height, intr.fx, intr.fy, intr.ppx, intr.ppy = 640, 480, 612.5, 608.25, 318.4, 243.7
+    intr.model = getattr(rs.distortion, model)
+    intr.coeffs = list(COEFFS)
+    cam = Intrinsics.from_realsense(intr)
+    expected = camera(model)  # librealsense stores float32: equal to that precision
+    assert (cam.size, cam.model) == (expected.size, expected.model)
+    np.testing.assert_allclose([cam.fx, cam.fy, cam.cx, cam.cy, *cam.coeffs],
+                               [expected.fx, expected.fy, expected.cx, expected.cy, *COEFFS], rtol=1e-6)
+    rng = np.random.default_rng(7)
+    u, v, z = rng.uniform(0, 639, 60), rng.uniform(0, 479, 60), rng.uniform(0.2, 5.0, 60)
+    xyz = cam.deproject(u, v, z)
+    uv = cam.project(xyz)
+    rs_uv = np.array([rs.rs2_project_point_to_pixel(intr, [float(c) for c in p]) for p in xyz])
+    np.testing.assert_allclose(uv, rs_uv, atol=2e-3)  # librealsense computes in float32
+    if model != "modified_brown_conrady":  # librealsense cannot deproject it (returns the pinhole ray)
+        rs_xyz = np.array([rs.rs2_deproject_pixel_to_point(intr, [float(a), float(b)], float(c)) for a, b, c in zip(u, v, z)])
+        np.testing.assert_allclose(xyz, rs_xyz, atol=1e-5 * 5.0)
+
+
+def test_every_constructor_error_is_ours():
+    for bad in [None, 3, "x", {"K": "abc", "width": 1, "height": 1}, {"intrinsic_matrix": [1, 2]},
+                {"ppx": 1, "ppy": 2, "fx": "a", "fy": 1, "width": 1, "height": 1}]:
+        with pytest.raises(PomonaError):
+            Intrinsics.from_mapping(bad)
