@@ -21,11 +21,12 @@ from pomona.models.registry import _BUILDERS
 class TinySegmenter(nn.Module):
     """Per-pixel foreground logits -> connected components as instances."""
 
-    def __init__(self, num_classes: int = 1, width: int = 8):
+    def __init__(self, num_classes: int = 1, width: int = 8, dropout: float = 0.0):
         super().__init__()
         self.num_classes = num_classes
+        # Dropout draws from torch's global RNG: a resume test with it checks RNG restoration.
         self.body = nn.Sequential(
-            nn.Conv2d(3, width, 3, padding=1), nn.GroupNorm(2, width), nn.ReLU(),
+            nn.Conv2d(3, width, 3, padding=1), nn.GroupNorm(2, width), nn.ReLU(), nn.Dropout2d(dropout),
             nn.Conv2d(width, width, 3, padding=1), nn.GroupNorm(2, width), nn.ReLU(),
             nn.Conv2d(width, 1, 1),
         )
@@ -62,8 +63,8 @@ class TinySegmenter(nn.Module):
 
 if "test_tiny_segmenter" not in _BUILDERS:
     @register_model("test_tiny_segmenter")
-    def build_tiny_segmenter(*, num_classes: int = 1, width: int = 8) -> TinySegmenter:
-        return TinySegmenter(num_classes=num_classes, width=width)
+    def build_tiny_segmenter(*, num_classes: int = 1, width: int = 8, dropout: float = 0.0) -> TinySegmenter:
+        return TinySegmenter(num_classes=num_classes, width=width, dropout=dropout)
 
 
 if "test_tiny_maskrcnn" not in _BUILDERS:

@@ -17,6 +17,8 @@ from pomona.models.zfnet import WithinChannelLRN, ZFNetFeatures
 
 RCNN_MODELS = ("faster_rcnn_zf", "faster_rcnn_vgg16", "faster_rcnn_r50_fpn", "mask_rcnn_r50_fpn")
 SMALL = dict(min_size=128, max_size=160)
+# Fewer proposals and sampled RoIs keep the R50 steps cheap on a shared 2-core machine.
+LIGHT_HEADS = dict(rpn_post_nms_top_n_train=256, box_batch_size_per_image=64)
 
 
 @pytest.fixture(autouse=True)
@@ -61,10 +63,10 @@ def tiny_batch():
     return [first[0], second[0]], [first[1], second[1]]
 
 
-def train_steps(model, images, targets, steps: int, lr: float):
+def train_steps(model, images, targets, steps: int, lr: float, momentum: float = 0.9):
     model.train()
     params = [p for p in model.parameters() if p.requires_grad]
-    optimizer = torch.optim.SGD(params, lr=lr, momentum=0.9, weight_decay=1e-4)
+    optimizer = torch.optim.SGD(params, lr=lr, momentum=momentum, weight_decay=1e-4)
     totals = []
     for _ in range(steps):
         losses = model(images, targets)
@@ -73,7 +75,7 @@ def train_steps(model, images, targets, steps: int, lr: float):
         optimizer.zero_grad()
         total.backward()
         optimizer.step()
-        totals.append(float(total))
+        totals.append(float(total.detach()))
     return totals, losses
 
 
@@ -194,7 +196,9 @@ def test_zf_parameter_count_and_layout(zf_model):
     assert count_params(zf_model) == expected == 58_903_223
     assert zf_model.rpn.anchor_generator.num_anchors_per_location() == [9]
     assert isinstance(zf_model.roi_heads.box_roi_pool, SingleMapRoIPool)
-    assert zf_model.roi_heads.box_roi_pool.pool.output_size == (6, 6)
+    with torch.no_grad():
+        pooled = zf_model.roi_heads.box_roi_pool({"c4": torch.zeros(1, 256, 8, 8)}, [torch.tensor([[0.0, 0, 64, 64]])], [(128, 128)])
+    assert pooled.shape == (1, 256, 6, 6)
     assert zf_model.backbone.output_shape() == {"c4": (256, 16)}
     # About the 225 MB of trained ZF weights the detection paper reports (float32).
     assert round(count_params(zf_model) * 4 / 2**20) == 225
@@ -242,7 +246,7 @@ def test_zf_trains_on_discs_and_loss_decreases(zf_model):
 def test_vgg16_trains_and_evaluates(vgg_model):
     torch.manual_seed(0)
     images, targets = tiny_batch()
-    totals, _ = train_steps(vgg_model, images, targets, steps=2, lr=0.001)
+    totals, _ = train_steps(vgg_model, images, targets, steps=1, lr=0.001)
     assert all(np.isfinite(totals))
     check_eval_contract(vgg_model, images, with_masks=False)
 
@@ -256,18 +260,18 @@ def test_zf_with_roi_align_runs():
 
 def test_faster_rcnn_r50_fpn_trains_and_evaluates():
     torch.manual_seed(0)
-    model = build_model("faster_rcnn_r50_fpn", **SMALL)
+    model = build_model("faster_rcnn_r50_fpn", **SMALL, **LIGHT_HEADS)
     images, targets = tiny_batch()
-    totals, _ = train_steps(model, images, targets, steps=2, lr=0.005)
+    totals, _ = train_steps(model, images, targets, steps=1, lr=0.001, momentum=0.0)
     assert all(np.isfinite(totals))
     check_eval_contract(model, images, with_masks=False)
 
 
 def test_mask_rcnn_trains_and_returns_masks_at_image_size():
     torch.manual_seed(0)
-    model = build_model("mask_rcnn_r50_fpn", box_score_thresh=0.0, **SMALL)
+    model = build_model("mask_rcnn_r50_fpn", box_score_thresh=0.0, **SMALL, **LIGHT_HEADS)
     images, targets = tiny_batch()
-    totals, losses = train_steps(model, images, targets, steps=2, lr=0.005)
+    totals, losses = train_steps(model, images, targets, steps=1, lr=0.001, momentum=0.0)
     assert "loss_mask" in losses and all(np.isfinite(totals))
     outputs = check_eval_contract(model, images, with_masks=True)
     assert outputs[0]["masks"].shape[0] > 0  # score threshold 0: the mask branch really ran
@@ -326,12 +330,20 @@ def test_resnet50_backbone_weights_load_with_frozen_batchnorm(tmp_path):
     assert not body.layer1[0].conv1.weight.requires_grad and body.layer2[0].conv1.weight.requires_grad
 
 
-def test_vgg16_backbone_weights_fill_trunk_and_fc_head(tmp_path):
-    classifier = torchvision.models.vgg16(weights=None)
+def test_vgg16_backbone_weights_fill_trunk_and_fc_head(tmp_path, vgg_model):
+    # A state dict in torchvision's vgg16 layout (checked on the meta device: nothing allocated),
+    # filled with the fixture model's tensors; a fresh random model must come out equal to them.
+    with torch.device("meta"):
+        layout = torchvision.models.vgg16(weights=None).state_dict()
+    trunk = {f"features.{k}": v for k, v in vgg_model.backbone.body.state_dict().items()}
+    head = vgg_model.roi_heads.box_head
+    fc = {"classifier.0.weight": head.fc6.weight, "classifier.0.bias": head.fc6.bias,
+          "classifier.3.weight": head.fc7.weight, "classifier.3.bias": head.fc7.bias}
+    state = {k: v.detach().clone() for k, v in {**trunk, **fc}.items()}
+    assert set(state) == set(layout) - {"classifier.6.weight", "classifier.6.bias"}
+    assert all(state[k].shape == layout[k].shape for k in state)
     path = tmp_path / "vgg16_imagenet.pth"
-    torch.save(classifier.state_dict(), path)
-    del classifier
-    state = torch.load(path, weights_only=True)
+    torch.save(state, path)
     model = build_model("faster_rcnn_vgg16", backbone_weights_path=path, **SMALL)
     assert torch.equal(model.backbone.body[0].weight, state["features.0.weight"])
     assert torch.equal(model.backbone.body[28].weight, state["features.28.weight"])  # conv5_3

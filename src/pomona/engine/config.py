@@ -190,21 +190,22 @@ def apply_overrides(config: Mapping[str, Any], overrides: Sequence[str]) -> Dict
         parts, value = _parse_override(item)
         node: Any = out
         schema: Any = DEFAULTS
+        free = False  # inside a free-form ``kwargs`` mapping: any key goes
         for i, part in enumerate(parts):
             dotted = ".".join(parts[: i + 1])
-            free = schema is None
             if not free and (not isinstance(schema, dict) or part not in schema):
                 raise ConfigError(f"unknown key {dotted!r}{_suggest(schema, part)}", "command line")
-            last = i == len(parts) - 1
-            if last:
+            if i == len(parts) - 1:
                 node[part] = value
-            else:
-                if not isinstance(node.get(part), dict):
-                    if node.get(part) is not None and not free:
-                        raise ConfigError(f"{dotted!r} is not a section", "command line")
-                    node[part] = {}
-                node = node[part]
-                schema = None if (free or part in _FREE_FORM) else schema[part]
+                break
+            if not isinstance(node.get(part), dict):
+                if node.get(part) is not None:
+                    raise ConfigError(f"{dotted!r} is not a section", "command line")
+                node[part] = {}
+            node = node[part]
+            if not free:
+                free = part in _FREE_FORM
+                schema = None if free else schema[part]
     return out
 
 

@@ -99,20 +99,21 @@ def rect_fragments(rects: np.ndarray, valid: np.ndarray, width: int) -> Tuple[np
     """All (object, pixel) pairs inside the rectangles, in row-major order per rectangle.
 
     Returns:
-        ``obj int64[F]``, ``pix int64[F]`` (flat pixel index) and ``start int64[N + 1]`` so that
+        ``obj int32[F]``, ``pix int32[F]`` (flat pixel index) and ``start int64[N + 1]`` so that
         fragments ``start[i]:start[i+1]`` are rectangle i (reshape to ``(v1-v0+1, u1-u0+1)``).
     """
-    widths = np.where(valid, rects[:, 2] - rects[:, 0] + 1, 0)
-    heights = np.where(valid, rects[:, 3] - rects[:, 1] + 1, 0)
+    widths = np.where(valid, rects[:, 2] - rects[:, 0] + 1, 0).astype(np.int32)
+    heights = np.where(valid, rects[:, 3] - rects[:, 1] + 1, 0).astype(np.int32)
     counts = widths * heights
-    start = np.concatenate([[0], np.cumsum(counts)])
+    start = np.concatenate([[0], np.cumsum(counts, dtype=np.int64)])
     total = int(start[-1])
-    obj = np.repeat(np.arange(len(rects)), counts)
-    local = np.arange(total, dtype=np.int64) - start[obj]
-    row_w = widths[obj]
+    obj = np.repeat(np.arange(len(rects), dtype=np.int32), counts)
+    local = np.arange(total, dtype=np.int32) - np.repeat(start[:-1].astype(np.int32), counts)
+    row_w = np.repeat(widths, counts)
     ly = local // row_w
     lx = local - ly * row_w
-    pix = (rects[obj, 1] + ly) * width + rects[obj, 0] + lx
+    base = (rects[:, 1] * width + rects[:, 0]).astype(np.int32)
+    pix = np.repeat(base, counts) + ly * np.int32(width) + lx
     return obj, pix, start
 
 

@@ -64,7 +64,7 @@ class SceneConfig:
             (one variety dominates a scene, as in a real block).
     """
 
-    apple_density: float = 40.0
+    apple_density: float = 45.0
     leaf_density: float = 420.0
     overlap_rate: float = 0.45
     max_cluster: int = 4
@@ -334,14 +334,15 @@ def _add_capsule(row: _Row, start, end, radius: float, kind: int, shade) -> None
 
 def _sample_trees(
     rng: np.random.Generator, row: _Row, x_range: Tuple[float, float], y_range: Tuple[float, float],
-    plane_z: float, cam_h: float, scale: float = 1.0,
+    plane_z: float, cam_h: float, scale: float = 1.0, wires: bool = True,
 ) -> np.ndarray:
     """Trunks, branches and wires of a fruiting wall; returns ``float64[K, 3]`` fruiting spur points."""
     spacing = rng.uniform(0.55, 0.9)
-    bark = np.array([0.16, 0.11, 0.075]) * rng.uniform(0.8, 1.2)
+    bark = np.array([0.085, 0.062, 0.045]) * rng.uniform(0.8, 1.2)
     spurs = []
     # Trellis wires run along the row behind the fruit plane; cut into short segments for tight culling.
-    for height in np.arange(0.6, 3.2, rng.uniform(0.45, 0.6)) + rng.uniform(-0.1, 0.1):
+    wire_heights = np.arange(0.6, 3.2, rng.uniform(0.45, 0.6)) + rng.uniform(-0.1, 0.1)
+    for height in wire_heights if wires else []:
         y = height - cam_h
         if not y_range[0] - 0.2 < y < y_range[1] + 0.2:
             continue
@@ -350,11 +351,11 @@ def _sample_trees(
         xs = np.arange(x_range[0] - 0.3, x_range[1] + 0.3, 0.4)
         for x0 in xs:
             x1 = x0 + 0.4
-            _add_capsule(row, (x0, y - sag * np.cos(x0), z), (x1, y - sag * np.cos(x1), z), 0.0013 * scale ** 0.3,
-                         WIRE, (0.45, 0.45, 0.43))
+            _add_capsule(row, (x0, y - sag * np.cos(x0), z), (x1, y - sag * np.cos(x1), z), 0.0015,
+                         WIRE, (0.2, 0.2, 0.19))
     x = x_range[0] - rng.uniform(0, spacing)
     while x < x_range[1] + spacing:
-        trunk_r = rng.uniform(0.025, 0.045) * scale ** 0.5
+        trunk_r = rng.uniform(0.02, 0.035) * scale ** 0.5
         lean = rng.normal(0, 0.05, 2)
         trunk_z = plane_z + rng.uniform(0.05, 0.12)
         bottom = np.array([x, -cam_h, trunk_z])
@@ -395,7 +396,7 @@ def _sample_apples(
         r = rng.uniform(lo, hi)
         if len(spurs) and rng.random() < 0.8:
             anchor = spurs[rng.integers(len(spurs))] + np.array([rng.normal(0, 0.03), -r - rng.uniform(0.005, 0.03),
-                                                                  rng.uniform(-0.06, 0.03)])
+                                                                  rng.uniform(-0.1, 0.0)])
         else:
             anchor = np.array([rng.uniform(*x_range), rng.uniform(*y_range), plane_z + rng.uniform(-0.08, 0.15)])
         size = 1
@@ -447,28 +448,36 @@ def _leaf_shades(rng: np.random.Generator, n: int, base: np.ndarray) -> np.ndarr
     return np.clip(base + jitter + yellowing, 0.005, 1.0)
 
 
+def _leaf_apple_contacts(leaves: Dict[str, np.ndarray], centres: np.ndarray, radii: np.ndarray, slack: float):
+    """``bool[L, A]`` leaf planes passing within ``slack`` of a fruit's surface near the leaf, and the
+    signed distances ``float[L, A]`` of the fruit centres from the leaf planes."""
+    normal = np.cross(leaves["axis_length"], leaves["axis_width"])
+    lc = leaves["centres"]
+    # |c_a - c_l|^2 and n_l.(c_a - c_l) by matrix products: no [L, A, 3] temporaries.
+    dist2 = (lc * lc).sum(1)[:, None] + (centres * centres).sum(1)[None] - 2.0 * lc @ centres.T
+    plane = normal @ centres.T - (normal * lc).sum(1)[:, None]
+    in_plane = np.sqrt(np.maximum(dist2 - plane ** 2, 0))
+    cuts = (np.abs(plane) < radii[None] + slack) & (in_plane < radii[None] + leaves["half_length"][:, None])
+    return cuts, plane, normal
+
+
 def _push_leaves_off_apples(leaves: Dict[str, np.ndarray], centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
     """Move leaves that cut through a fruit onto its surface (leaves rest on apples); returns kept rows."""
     if len(centres) == 0 or len(leaves["centres"]) == 0:
         return np.ones(len(leaves["centres"]), bool)
-    normal = np.cross(leaves["axis_length"], leaves["axis_width"])
     for _ in range(2):
-        offset = centres[None, :, :] - leaves["centres"][:, None, :]  # [L, A, 3]
-        plane_dist = (offset * normal[:, None, :]).sum(-1)
-        in_plane = np.sqrt(np.maximum((offset ** 2).sum(-1) - plane_dist ** 2, 0))
-        cuts = (np.abs(plane_dist) < radii[None] + 0.002) & (in_plane < radii[None] + leaves["half_length"][:, None])
+        cuts, plane, normal = _leaf_apple_contacts(leaves, centres, radii, 0.002)
         if not cuts.any():
             break
         li, ai = np.nonzero(cuts)
         first = np.unique(li, return_index=True)[1]
         li, ai = li[first], ai[first]
-        sign = -np.sign(plane_dist[li, ai] + 1e-9)
-        shift = (radii[ai] + 0.003) * sign - (-plane_dist[li, ai])
-        leaves["centres"][li] += normal[li] * shift[:, None]
-    offset = centres[None, :, :] - leaves["centres"][:, None, :]
-    plane_dist = (offset * normal[:, None, :]).sum(-1)
-    in_plane = np.sqrt(np.maximum((offset ** 2).sum(-1) - plane_dist ** 2, 0))
-    cuts = (np.abs(plane_dist) < radii[None]) & (in_plane < radii[None] + leaves["half_length"][:, None] * 0.8)
+        # Slide the leaf along its normal until it touches the fruit from the side it is on.
+        side = np.where(plane[li, ai] > 0, -1.0, 1.0)
+        target = side * (radii[ai] + 0.003)
+        current = -plane[li, ai]
+        leaves["centres"][li] += normal[li] * (target - current)[:, None]
+    cuts, _, _ = _leaf_apple_contacts(leaves, centres, radii, -0.001)
     return ~cuts.any(axis=1)
 
 
@@ -504,7 +513,7 @@ def sample_scene(rng: np.random.Generator, intrinsics: Intrinsics, config: Scene
     n_apples = int(rng.poisson(config.apple_density * wall_area))
     a_centres, a_radii = _sample_apples(rng, spurs, n_apples, config, x_range, y_range, row_z)
     n_leaves = int(rng.poisson(config.leaf_density * wall_area))
-    leaves = _sample_leaves(rng, n_leaves, spurs, x_range, y_range, (row_z - 0.22, row_z + 0.3), toward_camera=0.5)
+    leaves = _sample_leaves(rng, n_leaves, spurs, x_range, y_range, (row_z - 0.16, row_z + 0.32), toward_camera=0.5)
     leaf_base = np.array([0.035, 0.085, 0.02]) * rng.uniform(0.8, 1.2, 3)
     leaf_shade = _leaf_shades(rng, n_leaves, leaf_base)
     n_near_apples, n_near_leaves, n_near_caps = len(a_centres), n_leaves, len(near.caps_start)
@@ -522,13 +531,13 @@ def sample_scene(rng: np.random.Generator, intrinsics: Intrinsics, config: Scene
         fy_range = (max(-fh + np.tan(pitch) * next_z, 0.3 - cam_h), min(fh + np.tan(pitch) * next_z, 3.0 - cam_h))
         if fy_range[1] > fy_range[0]:
             far_area = (fx_range[1] - fx_range[0]) * (fy_range[1] - fy_range[0])
-            far_spurs = _sample_trees(rng, far, fx_range, fy_range, next_z, cam_h, scale=1.5)
+            far_spurs = _sample_trees(rng, far, fx_range, fy_range, next_z, cam_h, scale=1.5, wires=False)
             far_config = dataclasses.replace(config, overlap_rate=config.overlap_rate * 0.6)
-            f_centres, f_radii = _sample_apples(rng, far_spurs, int(rng.poisson(config.apple_density * 0.5 * far_area)),
+            f_centres, f_radii = _sample_apples(rng, far_spurs, int(rng.poisson(config.apple_density * 0.2 * far_area)),
                                                 far_config, fx_range, fy_range, next_z - 0.1)
-            n_far = int(rng.poisson(min(config.leaf_density, 500.0) * 0.12 * far_area))
+            n_far = int(rng.poisson(min(config.leaf_density, 500.0) * 0.07 * far_area))
             far_leaves = _sample_leaves(rng, n_far, far_spurs, fx_range, fy_range, (next_z - 0.25, next_z + 0.1),
-                                        toward_camera=0.3, size=2.2)
+                                        toward_camera=0.3, size=2.5)
         hedges.append(Hedge(next_z + 0.12, rng.uniform(2.6, 3.2), rng.uniform(0.6, 0.72),
                             tuple(leaf_base * rng.uniform(0.45, 0.65)), tuple(rng.uniform(0, 512, 2))))
         hedges.append(Hedge(next_z + rng.uniform(2.5, 3.5), rng.uniform(2.4, 3.0), 1.0,

@@ -44,7 +44,7 @@ class SensorModel:
     dark_level: float = 0.02
     specular_dropout: float = 0.7
     specular_level: float = 0.25
-    edge_dropout: float = 0.7
+    edge_dropout: float = 0.35
     edge_jump: float = 0.04
     random_dropout: float = 0.003
     side_border: float | None = None

@@ -34,15 +34,24 @@ def noise_texture(kind: str) -> np.ndarray:
 
 
 def sample_texture(kind: str, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Bilinear lookup of :func:`noise_texture` at texel coordinates (wrapping)."""
-    tex = noise_texture(kind)
-    u0, v0 = np.floor(u), np.floor(v)
-    fu, fv = (u - u0).astype(np.float32), (v - v0).astype(np.float32)
-    iu, iv = u0.astype(np.int64) & (_TEX - 1), v0.astype(np.int64) & (_TEX - 1)
-    ju, jv = (iu + 1) & (_TEX - 1), (iv + 1) & (_TEX - 1)
-    top = tex[iv, iu] * (1 - fu) + tex[iv, ju] * fu
-    bottom = tex[jv, iu] * (1 - fu) + tex[jv, ju] * fu
-    return top * (1 - fv) + bottom * fv
+    """Bilinear lookup of :func:`noise_texture` at texel coordinates (wrapping); ``float32`` like ``u``."""
+    import cv2
+
+    u, v = np.broadcast_arrays(np.asarray(u, np.float32), np.asarray(v, np.float32))
+    shape = u.shape
+    n = u.size
+    if n == 0:
+        return np.zeros(shape, np.float32)
+    # cv2.remap wants 2-D maps with sides below 32767; wrap first so fixed-point coordinates stay small.
+    cols = 1024
+    rows = -(-n // cols)
+    map_u = np.zeros(rows * cols, np.float32)
+    map_v = np.zeros(rows * cols, np.float32)
+    map_u[:n] = np.mod(u.ravel(), _TEX)
+    map_v[:n] = np.mod(v.ravel(), _TEX)
+    out = cv2.remap(noise_texture(kind), map_u.reshape(rows, cols), map_v.reshape(rows, cols), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_WRAP)
+    return out.ravel()[:n].reshape(shape)
 
 
 def _smoothstep(lo: float, hi: float, x: np.ndarray) -> np.ndarray:
@@ -52,9 +61,12 @@ def _smoothstep(lo: float, hi: float, x: np.ndarray) -> np.ndarray:
 
 def _world_coords(scene: Scene, points: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Camera-frame points -> world (along row, height above ground, away from camera)."""
-    rot = scene.world_to_camera
-    world = points @ rot
-    return world[:, 0], world[:, 1] + scene.camera_height, world[:, 2]
+    r = scene.world_to_camera
+    px, py, pz = points[:, 0], points[:, 1], points[:, 2]
+    x = px * r[0, 0] + py * r[1, 0] + pz * r[2, 0]
+    height = px * r[0, 1] + py * r[1, 1] + pz * r[2, 1] + scene.camera_height
+    z = px * r[0, 2] + py * r[1, 2] + pz * r[2, 2]
+    return x, height, z
 
 
 def hedge_visible(scene: Scene, rays: RayTable):
@@ -292,19 +304,34 @@ def shade_scene(scene: Scene, geometry: Geometry, rays: RayTable) -> Dict[str, n
     return {"radiance": radiance.reshape(h, w, 3), "specular": specular.reshape(h, w)}
 
 
+@functools.lru_cache(maxsize=1)
+def _tone_table() -> np.ndarray:
+    """sRGB value (0..1) of exposed linear radiance ``i / 512``, for i in 0..4095 (soft shoulder)."""
+    exposed = np.arange(4096, dtype=np.float64) / 512.0
+    tone = 1.0 - np.exp(-exposed)  # highlights saturate gracefully
+    srgb = np.where(tone <= 0.0031308, 12.92 * tone, 1.055 * np.power(np.maximum(tone, 1e-12), 1 / 2.4) - 0.055)
+    return (srgb * 255.0).astype(np.float32)
+
+
+@functools.lru_cache(maxsize=4)
+def _noise_tile(height: int, width: int) -> np.ndarray:
+    """A fixed ``float32[H + 64, W + 64, 3]`` grain tile; scenes read it at their own random offset."""
+    rng = np.random.default_rng(7)
+    grey = rng.standard_normal((height + 64, width + 64, 1), dtype=np.float32) * 2.0
+    return grey + rng.standard_normal((height + 64, width + 64, 3), dtype=np.float32) * 1.5
+
+
 def to_srgb8(radiance: np.ndarray, exposure: float, rng: np.random.Generator) -> np.ndarray:
-    """Linear radiance -> ``uint8[H, W, 3]`` RGB with a soft shoulder, vignetting and sensor noise."""
+    """Linear radiance -> ``uint8[H, W, 3]`` RGB with a soft shoulder, vignetting and sensor grain."""
     import cv2
 
     h, w = radiance.shape[:2]
     yy, xx = np.ogrid[:h, :w]
     r2 = ((xx - w / 2) / (w / 2)) ** 2 + ((yy - h / 2) / (h / 2)) ** 2
-    vignette = (1.0 - 0.12 * r2).astype(np.float32)
-    exposed = radiance * (exposure * 1.6) * vignette[..., None]
-    tone = 1.0 - np.exp(-exposed)  # soft shoulder: highlights saturate gracefully
+    gain = ((1.0 - 0.12 * r2) * (exposure * 1.6 * 512.0)).astype(np.float32)
     # A slight optical blur hides the aliasing of the exact ray cast.
-    tone = cv2.GaussianBlur(tone, (3, 3), 0.6)
-    srgb = np.where(tone <= 0.0031308, 12.92 * tone, 1.055 * np.power(np.maximum(tone, 1e-8), 1 / 2.4) - 0.055)
-    noise = rng.normal(0.0, 1.0, (h, w, 1)).astype(np.float32) * 0.008 + rng.normal(0.0, 0.006, (h, w, 3)).astype(
-        np.float32)
-    return np.clip((srgb + noise) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    exposed = cv2.GaussianBlur(radiance, (3, 3), 0.6) * gain[..., None]
+    index = np.clip(exposed, 0, 4095).astype(np.int32)
+    oy, ox = (int(v) for v in rng.integers(0, 64, 2))
+    values = _tone_table()[index] + _noise_tile(h, w)[oy:oy + h, ox:ox + w]
+    return np.clip(values + 0.5, 0, 255).astype(np.uint8)

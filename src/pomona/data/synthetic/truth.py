@@ -21,7 +21,7 @@ __all__ = ["paper_pickable", "apple_truths", "OCCLUDER_TYPES"]
 OCCLUDER_TYPES = ("leaf", "branch", "wire", "fruit")
 
 
-def paper_pickable(mask: np.ndarray, iou_threshold: float = 0.5) -> Dict[str, Any]:
+def paper_pickable(mask: np.ndarray, iou_threshold: float = 0.5, offset: Tuple[int, int] = (0, 0)) -> Dict[str, Any]:
     """The segmentation paper's rule on one visible mask.
 
     The minimum enclosing circle of the mask's pixel centres (``cv2.minEnclosingCircle`` on their
@@ -31,8 +31,9 @@ def paper_pickable(mask: np.ndarray, iou_threshold: float = 0.5) -> Dict[str, An
     the border counts as occluded.
 
     Args:
-        mask: ``bool[H, W]``.
+        mask: ``bool[H, W]``, or a crop holding all of the mask's pixels.
         iou_threshold: 0.5 in the paper.
+        offset: ``(u0, v0)`` of the crop in the image (added to the circle's centre).
 
     Returns:
         ``{"pickable": bool, "circle": [u, v, r] | None, "iou": float, "centre_on_mask": bool}``.
@@ -57,7 +58,7 @@ def paper_pickable(mask: np.ndarray, iou_threshold: float = 0.5) -> Dict[str, An
     centre_on_mask = bool(0 <= pu < w and 0 <= pv < h and mask[pv, pu])
     return {
         "pickable": bool(iou >= iou_threshold and centre_on_mask),
-        "circle": [float(cu), float(cv), float(radius)],
+        "circle": [float(cu) + offset[0], float(cv) + offset[1], float(radius)],
         "iou": float(iou),
         "centre_on_mask": centre_on_mask,
     }
@@ -100,57 +101,64 @@ def apple_truths(scene: Scene, geometry: Geometry, intrinsics: Intrinsics) -> Tu
     """
     h, w = geometry.depth.shape
     ap = scene.apples
-    masks: List[np.ndarray] = []
-    records: List[Dict[str, Any]] = []
+    shown = []
     for i in range(len(ap)):
-        amodal = geometry.apple_amodal[i]
-        if amodal is None:
+        if geometry.apple_amodal[i] is None:
             continue
+        u0, v0, u1, v1 = (int(x) for x in geometry.apple_rects[i])
+        if (geometry.object_id[v0:v1 + 1, u0:u1 + 1] == i).any():
+            shown.append(i)
+    visible_masks = np.zeros((len(shown), h, w), bool)
+    amodal_masks = np.zeros((len(shown), h, w), bool)
+    records: List[Dict[str, Any]] = []
+    for k, i in enumerate(shown):
+        amodal = geometry.apple_amodal[i]
         u0, v0, u1, v1 = (int(x) for x in geometry.apple_rects[i])
         ids = geometry.object_id[v0:v1 + 1, u0:u1 + 1]
         visible = ids == i
-        visible_area = int(visible.sum())
-        if visible_area == 0:
-            continue
-        amodal_area = int(amodal.sum())
-        hidden = amodal & ~visible
-        kinds = _occluder_name(scene, geometry, ids[hidden])
-        counts = np.bincount(kinds[kinds >= 0], minlength=len(OCCLUDER_TYPES))
-        full_visible = np.zeros((h, w), bool)
-        full_visible[v0:v1 + 1, u0:u1 + 1] = visible
-        full_amodal = np.zeros((h, w), bool)
-        full_amodal[v0:v1 + 1, u0:u1 + 1] = amodal
-        point, pixel = _picking_point(scene, i, intrinsics)
-        pu, pv = int(round(pixel[0])), int(round(pixel[1]))
-        point_visible = bool(0 <= pu < w and 0 <= pv < h and geometry.object_id[pv, pu] == i)
-        rule = paper_pickable(full_visible)
-        truncated = bool((u0 == 0 and amodal[:, 0].any()) or (v0 == 0 and amodal[0].any())
-                         or (u1 == w - 1 and amodal[:, -1].any()) or (v1 == h - 1 and amodal[-1].any()))
-        semi = ap.semi_axes[i]
-        records.append({
-            "apple_index": i,
-            "background_row": bool(ap.background_row[i]),
-            "variety": VARIETIES[int(ap.variety[i])],
-            "centre_m": _r(ap.centres[i]),
-            "radius_m": _r(float(np.mean(semi))),
-            "semi_axes_m": _r(semi),
-            "axes": _r(ap.rotations[i]),
-            "diameter_mm": _r(2000.0 * float(np.mean(semi)), 2),
-            "visible_area": visible_area,
-            "amodal_area": amodal_area,
-            "visible_fraction": _r(visible_area / amodal_area),
-            "truncated": truncated,
-            "occluder_types": [OCCLUDER_TYPES[k] for k in range(len(OCCLUDER_TYPES)) if counts[k]],
-            "occluder_pixels": {OCCLUDER_TYPES[k]: int(counts[k]) for k in range(len(OCCLUDER_TYPES)) if counts[k]},
-            "picking_point_m": _r(point),
-            "picking_point_px": _r(pixel, 3),
-            "picking_point_visible": point_visible,
-            "pickable": rule["pickable"],
-            "enclosing_circle": None if rule["circle"] is None else _r(rule["circle"], 3),
-            "circle_iou": _r(rule["iou"], 4),
-            "amodal_mask": full_amodal,
-        })
-        masks.append(full_visible)
-    stacked = np.stack(masks) if masks else np.zeros((0, h, w), bool)
-    return stacked, records
+        visible_masks[k, v0:v1 + 1, u0:u1 + 1] = visible
+        amodal_masks[k, v0:v1 + 1, u0:u1 + 1] = amodal
+        records.append(_record(scene, geometry, intrinsics, i, visible, amodal, (u0, v0, u1, v1), amodal_masks[k]))
+    return visible_masks, records
 
+
+def _record(scene: Scene, geometry: Geometry, intrinsics: Intrinsics, i: int, visible: np.ndarray,
+            amodal: np.ndarray, rect: Tuple[int, int, int, int], full_amodal: np.ndarray) -> Dict[str, Any]:
+    """The attribute dict of apple ``i`` from its visible and amodal crops."""
+    h, w = geometry.depth.shape
+    ap = scene.apples
+    u0, v0, u1, v1 = rect
+    ids = geometry.object_id[v0:v1 + 1, u0:u1 + 1]
+    visible_area, amodal_area = int(visible.sum()), int(amodal.sum())
+    kinds = _occluder_name(scene, geometry, ids[amodal & ~visible])
+    counts = np.bincount(kinds[kinds >= 0], minlength=len(OCCLUDER_TYPES))
+    point, pixel = _picking_point(scene, i, intrinsics)
+    pu, pv = int(round(pixel[0])), int(round(pixel[1]))
+    point_visible = bool(0 <= pu < w and 0 <= pv < h and geometry.object_id[pv, pu] == i)
+    rule = paper_pickable(visible, offset=(u0, v0))
+    truncated = bool((u0 == 0 and amodal[:, 0].any()) or (v0 == 0 and amodal[0].any())
+                     or (u1 == w - 1 and amodal[:, -1].any()) or (v1 == h - 1 and amodal[-1].any()))
+    semi = ap.semi_axes[i]
+    return {
+        "apple_index": i,
+        "background_row": bool(ap.background_row[i]),
+        "variety": VARIETIES[int(ap.variety[i])],
+        "centre_m": _r(ap.centres[i]),
+        "radius_m": _r(float(np.mean(semi))),
+        "semi_axes_m": _r(semi),
+        "axes": _r(ap.rotations[i]),
+        "diameter_mm": _r(2000.0 * float(np.mean(semi)), 2),
+        "visible_area": visible_area,
+        "amodal_area": amodal_area,
+        "visible_fraction": _r(visible_area / amodal_area),
+        "truncated": truncated,
+        "occluder_types": [OCCLUDER_TYPES[k] for k in range(len(OCCLUDER_TYPES)) if counts[k]],
+        "occluder_pixels": {OCCLUDER_TYPES[k]: int(counts[k]) for k in range(len(OCCLUDER_TYPES)) if counts[k]},
+        "picking_point_m": _r(point),
+        "picking_point_px": _r(pixel, 3),
+        "picking_point_visible": point_visible,
+        "pickable": rule["pickable"],
+        "enclosing_circle": None if rule["circle"] is None else _r(rule["circle"], 3),
+        "circle_iou": _r(rule["iou"], 4),
+        "amodal_mask": full_amodal,
+    }

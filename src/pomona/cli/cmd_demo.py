@@ -1,0 +1,52 @@
+"""`pomona demo`: the whole pipeline on built-in synthetic RGB-D scenes."""
+
+from __future__ import annotations
+
+import argparse
+
+from pomona.cli._common import add_json_flag, emit
+from pomona.errors import ConfigError
+
+ORDER = 0
+
+
+def _size(text: str):
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WxH, got {text!r}") from None
+    return (w, h)
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "demo",
+        help="run the whole pipeline on built-in synthetic scenes (segmentation -> picking points)",
+        description="Render synthetic RGB-D orchard scenes, segment them with the built-in demo model, "
+        "localize picking points and compare with the exact truth. Writes overlays, JSON and report.md.",
+    )
+    p.add_argument("--out", default="demo-out", help="output folder (default: demo-out)")
+    p.add_argument("--num", type=int, default=4, help="number of scenes (default: 4)")
+    p.add_argument("--seed", type=int, default=2026, help="scene seed (default: 2026)")
+    p.add_argument("--camera", default="realsense-d435", help="camera preset or intrinsics JSON")
+    p.add_argument("--size", type=_size, default=(640, 480), help="image size WxH (default: 640x480)")
+    p.add_argument("--model", default=None, help="checkpoint to use instead of the built-in demo model")
+    p.add_argument("--masks", choices=["gt"], default=None, help="'gt': localize the ground-truth masks, no model")
+    p.add_argument("--method", choices=["paper", "robust"], default="robust", help="localization method")
+    p.add_argument("--score-threshold", type=float, default=None, help="drop detections below this score")
+    add_json_flag(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pomona.demo import _report, run_demo
+
+    if args.num < 1:
+        raise ConfigError(f"--num must be >= 1, got {args.num}")
+    summary = run_demo(
+        args.out, num=args.num, seed=args.seed, camera=args.camera, size=args.size, checkpoint=args.model,
+        use_truth_masks=args.masks == "gt", method=args.method, score_threshold=args.score_threshold,
+        progress=not args.json,
+    )
+    emit(args, summary, lambda s: _report(s, s["settings"]) + f"\nwritten to {args.out}/")
+    return 0

@@ -1,0 +1,225 @@
+"""The main job on built-in data: synthetic RGB-D scenes -> segmentation -> picking points.
+
+``run_demo`` renders a few scenes with the synthetic orchard generator, segments them with the
+built-in demo model (or any checkpoint, or the scenes' ground-truth masks), localizes every apple,
+and compares the result with the generator's exact truth. It writes, under ``out_dir``:
+
+- ``frames/<id>.json``: the per-frame result (schema ``pomona.picking/1``, see :mod:`pomona.predict`)
+  with a ``truth`` section (matches, picking-point errors);
+- ``frames/<id>_overlay.png``: the paper's Fig. 12 style picture (blue = pickable, red = not);
+- ``summary.json`` and ``report.md``: detection precision/recall, pickable decisions and 3D errors.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from importlib import resources
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+from pomona.data.frame import RGBDFrame
+from pomona.errors import ModelError
+from pomona.localize import Apple, LocalizeConfig, localize
+from pomona.utils.io import atomic_write_text
+
+__all__ = ["DEMO_CHECKPOINT", "demo_checkpoint_path", "run_demo", "match_masks"]
+
+PathLike = Union[str, "os.PathLike[str]"]
+#: file name of the built-in demo model inside the package's resources
+DEMO_CHECKPOINT = "demo_model.pt"
+
+
+def demo_checkpoint_path() -> Path:
+    """Path of the built-in demo checkpoint (raises :class:`ModelError` when this install lacks it)."""
+    path = Path(str(resources.files("pomona") / "resources" / DEMO_CHECKPOINT))
+    if not path.is_file():
+        raise ModelError(
+            "the built-in demo model is not in this install; pass --model CKPT or --masks gt", path
+        )
+    return path
+
+
+def mask_iou_matrix(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """``bool[P, H, W]`` x ``bool[G, H, W]`` -> ``float[P, G]`` mask IoU."""
+    if len(pred) == 0 or len(gt) == 0:
+        return np.zeros((len(pred), len(gt)))
+    p = pred.reshape(len(pred), -1).astype(np.float32)
+    g = gt.reshape(len(gt), -1).astype(np.float32)
+    inter = p @ g.T
+    union = p.sum(1)[:, None] + g.sum(1)[None, :] - inter
+    return inter / np.maximum(union, 1.0)
+
+
+def match_masks(pred: np.ndarray, scores: Optional[np.ndarray], gt: np.ndarray,
+                iou_threshold: float = 0.5) -> List[Tuple[int, int, float]]:
+    """Greedy one-to-one matching by score, then IoU: ``[(pred_index, gt_index, iou), ...]``."""
+    ious = mask_iou_matrix(pred, gt)
+    order = np.argsort(-np.asarray(scores)) if scores is not None else np.arange(len(pred))
+    taken = np.zeros(len(gt), bool)
+    pairs = []
+    for p in order:
+        if len(gt) == 0:
+            break
+        candidates = np.where(taken, -1.0, ious[p])
+        g = int(np.argmax(candidates))
+        if candidates[g] >= iou_threshold:
+            taken[g] = True
+            pairs.append((int(p), g, float(ious[p, g])))
+    return pairs
+
+
+def _truth_section(apples: Sequence[Apple], pred_masks: np.ndarray, scores: Optional[np.ndarray],
+                   gt_masks: np.ndarray, gt_attrs: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
+    pairs = match_masks(pred_masks, scores, gt_masks)
+    by_index = {a.index: a for a in apples}
+    matches = []
+    for p, g, iou in pairs:
+        truth = gt_attrs[g]
+        apple = by_index[p]
+        entry = {"pred": p, "truth": g, "mask_iou": round(iou, 4), "pred_pickable": apple.pickable,
+                 "truth_pickable": bool(truth.get("pickable")), "background_row": bool(truth.get("background_row"))}
+        if apple.picking_point is not None and truth.get("picking_point_m") is not None:
+            err = np.abs(np.asarray(apple.picking_point) - np.asarray(truth["picking_point_m"])) * 1000.0
+            entry["picking_point_error_mm"] = [round(float(e), 2) for e in err]
+        matches.append(entry)
+    return {"num_truth": int(len(gt_masks)), "num_pred": int(len(pred_masks)), "matches": matches}
+
+
+def _aggregate(frames: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
+    num_truth = sum(f["truth"]["num_truth"] for f in frames)
+    num_pred = sum(f["truth"]["num_pred"] for f in frames)
+    matches = [m for f in frames for m in f["truth"]["matches"]]
+    tp = len(matches)
+    both = [m for m in matches if m["pred_pickable"] and m["truth_pickable"]]
+    pred_pick = sum(m["pred_pickable"] for m in matches)
+    truth_pick = sum(m["truth_pickable"] for m in matches)
+    errors = np.array([m["picking_point_error_mm"] for m in both if "picking_point_error_mm" in m]).reshape(-1, 3)
+    summary: Dict[str, Any] = {
+        "frames": len(frames),
+        "truth_apples": num_truth,
+        "predicted_apples": num_pred,
+        "matched_iou50": tp,
+        "precision": tp / num_pred if num_pred else 0.0,
+        "recall": tp / num_truth if num_truth else 0.0,
+        "mean_mask_iou_matched": float(np.mean([m["mask_iou"] for m in matches])) if matches else 0.0,
+        "pickable_agreement": {
+            "pred_and_truth": len(both), "pred_pickable": pred_pick, "truth_pickable": truth_pick,
+            "precision": len(both) / pred_pick if pred_pick else 0.0,
+            "recall": len(both) / truth_pick if truth_pick else 0.0,
+        },
+    }
+    if len(errors):
+        summary["picking_point_error_mm"] = {
+            "n": int(len(errors)),
+            "median_xyz": [round(float(v), 2) for v in np.median(errors, axis=0)],
+            "max_xyz": [round(float(v), 2) for v in errors.max(axis=0)],
+        }
+    timing_keys = ("model", "postprocess", "localize")
+    summary["median_timings_ms"] = {
+        k: round(float(np.median([f["timings_ms"][k] for f in frames])), 2) for k in timing_keys
+    } if frames else {}
+    return summary
+
+
+def _report(summary: Dict[str, Any], settings: Dict[str, Any]) -> str:
+    lines = ["# pomona demo report", "",
+             f"Model: `{settings['model']}` — localization: `{settings['method']}` — "
+             f"{summary['frames']} synthetic scenes (seed {settings['seed']}, camera {settings['camera']}, "
+             f"{settings['size'][0]}x{settings['size'][1]}).", "",
+             "| quantity | value |", "|---|---|",
+             f"| apples in the truth (visible, incl. next row) | {summary['truth_apples']} |",
+             f"| apples predicted | {summary['predicted_apples']} |",
+             f"| matched at mask IoU >= 0.5 | {summary['matched_iou50']} |",
+             f"| precision / recall | {summary['precision']:.3f} / {summary['recall']:.3f} |",
+             f"| mean mask IoU of matches | {summary['mean_mask_iou_matched']:.3f} |"]
+    pick = summary["pickable_agreement"]
+    lines.append(f"| pickable: predicted / truth / both | {pick['pred_pickable']} / {pick['truth_pickable']} / "
+                 f"{pick['pred_and_truth']} |")
+    if "picking_point_error_mm" in summary:
+        e = summary["picking_point_error_mm"]
+        lines.append(f"| picking-point error, median X/Y/Z (mm) | {' / '.join(f'{v:.1f}' for v in e['median_xyz'])} "
+                     f"(n = {e['n']}) |")
+        lines.append(f"| picking-point error, max X/Y/Z (mm) | {' / '.join(f'{v:.1f}' for v in e['max_xyz'])} |")
+    t = summary.get("median_timings_ms", {})
+    if t:
+        lines.append(f"| median ms per frame: model / post-processing / localization | "
+                     f"{t['model']:.0f} / {t['postprocess']:.1f} / {t['localize']:.1f} |")
+    lines += ["", "Per-frame results are in `frames/` (JSON + overlay PNG: blue = pickable, red = not).",
+              "Scenes are synthetic with exact truth; numbers on real orchards will differ.", ""]
+    return "\n".join(lines)
+
+
+def run_demo(
+    out_dir: PathLike,
+    *,
+    num: int = 4,
+    seed: int = 2026,
+    camera: str = "realsense-d435",
+    size: Tuple[int, int] = (640, 480),
+    checkpoint: Optional[PathLike] = None,
+    use_truth_masks: bool = False,
+    method: str = "robust",
+    score_threshold: Optional[float] = None,
+    progress: bool = False,
+) -> Dict[str, Any]:
+    """Run the whole pipeline on ``num`` synthetic scenes and write results under ``out_dir``.
+
+    Args:
+        checkpoint: a ``pomona train`` checkpoint; ``None`` = the built-in demo model.
+        use_truth_masks: localize the generator's ground-truth masks instead of running a model.
+        method: ``"paper"`` (single centre pixel) or ``"robust"`` localization.
+        score_threshold: detections below it are dropped (default: the checkpoint's stored
+            threshold when it has one, else 0.5).
+
+    Returns:
+        The summary dict that is also written to ``summary.json``.
+    """
+    from pomona.data.synthetic import generate_scene
+    from pomona.predict import Predictor, load_predictor, picking_result, write_overlay
+
+    out = Path(out_dir)
+    (out / "frames").mkdir(parents=True, exist_ok=True)
+    config = dataclasses.replace(LocalizeConfig(), method=method)
+    predictor: Optional[Predictor] = None
+    if use_truth_masks:
+        model_name = "masks:ground-truth"
+    else:
+        ckpt = Path(checkpoint) if checkpoint is not None else demo_checkpoint_path()
+        predictor = load_predictor(ckpt, localize_config=config,
+                                   score_threshold=0.5 if score_threshold is None else score_threshold)
+        model_name = predictor.model_name
+    frames: List[Dict[str, Any]] = []
+    indices = range(int(num))
+    if progress:
+        from tqdm import tqdm
+
+        indices = tqdm(indices, desc="demo", unit="frame")
+    for i in indices:
+        sample = generate_scene(i, seed=seed, camera=camera, size=size)
+        frame = RGBDFrame(sample.image, sample.depth, sample.intrinsics, frame_id=f"scene_{i:04d}")
+        gt_masks = sample.instances.masks
+        if predictor is None:
+            start = time.perf_counter()
+            apples = localize(gt_masks, frame, None, config)
+            timings = {"model": 0.0, "postprocess": 0.0, "localize": (time.perf_counter() - start) * 1e3}
+            record = picking_result(frame, apples, model_name, config, timings)
+            masks, scores = gt_masks, None
+        else:
+            record, apples, masks = predictor.predict_frame(frame)
+            scores = np.array([a.score for a in apples], np.float32) if apples else np.zeros(0, np.float32)
+        record["truth"] = _truth_section(apples, masks, scores, gt_masks, sample.instances.attributes)
+        atomic_write_text(out / "frames" / f"{frame.frame_id}.json", json.dumps(record, indent=2) + "\n")
+        write_overlay(frame, apples, out / "frames" / f"{frame.frame_id}_overlay.png", masks=masks)
+        frames.append(record)
+    summary = _aggregate(frames)
+    settings = {"model": model_name, "method": method, "seed": seed, "camera": camera, "size": list(size),
+                "num": int(num)}
+    summary["settings"] = settings
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    atomic_write_text(out / "report.md", _report(summary, settings))
+    return summary

@@ -1,0 +1,1 @@
+"""The papers' tables and figures as reproducible experiments (one module per experiment)."""

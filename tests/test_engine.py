@@ -1,0 +1,243 @@
+"""Engine: config parsing and errors, schedule, sampler, augmentation, train -> evaluate, exact resume."""
+
+from __future__ import annotations
+
+import json
+import textwrap
+
+import numpy as np
+import pytest
+import torch
+
+from pomona.data.sample import Instances, Sample
+from pomona.data.transforms import TrainAugmentation, color_jitter, hflip, rescale
+from pomona.engine.config import DEFAULTS, apply_overrides, dump_config, load_config
+from pomona.engine.data import ShardedBatchSampler, sample_to_tensors
+from pomona.engine.train import lr_factor, train
+from pomona.errors import ConfigError
+
+from test_engine_tiny_model import tiny_circles  # noqa: F401  (registers the test models)
+
+
+# ----------------------------------------------------------------------------- config
+
+def _write(path, text):
+    path.write_text(textwrap.dedent(text))
+    return path
+
+
+def test_base_inheritance_and_dotted_overrides(tmp_path):
+    _write(tmp_path / "base.yaml", """
+        model: {name: test_tiny_segmenter, kwargs: {width: 4}}
+        solver: {base_lr: 0.02, milestones: [3, 6]}
+    """)
+    child = _write(tmp_path / "child.yaml", """
+        _base_: base.yaml
+        solver: {epochs: 8}
+        augment: {brightness: 0.1}
+    """)
+    cfg = load_config(child, ["solver.base_lr=0.005", "solver.milestones=[2,4]", "model.kwargs.width=6",
+                              "solver.amp=bf16", "data.train.limit=10", "solver.clip_grad_norm=null"])
+    assert cfg["solver"]["base_lr"] == 0.005 and cfg["solver"]["milestones"] == [2, 4]
+    assert cfg["solver"]["epochs"] == 8 and cfg["solver"]["momentum"] == DEFAULTS["solver"]["momentum"]
+    assert cfg["model"]["kwargs"] == {"width": 6} and cfg["augment"]["brightness"] == 0.1
+    assert cfg["solver"]["amp"] == "bf16" and cfg["data"]["train"]["limit"] == 10
+    # The dump reloads to the same config.
+    again = _write(tmp_path / "dumped.yaml", dump_config(cfg))
+    assert load_config(again) == cfg
+
+
+def test_defaults_are_the_papers_table_1_schedule():
+    s = load_config(None)["solver"]
+    assert (s["base_lr"], s["momentum"], s["weight_decay"], s["batch_size"], s["epochs"]) == (0.01, 0.9, 1e-4, 4, 40)
+    assert s["milestones"] == [16, 32] and s["gamma"] == 0.1 and s["warmup_iters"] > 0
+
+
+@pytest.mark.parametrize("override, fragment", [
+    ("solver.lr=0.1", "unknown key 'solver.lr'"),
+    ("solver.base_lr=fast", "solver.base_lr must be"),
+    ("solver.epochs=2.5", "solver.epochs must be int"),
+    ("solver.amp=fp8", "solver.amp must be one of"),
+    ("solver.milestones=[5,3]", "solver.milestones must be increasing"),
+    ("augment.scale_range=[1.2,0.8]", "augment.scale_range"),
+    ("data.train.source=folder", "data.train.path is required"),
+    ("train.progress=3", "train.progress must be bool"),
+    ("nokey", "not of the form key=value"),
+    ("model.name.x=1", "unknown key 'model.name.x'"),
+])
+def test_bad_overrides_name_the_key(override, fragment):
+    with pytest.raises(ConfigError) as info:
+        load_config(None, [override])
+    assert fragment in str(info.value)
+
+
+def test_bad_files_name_the_file(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        load_config(tmp_path / "missing.yaml")
+    bad = _write(tmp_path / "bad.yaml", "solver: [1, 2\n")
+    with pytest.raises(ConfigError, match="bad.yaml: not valid YAML"):
+        load_config(bad)
+    typo = _write(tmp_path / "typo.yaml", "solver: {base_lrr: 0.1}\n")
+    with pytest.raises(ConfigError, match=r"typo.yaml: unknown key 'solver.base_lrr' \(did you mean 'base_lr'\?\)"):
+        load_config(typo)
+    _write(tmp_path / "a.yaml", "_base_: b.yaml\n")
+    _write(tmp_path / "b.yaml", "_base_: a.yaml\n")
+    with pytest.raises(ConfigError, match="cycle"):
+        load_config(tmp_path / "a.yaml")
+
+
+def test_override_values_are_parsed_as_yaml():
+    cfg = apply_overrides({}, ["model.kwargs.sizes=[1, 2]", "model.kwargs.flag=true", "model.kwargs.name=abc",
+                               "seed=7"])
+    assert cfg == {"model": {"kwargs": {"sizes": [1, 2], "flag": True, "name": "abc"}}, "seed": 7}
+
+
+# ----------------------------------------------------------------------------- schedule and data
+
+def test_lr_factor_warmup_and_milestones():
+    solver = {"warmup_iters": 10, "warmup_factor": 0.1, "milestones": [2, 4], "gamma": 0.1}
+    assert lr_factor(0, 5, solver) == pytest.approx(0.1)
+    assert lr_factor(5, 5, solver) == pytest.approx(0.1 + 0.9 * 0.5)
+    assert lr_factor(9, 5, solver) == pytest.approx(0.1 + 0.9 * 0.9)
+    assert lr_factor(10, 5, solver) == pytest.approx(0.1)  # warmup over; epoch 2 (after 2 epochs) is decayed
+    solver["warmup_iters"] = 0
+    assert lr_factor(9, 5, solver) == 1.0 and lr_factor(10, 5, solver) == pytest.approx(0.1)
+    assert lr_factor(19, 5, solver) == pytest.approx(0.1) and lr_factor(20, 5, solver) == pytest.approx(0.01)
+
+
+def test_sharded_batches_cover_the_global_batches_and_resume():
+    single = ShardedBatchSampler(11, 4, seed=3)
+    single.set_epoch(2)
+    full = list(single)
+    assert len(full) == 2 and all(len(b) == 4 for b in full)
+    shards = []
+    for rank in range(2):
+        s = ShardedBatchSampler(11, 4, rank=rank, world_size=2, seed=3)
+        s.set_epoch(2)
+        shards.append(list(s))
+    for i, batch in enumerate(full):
+        assert sorted(shards[0][i] + shards[1][i]) == sorted(batch)
+    single.set_epoch(2, start_iter=1)
+    assert list(single) == full[1:]
+    other = ShardedBatchSampler(11, 4, seed=3)
+    other.set_epoch(3)
+    assert list(other) != full
+    with pytest.raises(ConfigError, match="not divisible"):
+        ShardedBatchSampler(11, 3, world_size=2)
+
+
+def _sample_with_mask():
+    mask = np.zeros((1, 20, 30), bool)
+    mask[0, 5:9, 2:12] = True
+    image = np.random.default_rng(0).integers(0, 255, (20, 30, 3)).astype(np.uint8)
+    return Sample(image, Instances(np.array([[2, 5, 12, 9]], np.float32), np.zeros(1, np.int64), mask))
+
+
+def test_flip_rescale_and_jitter():
+    sample = _sample_with_mask()
+    flipped = hflip(sample)
+    assert flipped.instances.boxes.tolist() == [[18, 5, 28, 9]]
+    assert flipped.instances.masks[0, 5:9, 18:28].all() and flipped.instances.masks.sum() == 40
+    assert np.array_equal(hflip(flipped).image, sample.image)
+    big = rescale(sample, 2.0)
+    assert big.image.shape == (40, 60, 3) and big.instances.boxes.tolist() == [[4, 10, 24, 18]]
+    assert big.instances.masks.sum() == 160
+    tiny = rescale(sample, 0.01)  # the object vanishes and is dropped, not kept with an empty mask
+    assert len(tiny.instances) == 0
+    rng = np.random.default_rng(0)
+    assert color_jitter(sample.image, rng) is sample.image
+    jittered = color_jitter(sample.image, np.random.default_rng(0), 0.3, 0.3, 0.3, 0.1)
+    assert jittered.shape == sample.image.shape and jittered.dtype == np.uint8
+    assert not np.array_equal(jittered, sample.image)
+
+
+def test_augmentation_is_a_function_of_the_generator():
+    aug = TrainAugmentation(0.5, (0.7, 1.3), 0.2, 0.2, 0.2, 0.05)
+    sample = _sample_with_mask()
+    a = aug(sample, np.random.default_rng([1, 2, 3]))
+    b = aug(sample, np.random.default_rng([1, 2, 3]))
+    assert np.array_equal(a.image, b.image) and np.array_equal(a.instances.masks, b.instances.masks)
+    outs = {aug(sample, np.random.default_rng(k)).image.shape for k in range(12)}
+    assert len(outs) > 1  # scale jitter changes the size
+
+
+def test_sample_to_tensors_follows_the_contract():
+    image, target = sample_to_tensors(_sample_with_mask())
+    assert image.shape == (3, 20, 30) and image.dtype == torch.float32 and float(image.max()) <= 1.0
+    assert target["labels"].tolist() == [1] and target["masks"].dtype == torch.uint8
+    assert target["boxes"].dtype == torch.float32 and target["boxes"].shape == (1, 4)
+
+
+# ----------------------------------------------------------------------------- train / evaluate / resume
+
+def _tiny_config(tmp_path, *extra):
+    return load_config(None, [
+        "model.name=test_tiny_segmenter", "imports=[test_engine_tiny_model]", f"output_dir={tmp_path}",
+        "data.train.source=factory", "data.train.factory=test_engine_tiny_model:tiny_circles",
+        "data.train.kwargs={num_images: 8}", "solver.batch_size=2", "solver.epochs=2", "solver.milestones=[1]",
+        "solver.warmup_iters=3", "solver.base_lr=0.05", "augment.scale_range=[0.9,1.1]", "augment.brightness=0.1",
+        "train.progress=false", "train.log_every=1", "train.evaluate=false", *extra,
+    ])
+
+
+def _weights(path):
+    return torch.load(path, weights_only=True)["model"]
+
+
+def test_tiny_training_run_then_evaluation(tmp_path):
+    cfg = _tiny_config(tmp_path, "train.evaluate=true", "data.val.source=factory",
+                       "data.val.factory=test_engine_tiny_model:tiny_circles", "data.val.kwargs={num_images: 3, seed: 9}",
+                       "eval.max_overlays=1")
+    result = train(cfg)
+    assert result["iteration"] == result["total_iterations"] == 8 and not result["stopped_early"]
+    records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in records] == list(range(1, 9))
+    assert records[0]["lr"] == pytest.approx(0.05 * 0.001)  # warmup starts at warmup_factor
+    assert records[-1]["lr"] == pytest.approx(0.005)  # after the milestone at epoch 1
+    assert (tmp_path / "metrics.csv").read_text().splitlines()[0].startswith("iteration,epoch,lr")
+    metrics = result["metrics"]
+    assert metrics["num_images"] == 3 and metrics["segm"] is not None and 0.0 <= metrics["segm"]["AP"] <= 1.0
+    assert (tmp_path / "eval" / "metrics.json").is_file() and (tmp_path / "eval" / "pr_curve.png").is_file()
+    loaded = torch.load(tmp_path / "checkpoint_last.pt", weights_only=True)
+    assert loaded["epoch"] == 2 and loaded["iteration"] == 8 and loaded["config"]["solver"]["epochs"] == 2
+
+
+@pytest.mark.parametrize("stop_at", [3, 4])  # mid-epoch and exactly at the epoch boundary
+def test_interrupted_and_resumed_run_equals_an_uninterrupted_one(tmp_path, stop_at):
+    extra = ["model.kwargs={dropout: 0.2}", "solver.clip_grad_norm=1.0"]  # dropout: the torch RNG must resume too
+    full = train(_tiny_config(tmp_path / "full", *extra))
+    first = train(_tiny_config(tmp_path / "cut", *extra, f"train.stop_after_iters={stop_at}"))
+    assert first["stopped_early"] and first["iteration"] == stop_at
+    resumed = train(_tiny_config(tmp_path / "cut", *extra), resume=True)
+    assert resumed["iteration"] == full["iteration"] == 8
+    w_full, w_cut = _weights(tmp_path / "full" / "checkpoint_last.pt"), _weights(tmp_path / "cut" / "checkpoint_last.pt")
+    for key in w_full:
+        assert torch.equal(w_full[key], w_cut[key]), key
+    # The logs of the resumed run read as one run.
+    its = [json.loads(line)["iteration"] for line in (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()]
+    assert its == list(range(1, 9))
+
+
+def test_resume_without_checkpoint_and_with_another_model_fail_clearly(tmp_path):
+    from pomona.errors import CheckpointError
+
+    with pytest.raises(CheckpointError, match="no checkpoint to resume from"):
+        train(_tiny_config(tmp_path), resume=True)
+    train(_tiny_config(tmp_path, "train.stop_after_iters=1"))
+    with pytest.raises(CheckpointError, match="weights do not fit"):
+        train(_tiny_config(tmp_path, "model.kwargs={width: 4}"), resume=True)
+
+
+def test_mask_rcnn_trains_and_evaluates_through_the_engine(tmp_path):
+    torch.set_num_threads(2)
+    cfg = load_config(None, [
+        "model.name=test_tiny_maskrcnn", "imports=[test_engine_tiny_model]", f"output_dir={tmp_path}",
+        "data.train.source=factory", "data.train.factory=test_engine_tiny_model:tiny_circles",
+        "data.train.kwargs={num_images: 2, height: 40, width: 48}", "solver.batch_size=2", "solver.epochs=1",
+        "solver.warmup_iters=1", "train.progress=false", "data.val.source=factory",
+        "data.val.factory=test_engine_tiny_model:tiny_circles", "data.val.kwargs={num_images: 1, height: 40, width: 48}",
+        "eval.flops=false", "eval.max_overlays=0",
+    ])
+    result = train(cfg)
+    assert set(result["last_losses"]) >= {"loss_classifier", "loss_mask", "loss_objectness", "loss"}
+    assert result["metrics"]["segm"] is not None and result["metrics"]["params"] > 1e6
