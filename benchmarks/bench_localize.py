@@ -24,6 +24,7 @@ import numpy as np
 from pomona.camera import Intrinsics
 from pomona.data.frame import RGBDFrame
 from pomona.localize import LocalizeConfig, localize
+from pomona.ops.masks import masks_to_boxes
 
 
 def sphere_scene(num: int, seed: int, intr: Intrinsics):
@@ -51,14 +52,16 @@ def sphere_scene(num: int, seed: int, intr: Intrinsics):
     return RGBDFrame(rgb, depth.astype(np.float32), intr), masks, owner
 
 
-def median_ms(fn, repeats: int) -> float:
+def median_ms(fn, repeats: int):
+    """Median wall and thread-CPU milliseconds (CPU time is steadier on a shared, loaded machine)."""
     fn()  # warm-up
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.thread_time()
         fn()
-        times.append(time.perf_counter() - start)
-    return 1e3 * float(np.median(times))
+        wall.append(time.perf_counter() - start)
+        cpu.append(time.thread_time() - start_cpu)
+    return 1e3 * float(np.median(wall)), 1e3 * float(np.median(cpu))
 
 
 def naive_circles(masks: np.ndarray) -> None:
@@ -91,15 +94,20 @@ def main() -> None:
     }
     pickable = {name: sum(a.pickable for a in localize(masks, frame, config=cfg)) for name, cfg in variants.items()}
     times = {name: median_ms(lambda cfg=cfg: localize(masks, frame, config=cfg), args.repeats) for name, cfg in variants.items()}
-    print(f"{args.apples} masks at {intr.width}x{intr.height}, median of {args.repeats} repeats")
-    for name, ms in peers.items():
-        print(f"  peer  {name:34s} {ms:8.3f} ms")
-    naive = peers["naive per-mask circles"]
-    contours = peers["findContours(label image)"]
-    for name, ms in times.items():
+    boxes = masks_to_boxes(masks)  # as a model delivers them: no scan of each full-frame mask
+    for name in ("paper", "robust"):
+        cfg = variants[name]
+        times[f"{name}, with the model's boxes"] = median_ms(lambda cfg=cfg: localize(masks, frame, config=cfg, boxes=boxes), args.repeats)
+        pickable[f"{name}, with the model's boxes"] = pickable[name]
+    print(f"{args.apples} masks at {intr.width}x{intr.height}, median of {args.repeats} repeats: wall ms (thread CPU ms)")
+    for name, (ms, cpu) in peers.items():
+        print(f"  peer   {name:38s} {ms:8.3f} ({cpu:7.3f})")
+    naive = peers["naive per-mask circles"][1]
+    contours = peers["findContours(label image)"][1]
+    for name, (ms, cpu) in times.items():
         print(
-            f"  pomona {name:33s} {ms:8.3f} ms  ({ms / naive:5.2f}x naive circles, {ms / contours:6.1f}x one "
-            f"findContours; {pickable[name]} pickable)"
+            f"  pomona {name:38s} {ms:8.3f} ({cpu:7.3f})  CPU {cpu / naive:5.2f}x naive circles, "
+            f"{cpu / contours:6.1f}x one findContours; {pickable[name]} pickable"
         )
 
 

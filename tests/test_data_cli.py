@@ -38,6 +38,7 @@ def small_coco(tmp_path):
 
 
 def run_cli(capsys, *argv):
+    capsys.readouterr()  # drop what came before (pycocotools prints while loading)
     code = main(list(argv))
     out, err = capsys.readouterr()
     return code, out, err
@@ -75,7 +76,7 @@ def test_data_info_json_matches_independent_computation(small_coco, capsys, tmp_
 
 def test_data_info_text_and_box_to_mask(small_coco, capsys):
     code, out, _ = run_cli(capsys, "data", "info", str(small_coco), "--box-to-mask", "ellipse")
-    assert code == 0 and "DERIVED from boxes (ellipse)" in out and "apple: 6, pear: 3" in out
+    assert code == 0 and "DERIVED from boxes (ellipse)" in out and "apple: 5, pear: 3" in out
 
 
 def test_data_convert_writes_coco_and_says_masks_are_derived(small_coco, capsys, tmp_path):
@@ -91,6 +92,10 @@ def test_data_convert_writes_coco_and_says_masks_are_derived(small_coco, capsys,
         ys, xs = np.nonzero(mask)
         assert xs.min() >= x and xs.max() < x + w and ys.min() >= y and ys.max() < y + h
         assert mask.sum() == pytest.approx(math.pi / 4 * w * h, rel=0.25, abs=4)  # tiny boxes are coarse
+    from pomona.data.formats import load_dataset
+
+    back = load_dataset(out_json)  # file names are relative to the output's folder: loads in place
+    assert back.masks_derived == "ellipse" and np.array_equal(back[0].image, load_dataset(small_coco)[0].image)
     code, out, _ = run_cli(capsys, "data", "convert", str(small_coco), str(tmp_path / "plain.json"), "--json")
     result = json.loads(out)
     assert code == 0 and result["masks"] == "none" and result["annotations"] == 8 and result["images"] == 3

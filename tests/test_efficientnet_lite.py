@@ -281,3 +281,38 @@ def test_faster_rcnn_lite0_fpn_starts_from_the_installed_imagenet_weights():
     model = build_model("faster_rcnn_lite0_fpn")
     state = torch.load(path, map_location="cpu", weights_only=True)
     torch.testing.assert_close(model.backbone.body.body[3][1].block[1][0].weight, state["_blocks.4._depthwise_conv.weight"])
+
+
+@pytest.mark.parametrize("name", ["solov2_lite0_att", "solov2_lite2_att"])
+def test_solov2_lite_att_builds_with_att_blocks_and_the_lite_normalisation(name):
+    from pomona.models import build_model, list_models
+    from pomona.models.attention import AttBlock
+
+    assert name in list_models()
+    model = build_model(name, pretrained=False)
+    att_places = {n.split(".")[1] for n, m in model.named_modules() if isinstance(m, AttBlock)}
+    assert att_places == {"mask_branch", "head"}  # the paper's Att-Blocks in both branches
+    assert list(model.transform.image_mean) == [0.5] * 3 and list(model.transform.image_std) == [0.5] * 3
+    lite = "efficientnet_lite2" if "lite2" in name else "efficientnet_lite0"
+    expected = build_backbone(lite, pretrained=False).output_shape()
+    assert model.network.backbone.output_shape() == expected
+
+
+def test_solov2_lite0_att_trains_and_predicts_on_a_small_image():
+    from pomona.models import build_model
+
+    torch.manual_seed(0)
+    model = build_model("solov2_lite0_att", pretrained=False, min_size=128, max_size=160)
+    image = torch.rand(3, 120, 160)
+    mask = torch.zeros(1, 120, 160, dtype=torch.uint8)
+    mask[0, 30:70, 40:90] = 1
+    target = {"boxes": torch.tensor([[40.0, 30.0, 90.0, 70.0]]), "labels": torch.tensor([1]), "masks": mask}
+    model.train()
+    losses = model([image], [target])
+    total = sum(losses.values())
+    assert torch.isfinite(total)
+    total.backward()
+    model.eval()
+    with torch.no_grad():
+        (out,) = model([image])
+    assert out["masks"].shape[1:] == (1, 120, 160) and out["boxes"].shape[1:] == (4,)

@@ -19,6 +19,15 @@ from pomona.errors import ConfigError
 from test_engine_tiny_model import tiny_circles  # noqa: F401  (registers the test models)
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # 2 shared cores: two intra-op threads per process oversubscribe them and run far slower.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 # ----------------------------------------------------------------------------- config
 
 def _write(path, text):
@@ -228,16 +237,58 @@ def test_resume_without_checkpoint_and_with_another_model_fail_clearly(tmp_path)
         train(_tiny_config(tmp_path, "model.kwargs={width: 4}"), resume=True)
 
 
-def test_mask_rcnn_trains_and_evaluates_through_the_engine(tmp_path):
-    torch.set_num_threads(2)
+@pytest.mark.parametrize("model, kwargs", [
+    ("solov2_r18_lite", "{min_size: 64, max_size: 96}"),
+    ("test_tiny_maskrcnn", "{min_size: 64, max_size: 96}"),
+])
+def test_real_models_train_on_streamed_synthetic_scenes_and_evaluate(tmp_path, model, kwargs):
+    pytest.importorskip("pomona.data.synthetic")
     cfg = load_config(None, [
-        "model.name=test_tiny_maskrcnn", "imports=[test_engine_tiny_model]", f"output_dir={tmp_path}",
-        "data.train.source=factory", "data.train.factory=test_engine_tiny_model:tiny_circles",
-        "data.train.kwargs={num_images: 2, height: 40, width: 48}", "solver.batch_size=2", "solver.epochs=1",
-        "solver.warmup_iters=1", "train.progress=false", "data.val.source=factory",
-        "data.val.factory=test_engine_tiny_model:tiny_circles", "data.val.kwargs={num_images: 1, height: 40, width: 48}",
-        "eval.flops=false", "eval.max_overlays=0",
+        f"model.name={model}", f"model.kwargs={kwargs}", "imports=[test_engine_tiny_model]", f"output_dir={tmp_path}",
+        "data.train.source=synthetic", "data.train.kwargs={num: 2, seed: 0, size: [96, 72]}",
+        "data.val.source=synthetic", "data.val.kwargs={num: 1, seed: 50, size: [96, 72]}",
+        "solver.batch_size=2", "solver.epochs=1", "solver.warmup_iters=1", "solver.clip_grad_norm=10",
+        "train.progress=false", "eval.max_overlays=1",
     ])
     result = train(cfg)
-    assert set(result["last_losses"]) >= {"loss_classifier", "loss_mask", "loss_objectness", "loss"}
-    assert result["metrics"]["segm"] is not None and result["metrics"]["params"] > 1e6
+    assert result["iteration"] == 1 and np.isfinite(result["last_losses"]["loss"])
+    metrics = result["metrics"]
+    assert metrics["segm"] is not None and metrics["num_gt"] > 0 and metrics["flops"]["gflops"] > 0
+    assert metrics["timing"]["postprocess_ms_per_image"] is None or metrics["timing"]["postprocess_ms_per_image"] > 0
+    assert (tmp_path / "eval" / "overlays").is_dir()
+
+
+def test_every_config_in_the_repo_is_valid():
+    from pathlib import Path
+
+    from pomona.models import list_models
+
+    configs = sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.yaml"))
+    assert len(configs) >= 5
+    known = set(list_models())
+    for path in configs:
+        cfg = load_config(path, ["data.train.path=train.json", "data.val.path=val.json"])
+        assert cfg["model"]["name"] in known, path.name
+    base = load_config(configs[0].parent / "base.yaml", ["data.train.path=a", "data.val.path=b"])["solver"]
+    assert (base["base_lr"], base["batch_size"], base["epochs"], base["milestones"]) == (0.01, 4, 40, [16, 32])
+
+
+def test_cli_train_then_val(tmp_path, capsys):
+    from pomona.cli import main
+
+    config = tmp_path / "tiny.yaml"
+    config.write_text(dump_config(_tiny_config(tmp_path / "run")))
+    assert main(["train", str(config), "solver.epochs=1", "--out", str(tmp_path / "run"), "--json"]) == 0
+    trained = json.loads(capsys.readouterr().out)
+    assert trained["iteration"] == 4 and trained["output_dir"] == str(tmp_path / "run")
+    ckpt = tmp_path / "run" / "checkpoint_last.pt"
+    code = main(["val", str(ckpt), "data.val.source=factory", "data.val.factory=test_engine_tiny_model:tiny_circles",
+                 "data.val.kwargs={num_images: 2, seed: 4}", "--out", str(tmp_path / "val"), "--json"])
+    assert code == 0
+    metrics = json.loads(capsys.readouterr().out)
+    assert metrics["num_images"] == 2 and {"segm", "bbox", "paper", "timing", "flops"} <= set(metrics)
+    assert (tmp_path / "val" / "predictions.json").is_file()
+    assert main(["train", str(config), "solver.lrr=1"]) == 2
+    assert "unknown key 'solver.lrr'" in capsys.readouterr().err
+    assert main(["val", str(tmp_path / "none.pt")]) == 2
+    assert "none.pt: checkpoint file not found" in capsys.readouterr().err

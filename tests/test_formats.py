@@ -12,7 +12,7 @@ import pytest
 from pycocotools import mask as mask_utils
 from pycocotools.coco import COCO
 
-from pomona.data.formats import CLIP_TOLERANCE_PX, detect_format, load_dataset, write_coco
+from pomona.data.formats import CLIP_TOLERANCE_PX, decode_attribute_mask, detect_format, load_dataset, write_coco
 from pomona.data.sample import Instances, Sample
 from pomona.errors import (
     AnnotationError,
@@ -164,6 +164,10 @@ def test_coco_boxes_only_and_write_with_attributes_and_depth(tmp_path):
     assert np.array_equal(mask_utils.decode({"size": ann["segmentation"]["size"],
                                              "counts": ann["segmentation"]["counts"].encode()}), disk(6, 7, 5))
     assert ann["area"] == int(disk(6, 7, 5).sum())
+    back = load_dataset(tmp_path / "o.json")[0].instances.attributes[0]
+    assert np.array_equal(decode_attribute_mask(back["amodal_segmentation"], H, W), amodal)
+    with pytest.raises(AnnotationError, match="runs add up"):
+        decode_attribute_mask({"size": [H, W], "counts": [3]}, H, W)
     assert img["depth_file"] == "a_depth.png" and img["intrinsics"]["fx"] == 50.0
 
 
@@ -486,6 +490,165 @@ def test_error_unknown_format_and_path(tmp_path):
     (tmp_path / "j.json").write_text("[1, 2]")
     with pytest.raises(AnnotationError, match="neither COCO"):
         load_dataset(tmp_path / "j.json")
+    with pytest.raises(DataError, match="unknown dataset format 'csv'"):
+        load_dataset(_coco(tmp_path), "csv")
+    assert load_dataset(_coco(tmp_path), "COCO").format == "coco"
     with pytest.raises(DataError, match="box-to-mask"):
         load_dataset(_coco(tmp_path), box_to_mask="square")
     assert issubclass(AnnotationError, PomonaError)
+
+
+def test_coco_image_without_size_reads_the_header(tmp_path):
+    path = _coco(tmp_path, images=[{"id": 1, "file_name": "a.png"}])
+    ds = load_dataset(path)
+    assert (ds.records[0]["width"], ds.records[0]["height"]) == (W, H)
+    with pytest.raises(ImageReadError, match=r"gone\.png: image file not found"):
+        load_dataset(_coco(tmp_path, images=[{"id": 1, "file_name": "gone.png"}]))
+
+
+def test_dataset_pickles_for_dataloader_workers(tmp_path):
+    import pickle
+
+    ds = load_dataset(coco_fixture(tmp_path), box_to_mask="ellipse")
+    again = pickle.loads(pickle.dumps(ds))
+    assert np.array_equal(again[1].instances.masks, ds[1].instances.masks)
+
+
+def _labelme(tmp_path: Path, shapes, **extra) -> Path:
+    write_png(tmp_path / "a.png", rgb_image())
+    doc = {"shapes": shapes, "imagePath": "a.png", "imageHeight": H, "imageWidth": W, **extra}
+    (tmp_path / "l.json").write_text(json.dumps(doc))
+    return tmp_path / "l.json"
+
+
+def test_errors_labelme(tmp_path):
+    with pytest.raises(AnnotationError, match=r"l\.json: shape #0 \(apple, polygon\) has 2 points"):
+        load_dataset(_labelme(tmp_path, [{"label": "apple", "points": [[1, 1], [2, 2]], "shape_type": "polygon"}]))
+    with pytest.raises(AnnotationError, match="unsupported shape type 'mask'"):
+        load_dataset(_labelme(tmp_path, [{"label": "apple", "points": [[1, 1]], "shape_type": "mask"}]))
+    with pytest.raises(AnnotationError, match="has points outside the 64x48 image"):
+        load_dataset(_labelme(tmp_path, [{"label": "a", "points": [[1, 1], [90, 2], [5, 9]], "shape_type": "polygon"}]))
+    with pytest.raises(AnnotationError, match="unknown category 'apple'"):
+        load_dataset(_labelme(tmp_path, [{"label": "apple", "points": [[1, 1], [9, 2], [5, 9]]}]), categories=["pear"])
+    with pytest.raises(AnnotationError, match="neither imagePath nor imageData"):
+        load_dataset(_labelme(tmp_path, [], imagePath=None))
+
+
+def test_errors_voc_yolo_label_png(tmp_path):
+    (tmp_path / "v").mkdir()
+    (tmp_path / "v" / "a.xml").write_text("<annotation><size><width>9</width><height>9</height></size>"
+                                          "<object><bndbox><xmin>1</xmin></bndbox></object></annotation>")
+    with pytest.raises(AnnotationError, match=r"a\.xml: object #0 has no <name>"):
+        load_dataset(tmp_path / "v" / "a.xml")
+    (tmp_path / "v" / "a.xml").write_text("<annotation><size><width>9</width><height>9</height></size>"
+                                          "<object><name>a</name><bndbox><xmin>1</xmin><ymin>x</ymin>"
+                                          "<xmax>3</xmax><ymax>3</ymax></bndbox></object></annotation>")
+    with pytest.raises(AnnotationError, match=r"<ymin> must be a number, got 'x'"):
+        load_dataset(tmp_path / "v" / "a.xml")
+    y = tmp_path / "y"
+    write_png(y / "images" / "a.png", rgb_image())
+    (y / "labels").mkdir()
+    for line, message in [("0 0.5 0.5 0.1", "expected 'cls cx cy w h'"), ("0 0.5 0.5 1.5 0.2", "outside"),
+                          ("x 0.5 0.5 0.1 0.1", "class id must be a number"), ("-1 0.5 0.5 0.1 0.1", "negative")]:
+        (y / "labels" / "a.txt").write_text("0 0.5 0.5 0.1 0.1\n" + line + "\n")
+        with pytest.raises(AnnotationError, match=r"a\.txt: line 2") as info:
+            load_dataset(y)
+        assert message in str(info.value)
+    lp = tmp_path / "lp"
+    write_png(lp / "images" / "a.png", rgb_image(h=20, w=20))
+    labels = np.zeros((H, W), np.uint8)
+    labels[2:5, 2:5] = 1
+    write_png(lp / "masks" / "a.png", labels)
+    with pytest.raises(SizeMismatchError, match="image is 20x20 but the annotations say 64x48"):
+        load_dataset(lp)[0]
+
+
+def test_errors_depth_and_intrinsics_size(tmp_path):
+    write_png(tmp_path / "d.png", np.full((10, 10), 1000, np.uint16))
+    intr = {"width": 32, "height": 24, "fx": 50.0, "fy": 50.0, "cx": 16.0, "cy": 12.0}
+    ds = load_dataset(_coco(tmp_path, images=[{"id": 1, "file_name": "a.png", "width": W, "height": H,
+                                               "depth_file": "d.png"}]))
+    with pytest.raises(SizeMismatchError, match=r"d\.png: depth is 10x10 but the image is 64x48"):
+        ds[0]
+    ds = load_dataset(_coco(tmp_path, images=[{"id": 1, "file_name": "a.png", "width": W, "height": H,
+                                               "intrinsics": intr}]))
+    with pytest.raises(SizeMismatchError, match="intrinsics are for 32x24 but the image is 64x48"):
+        ds[0]
+    with pytest.raises(PomonaError, match="fx"):
+        load_dataset(_coco(tmp_path, images=[{"id": 1, "file_name": "a.png", "width": W, "height": H,
+                                              "intrinsics": dict(intr, fx=-1)}]))
+
+
+@pytest.mark.parametrize("kind", ["labelme", "yolo", "label_png"])
+def test_mask_readers_convert_to_coco_losslessly(tmp_path, kind):
+    """Any reader -> write_coco -> COCO reader gives the same boxes, labels and masks."""
+    if kind == "labelme":
+        src = _labelme(tmp_path, [
+            {"label": "apple", "points": [[5, 5], [25, 5], [25, 20], [8, 22]], "shape_type": "polygon"},
+            {"label": "leaf", "points": [[40, 20], [40, 29]], "shape_type": "circle"}])
+    elif kind == "yolo":
+        write_png(tmp_path / "images" / "a.png", rgb_image())
+        (tmp_path / "labels").mkdir()
+        (tmp_path / "labels" / "a.txt").write_text("0 0.1 0.1 0.5 0.1 0.4 0.6\n1 0.6 0.6 0.9 0.7 0.7 0.95 0.65 0.8\n")
+        (tmp_path / "classes.txt").write_text("apple\nleaf\n")
+        src = tmp_path
+    else:
+        labels = np.zeros((H, W), np.uint8)
+        labels[5:15, 10:20] = 3
+        labels[20:40, 30:35] = 9
+        write_png(tmp_path / "images" / "a.png", rgb_image())
+        write_png(tmp_path / "masks" / "a.png", labels)
+        src = tmp_path
+    ds = load_dataset(src)
+    assert ds.has_masks and ds.format == kind
+    write_coco(ds, tmp_path / "out" / "c.json", categories=ds.categories, image_dir=tmp_path / "out")
+    back = load_dataset(tmp_path / "out" / "c.json")  # file names relative to the output folder
+    a, b = ds[0].instances, back[0].instances
+    np.testing.assert_allclose(a.boxes, b.boxes, atol=1e-4)
+    assert a.labels.tolist() == b.labels.tolist() and back.categories == ds.categories
+    assert np.array_equal(a.masks, b.masks)
+
+
+def test_write_images_never_touches_the_source_files(tmp_path):
+    src = coco_fixture(tmp_path)
+    before = {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in (tmp_path / "images").iterdir()}
+    ds = load_dataset(src)
+    write_coco(ds, tmp_path / "images" / "same.json", categories=ds.categories, write_images=True)
+    after = {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in before}
+    assert before == after  # the images were already there: not re-encoded
+    sample = ds[0]
+    sample.file_name = "../../escape.png"
+    sample.meta.pop("image_path")
+    write_coco([sample], tmp_path / "out" / "o.json", categories=ds.categories, write_images=True)
+    assert (tmp_path / "out" / "escape.png").is_file() and not (tmp_path.parent / "escape.png").exists()
+    assert json.loads((tmp_path / "out" / "o.json").read_text())["images"][0]["file_name"] == "escape.png"
+
+
+def test_rle_counts_total_agrees_with_pycocotools_and_ellipse_masks_are_inscribed():
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from pomona.ops.masks import ellipse_masks_from_boxes, mask_to_rle, rle_counts_total
+
+    @settings(max_examples=60, deadline=None)
+    @given(h=st.integers(1, 40), w=st.integers(1, 40), density=st.floats(0, 1), seed=st.integers(0, 2**31))
+    def rle_total(h, w, density, seed):
+        mask = np.random.default_rng(seed).random((h, w)) < density
+        rle = mask_to_rle(mask)
+        assert rle_counts_total(rle["counts"]) == h * w
+        assert mask_utils.area({"size": rle["size"], "counts": rle["counts"].encode()}) == mask.sum()
+
+    @settings(max_examples=60, deadline=None)
+    @given(x=st.floats(0, 50), y=st.floats(0, 50), w=st.floats(0, 60), h=st.floats(0, 60))
+    def ellipse(x, y, w, h):
+        mask = ellipse_masks_from_boxes(np.array([[x, y, x + w, y + h]]), 80, 90)[0]
+        if mask.any():
+            x1, y1, x2, y2 = masks_to_boxes(mask[None])[0]
+            assert x1 >= np.floor(x) and y1 >= np.floor(y) and x2 <= np.ceil(x + w) and y2 <= np.ceil(y + h)
+        if w >= 8 and h >= 8 and x + w <= 90 and y + h <= 80:
+            assert abs(mask.sum() - np.pi / 4 * w * h) <= 0.1 * np.pi / 4 * w * h + 2 * (w + h) ** 0.5 * 2
+
+    rle_total()
+    ellipse()
+    with pytest.raises(ValueError):
+        rle_counts_total("\x01\x02")

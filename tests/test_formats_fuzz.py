@@ -27,13 +27,14 @@ SETTINGS = settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=
 
 def exercise(path: Path, fmt: str, out_dir: Path, **kwargs) -> None:
     """Open, decode up to two samples, compute info and write COCO; only our errors may escape."""
-    try:
-        ds = load_dataset(path, fmt, **kwargs)
-        samples = [ds[i] for i in range(min(2, len(ds)))]
-        dataset_info(ds)
-        write_coco(samples, out_dir / "fuzz_out.json", categories=ds.categories)
-    except PomonaError:
-        pass
+    for given_format in (fmt, None):  # the named reader, then format detection
+        try:
+            ds = load_dataset(path, given_format, **kwargs)
+            samples = [ds[i] for i in range(min(2, len(ds)))]
+            dataset_info(ds)
+            write_coco(samples, out_dir / "fuzz_out.json", categories=ds.categories)
+        except PomonaError:
+            pass
 
 
 # ----------------------------------------------------------------------------- mutations

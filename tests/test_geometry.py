@@ -165,3 +165,13 @@ def test_cone_sphere_fit_from_silhouette_and_noisy_depth():
         fit = fit_sphere_in_cone(pts, centre / distance, math.asin(radius / distance))
         assert np.linalg.norm(fit.centre - centre) < 0.002 and abs(fit.radius - radius) < 0.0002
     assert fit_sphere_in_cone(np.array([[1.0, 0.0, 0.0]]), np.array([0.0, 0.0, 1.0]), 0.01) is None
+
+
+def test_disc_pixel_count_matches_rasterised_disc():
+    from pomona.ops.geometry import disc_pixel_count
+
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        c = Circle(rng.uniform(30, 70), rng.uniform(30, 70), rng.uniform(0.5, 25))
+        assert disc_pixel_count(c) == circle_mask(100, 100, c).sum()
+    assert disc_pixel_count(Circle(10.0, 10.0, 0.0)) == 1

@@ -192,6 +192,13 @@ def test_masks_at_another_resolution_are_resized_nearest():
         assert b.pickable == a.pickable and b.score == a.score
         assert np.hypot(a.centre_px[0] - b.centre_px[0], a.centre_px[1] - b.centre_px[1]) < 2.0
         assert np.abs(np.subtract(a.picking_point, b.picking_point)).max() < 4e-3
+    # boxes (e.g. from the model) only narrow the search; results are the same
+    from pomona.ops.masks import masks_to_boxes
+
+    boxed = localize(small, make_frame(depth), scores=[0.9, 0.8], boxes=masks_to_boxes(small))
+    assert [(a.centre_px, a.picking_point) for a in boxed] == [(a.centre_px, a.picking_point) for a in half]
+    with pytest.raises(SizeMismatchError, match="boxes"):
+        localize(masks, make_frame(depth), boxes=np.zeros((1, 4)))
     with pytest.raises(SizeMismatchError, match="not a rescale"):
         localize(masks[:, :, :400], make_frame(depth))
     with pytest.raises(SizeMismatchError, match="scores"):
@@ -263,3 +270,16 @@ def test_real_reference_spheres_diameters(shared_data):
     assert large.diameter_m == pytest.approx(0.120, rel=0.08)
     small_f, large_f = localize(masks, frame, config=cfg)
     assert small_f.diameter_m > small.diameter_m and large_f.diameter_m > large.diameter_m
+
+
+def test_apple_cut_by_the_image_border():
+    # a sphere whose silhouette is cut by the left border but keeps IoU >= 0.5
+    centre = INTR.deproject(12.0, 240.0, 0.6)
+    depth, masks = ray_trace(INTR, [(centre, 0.03)])
+    (paper,) = localize(masks, make_frame(depth), config=LocalizeConfig(method="paper"))
+    (robust,) = localize(masks, make_frame(depth), config=LocalizeConfig(method="robust"))
+    assert masks[0][:, 0].any() and paper.circle_iou >= 0.5
+    assert paper.pickable  # the paper has no border rule
+    assert robust.reason == "occluded"
+    (lenient,) = localize(masks, make_frame(depth), config=LocalizeConfig(method="robust", border_px=-1))
+    assert lenient.pickable

@@ -19,6 +19,16 @@ from pomona.engine.evaluate import evaluate
 from pomona.ops.masks import mask_to_rle
 
 
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # 2 shared cores: two intra-op threads per process oversubscribe them and run far slower.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def _square(h, w, x, y, size):
     m = np.zeros((h, w), bool)
     m[y:y + size, x:x + size] = True

@@ -128,18 +128,32 @@ def test_cli_predict_with_label_png_over_a_frame_folder(tmp_path, capsys):
     assert not list(out.glob(".*.tmp"))  # atomic writes leave nothing behind
 
 
+def coco_of(masks, **image_keys):
+    anns = []
+    for i, m in enumerate(masks):
+        x1, y1, x2, y2 = (float(c) for c in masks_to_boxes(m[None])[0])
+        anns.append({"id": i + 1, "image_id": 7, "category_id": 1, "segmentation": mask_to_rle(m), "iscrowd": 0,
+                     "area": int(m.sum()), "bbox": [x1, y1, x2 - x1, y2 - y1]})
+    image = {"id": 7, "file_name": "a_color.png", "width": 640, "height": 480, **image_keys}
+    return {"images": [image], "annotations": anns, "categories": [{"id": 1, "name": "apple"}]}
+
+
+def test_cli_predict_gt_masks_of_an_rgbd_dataset(tmp_path, capsys):
+    frame, masks = scene()
+    write_frame_files(tmp_path, frame)
+    coco = coco_of(masks, depth_file="a_depth.png", depth_unit="mm", intrinsics=INTR.to_dict())
+    (tmp_path / "data.json").write_text(json.dumps(coco))
+    out = tmp_path / "out"
+    assert main(["predict", "--masks", "gt", str(tmp_path / "data.json"), "--out", str(out)]) == 0
+    result = json.loads((out / "a_color.json").read_text())
+    assert result["model"] == "masks:gt" and result["num_pickable"] == 3
+    assert result["intrinsics"] == INTR.to_dict()
+
+
 def test_cli_predict_with_coco_masks_for_an_image(tmp_path, capsys):
     frame, masks = scene()
     write_frame_files(tmp_path, frame)
-    anns = [
-        {"id": i + 1, "image_id": 7, "category_id": 1, "segmentation": mask_to_rle(m), "iscrowd": 0,
-         "area": int(m.sum()), "bbox": [float(b) for b in masks_to_boxes(m[None])[0][:2]]
-         + [float(x) for x in (masks_to_boxes(m[None])[0][2:] - masks_to_boxes(m[None])[0][:2])]}
-        for i, m in enumerate(masks)
-    ]
-    coco = {"images": [{"id": 7, "file_name": "a_color.png", "width": 640, "height": 480}],
-            "annotations": anns, "categories": [{"id": 1, "name": "apple"}]}
-    (tmp_path / "masks.json").write_text(json.dumps(coco))
+    (tmp_path / "masks.json").write_text(json.dumps(coco_of(masks)))
     out = tmp_path / "out"
     args = ["predict", "--masks", str(tmp_path / "masks.json"), str(tmp_path / "a_color.png"),
             "--depth", str(tmp_path / "a_depth.png"), "--intrinsics", str(tmp_path / "intrinsics.json"),

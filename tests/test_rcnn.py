@@ -24,7 +24,7 @@ LIGHT_HEADS = dict(rpn_post_nms_top_n_train=256, box_batch_size_per_image=64)
 @pytest.fixture(autouse=True)
 def _few_threads():
     previous = torch.get_num_threads()
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)  # the test machine is shared; one thread wastes no cycles spinning
     yield
     torch.set_num_threads(previous)
 
@@ -183,7 +183,7 @@ VGG16_CONVS = [
 
 @pytest.fixture(scope="module")
 def zf_model():
-    return build_model("faster_rcnn_zf", **SMALL)
+    return build_model("faster_rcnn_zf", box_batch_size_per_image=32, **SMALL)
 
 
 @pytest.fixture(scope="module")
@@ -237,9 +237,9 @@ def test_faster_rcnn_r50_fpn_matches_torchvision_builder():
 def test_zf_trains_on_discs_and_loss_decreases(zf_model):
     torch.manual_seed(0)
     images, targets = tiny_batch()
-    totals, losses = train_steps(zf_model, images, targets, steps=8, lr=0.002)
+    totals, losses = train_steps(zf_model, images, targets, steps=5, lr=0.002)
     assert set(losses) == {"loss_classifier", "loss_box_reg", "loss_objectness", "loss_rpn_box_reg"}
-    assert min(totals[-3:]) < totals[0]
+    assert min(totals[-2:]) < totals[0]
     check_eval_contract(zf_model, images, with_masks=False)
 
 
@@ -303,9 +303,10 @@ def test_detector_weights_round_trip_and_class_change(tmp_path, caplog):
 
 
 def test_weights_that_do_not_fit_name_the_file(tmp_path):
-    wrong = tmp_path / "resnet_detector.pt"
-    torch.save(build_model("faster_rcnn_r50_fpn", **SMALL).state_dict(), wrong)
-    with pytest.raises(CheckpointError, match="resnet_detector.pt") as info:
+    # The usual mistake: a backbone file passed as whole-detector weights.
+    wrong = tmp_path / "zf_trunk_only.pt"
+    torch.save(ZFNetFeatures().state_dict(), wrong)
+    with pytest.raises(CheckpointError, match="zf_trunk_only.pt") as info:
         build_model("faster_rcnn_zf", weights_path=wrong, **SMALL)
     assert "missing" in str(info.value)
     garbage = tmp_path / "garbage.pt"

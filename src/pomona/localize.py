@@ -9,7 +9,8 @@ that single pixel, and ``(x, y)`` follow from Eq. 12-13 through ``Intrinsics.dep
 (which also undoes lens distortion when the intrinsics carry it).
 
 ``method="robust"`` keeps the same 2-D checks (plus: at least ``centre_coverage`` of the
-central disc must be mask) but reads depth as the median of the valid depth of the mask pixels
+central disc must be mask, and a mask touching the image border, within ``border_px``, counts as
+occluded, because the centre of a cut silhouette is not the fruit's) but reads depth as the median of the valid depth of the mask pixels
 in the central disc (radius ``disc_fraction`` x circle radius), falling back to all mask pixels
 when the disc has fewer than ``min_valid_px`` readings, so holes at the centre pixel and
 single flying pixels do not matter.
@@ -41,12 +42,11 @@ from pomona.ops.geometry import (
     Circle,
     fit_sphere_in_cone,
     fit_sphere_ransac,
+    disc_pixel_count,
     mask_bbox,
-    mask_circle_iou,
     min_enclosing_circle,
     robust_disc_depth,
-    sphere_radius_from_circle,
-    circle_mask,
+    squared_distance_grid,
 )
 
 __all__ = ["LocalizeConfig", "Apple", "localize", "resize_masks", "picking_order", "REASONS"]
@@ -73,6 +73,8 @@ class LocalizeConfig:
         disc_fraction: radius of the central disc as a fraction of the circle radius (robust).
         min_valid_px: fewest valid depth pixels the disc must hold before falling back to the mask (robust).
         centre_coverage: fraction of the central disc that must be mask (robust; 0 disables).
+        border_px: (robust) a mask reaching within this many pixels of the image border is
+            ``occluded``: cut by the frame, its circle centre is not the fruit's (-1 disables).
         depth_statistic: ``"median"`` or ``"trimmed"`` (interquartile mean) (robust).
         sphere_fit: fit a sphere to the mask's 3D points for fruit centre and diameter.
         sphere_model: ``"free"``: RANSAC + least squares over all four sphere parameters;
@@ -83,6 +85,7 @@ class LocalizeConfig:
         ransac_threshold_m: inlier distance of the sphere fit.
         ransac_iterations: hypotheses tried.
         sphere_erode_px: mask pixels this close to the mask edge are left out of the fit (mixed depth).
+        sphere_max_points: the fit uses an even subset of at most this many points.
         approach: ``"ray"`` (along the camera ray through the picking point) or ``"normal"``
             (along the fitted surface normal, pointing into the fruit).
         order_depth_bin_m: width of the depth layers used for the picking order.
@@ -95,6 +98,7 @@ class LocalizeConfig:
     disc_fraction: float = 0.3
     min_valid_px: int = 5
     centre_coverage: float = 0.5
+    border_px: int = 0
     depth_statistic: str = "median"
     sphere_fit: bool = False
     sphere_model: str = "free"
@@ -102,6 +106,7 @@ class LocalizeConfig:
     ransac_threshold_m: float = 0.003
     ransac_iterations: int = 100
     sphere_erode_px: int = 2
+    sphere_max_points: int = 500
     approach: str = "ray"
     order_depth_bin_m: float = 0.05
 
@@ -178,6 +183,7 @@ def localize(
     frame: RGBDFrame,
     scores: Optional[Sequence[float]] = None,
     config: Optional[LocalizeConfig] = None,
+    boxes: Optional[np.ndarray] = None,
 ) -> List[Apple]:
     """Localize every masked apple of one frame.
 
@@ -189,6 +195,10 @@ def localize(
             Without depth every apple that passes the 2-D checks is ``no_valid_depth``.
         scores: ``float[N]`` detection scores, or ``None``.
         config: :class:`LocalizeConfig` (default: robust method, no sphere fit).
+        boxes: optional ``float[N, 4]`` ``x1 y1 x2 y2`` in frame pixels that contain the masks
+            (boxes computed from the masks, or Mask R-CNN's, whose masks are pasted inside their
+            box); they spare the scan of each full-frame mask for its extent. Mask pixels more
+            than 2 px outside its box are ignored.
     Returns:
         One :class:`Apple` per mask, in input order (``order`` gives the picking order).
         Empty input -> ``[]``.
@@ -205,11 +215,21 @@ def localize(
         return []
     if frame.depth is not None and frame.intrinsics is None:
         raise CameraError("the frame has depth but no intrinsics, so points cannot be deprojected", frame.frame_id)
+    if boxes is not None:
+        boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+        if len(boxes) != len(masks):
+            raise SizeMismatchError(f"{len(masks)} masks but {len(boxes)} boxes", frame.frame_id)
+        if masks.shape[1:] != (frame.height, frame.width):
+            boxes = boxes * np.array([frame.width / masks.shape[2], frame.height / masks.shape[1]] * 2)
     masks = resize_masks(masks, frame.height, frame.width, source=frame.frame_id)
-    apples = [
-        _localize_one(i, masks[i], frame, None if scores is None else float(scores[i]), config)
+    measured = [
+        _localize_one(
+            i, masks[i], frame, None if scores is None else float(scores[i]), config, None if boxes is None else boxes[i]
+        )
         for i in range(len(masks))
     ]
+    apples = [apple for apple, _ in measured]
+    _add_3d(apples, [window for _, window in measured], masks, frame, config)
     picking_order(apples, config.order_depth_bin_m)
     return apples
 
@@ -248,10 +268,26 @@ def picking_order(apples: List[Apple], depth_bin_m: float = 0.05) -> List[Apple]
 
 
 # ---------------------------------------------------------------------------- one apple
-def _localize_one(index: int, mask: np.ndarray, frame: RGBDFrame, score: Optional[float], cfg: LocalizeConfig) -> Apple:
-    bbox = mask_bbox(mask)
+def _box_window(mask: np.ndarray, box: Optional[np.ndarray]) -> Optional[Tuple[int, int, int, int]]:
+    """``(x, y, w, h)`` of the mask's pixels, searched only inside ``box`` (+2 px) when given."""
+    if box is None:
+        return mask_bbox(mask)
+    h, w = mask.shape
+    x0, y0 = max(int(np.floor(box[0])) - 2, 0), max(int(np.floor(box[1])) - 2, 0)
+    x1, y1 = min(int(np.ceil(box[2])) + 2, w), min(int(np.ceil(box[3])) + 2, h)
+    if x1 <= x0 or y1 <= y0:
+        return None
+    inner = mask_bbox(mask[y0:y1, x0:x1])
+    return None if inner is None else (inner[0] + x0, inner[1] + y0, inner[2], inner[3])
+
+
+def _localize_one(
+    index: int, mask: np.ndarray, frame: RGBDFrame, score: Optional[float], cfg: LocalizeConfig, box=None
+) -> Tuple[Apple, Optional[Tuple[int, int, int, int]]]:
+    """The 2-D checks and the depth of one apple -> (apple, its circle window ``x0 y0 x1 y1``)."""
+    bbox = _box_window(mask, box)
     if bbox is None:
-        return Apple(index, score, False, "too_small", None, None, 0.0, 0)
+        return Apple(index, score, False, "too_small", None, None, 0.0, 0), None
     bx, by, bw, bh = bbox
     circle = min_enclosing_circle(mask[by : by + bh, bx : bx + bw], offset=(bx, by))
     # Work in the window of the circle (it encloses the whole mask), clipped to the image.
@@ -260,41 +296,52 @@ def _localize_one(index: int, mask: np.ndarray, frame: RGBDFrame, score: Optiona
     y1 = min(int(np.ceil(circle.v + circle.radius)) + 1, frame.height)
     local_mask = mask[y0:y1, x0:x1]
     local_circle = Circle(circle.u - x0, circle.v - y0, circle.radius)
+    # one distance grid serves the circle disc (IoU) and the central disc (coverage, depth)
+    d2 = squared_distance_grid(y1 - y0, x1 - x0, local_circle.u, local_circle.v)
+    disc = d2 <= circle.radius**2 + 1e-4 * max(circle.radius, 1.0)
+    central = d2 <= max(circle.radius * cfg.disc_fraction, 1.0) ** 2
     area = int(np.count_nonzero(local_mask))
-    iou = mask_circle_iou(local_mask, local_circle)
+    inter = int(np.count_nonzero(local_mask & disc))
+    inside = circle.u - circle.radius >= 0 and circle.v - circle.radius >= 0 and (
+        circle.u + circle.radius <= frame.width - 1 and circle.v + circle.radius <= frame.height - 1
+    )
+    disc_area = int(np.count_nonzero(disc)) if inside else disc_pixel_count(circle)  # counts off-image pixels too
+    iou = inter / max(disc_area + area - inter, 1)
     apple = Apple(index, score, False, None, (circle.u, circle.v), circle.radius, iou, area)
 
     reasons: List[str] = []
     if area < cfg.min_area_px:
         reasons.append("too_small")
-    if iou < cfg.iou_threshold:
+    if iou < cfg.iou_threshold or _cut_by_border(bbox, frame, cfg):
         reasons.append("occluded")
-    if not _centre_on_mask(local_mask, local_circle, cfg):
+    if not _centre_on_mask(local_mask, local_circle, central, cfg):
         reasons.append("centre_off_apple")
 
     local_depth = None if frame.depth is None else frame.depth[y0:y1, x0:x1]
     if local_depth is not None:
-        _read_depth(apple, local_mask, local_depth, local_circle, "centre_off_apple" in reasons, cfg)
+        _read_depth(apple, local_mask, local_depth, local_circle, central, "centre_off_apple" in reasons, cfg)
     if apple.depth_m is None:
         reasons.append("no_valid_depth")
     elif cfg.max_depth_m is not None and apple.depth_m > cfg.max_depth_m:
         reasons.append("out_of_range")
-
-    if apple.depth_m is not None:
-        intr = frame.intrinsics
-        point = intr.deproject(circle.u, circle.v, apple.depth_m)
-        apple.picking_point = _vec(point)
-        _fruit_geometry(apple, point, local_mask, local_depth, (x0, y0), frame, cfg)
 
     for reason in REASONS:  # report the first failing check in the documented order
         if reason in reasons:
             apple.reason = reason
             break
     apple.pickable = apple.reason is None
-    return apple
+    return apple, (x0, y0, x1, y1)
 
 
-def _centre_on_mask(mask: np.ndarray, circle: Circle, cfg: LocalizeConfig) -> bool:
+def _cut_by_border(bbox: Tuple[int, int, int, int], frame: RGBDFrame, cfg: LocalizeConfig) -> bool:
+    if cfg.method == "paper" or cfg.border_px < 0:
+        return False
+    x, y, w, h = bbox
+    m = cfg.border_px
+    return x <= m or y <= m or x + w - 1 >= frame.width - 1 - m or y + h - 1 >= frame.height - 1 - m
+
+
+def _centre_on_mask(mask: np.ndarray, circle: Circle, central: np.ndarray, cfg: LocalizeConfig) -> bool:
     """Paper step 4: the circle centre pixel is on the apple. The robust method also wants
     ``centre_coverage`` of the central disc on the apple (a thin branch across the centre)."""
     u, v = int(round(circle.u)), int(round(circle.v))
@@ -303,12 +350,17 @@ def _centre_on_mask(mask: np.ndarray, circle: Circle, cfg: LocalizeConfig) -> bo
         return False
     if cfg.method == "paper" or cfg.centre_coverage <= 0:
         return True
-    disc = circle_mask(h, w, Circle(circle.u, circle.v, max(circle.radius * cfg.disc_fraction, 1.0)))
-    return np.count_nonzero(mask & disc) >= cfg.centre_coverage * np.count_nonzero(disc)
+    return np.count_nonzero(mask & central) >= cfg.centre_coverage * np.count_nonzero(central)
 
 
 def _read_depth(
-    apple: Apple, mask: np.ndarray, depth: np.ndarray, circle: Circle, centre_off: bool, cfg: LocalizeConfig
+    apple: Apple,
+    mask: np.ndarray,
+    depth: np.ndarray,
+    circle: Circle,
+    central: np.ndarray,
+    centre_off: bool,
+    cfg: LocalizeConfig,
 ) -> None:
     if cfg.method == "paper":
         # The paper reads the single pixel under the circle centre; off the apple it would be
@@ -320,39 +372,50 @@ def _read_depth(
             apple.depth_m, apple.depth_source, apple.depth_pixels = z, "centre_pixel", 1
         return
     z, used, source = robust_disc_depth(
-        depth, mask, circle, cfg.disc_fraction, cfg.min_valid_px, cfg.depth_statistic
+        depth, mask, circle, cfg.disc_fraction, cfg.min_valid_px, cfg.depth_statistic, central_disc=central
     )
     if z is not None:
         apple.depth_m, apple.depth_source, apple.depth_pixels = z, source, used
 
 
-def _fruit_geometry(
-    apple: Apple,
-    picking_point: np.ndarray,
-    mask: np.ndarray,
-    depth: np.ndarray,
-    offset: Tuple[int, int],
-    frame: RGBDFrame,
-    cfg: LocalizeConfig,
-) -> None:
-    """Fruit centre, diameter and approach direction of an apple that has a picking point."""
+def _add_3d(apples: List[Apple], windows, masks: np.ndarray, frame: RGBDFrame, cfg: LocalizeConfig) -> None:
+    """Picking points, fruit centres, diameters and approach directions of the apples that have
+    a depth, deprojected in one vectorised call."""
+    with_depth = [i for i, a in enumerate(apples) if a.depth_m is not None]
+    if not with_depth:
+        return
     intr = frame.intrinsics
-    ray = picking_point / np.linalg.norm(picking_point)
-    fit = _fit_sphere(mask, depth, offset, intr, apple, cfg) if cfg.sphere_fit else None
-    if fit is not None:
-        centre, radius, apple.size_source = fit.centre, fit.radius, "sphere_fit"
-    else:
-        focal = 0.5 * (intr.fx + intr.fy)
-        radius = sphere_radius_from_circle(apple.radius_px, focal, apple.depth_m)
-        centre, apple.size_source = picking_point + ray * radius, "circle"
-    apple.fruit_centre = _vec(centre)
-    apple.diameter_m = float(2.0 * radius)
-    approach = ray
-    if cfg.approach == "normal" and fit is not None:
-        inward = centre - picking_point
-        if np.linalg.norm(inward) > 1e-9:
-            approach = inward / np.linalg.norm(inward)
-    apple.approach = _vec(approach)
+    chosen = [apples[i] for i in with_depth]
+    us = np.array([a.centre_px[0] for a in chosen])
+    vs = np.array([a.centre_px[1] for a in chosen])
+    zs = np.array([a.depth_m for a in chosen])
+    points = intr.deproject(us, vs, zs)  # [M, 3]
+    rays = points / np.linalg.norm(points, axis=1, keepdims=True)
+    # circle model for all; replaced by the sphere fit where one is wanted and succeeds
+    focal = 0.5 * (intr.fx + intr.fy)
+    t = np.array([a.radius_px for a in chosen]) / focal
+    radii = t * zs * (t + np.sqrt(1.0 + t * t))  # = sphere_radius_from_circle, vectorised
+    centres = points + rays * radii[:, None]
+    for k, i in enumerate(with_depth):
+        apple = apples[i]
+        apple.picking_point = _vec(points[k])
+        fit = None
+        if cfg.sphere_fit:
+            x0, y0, x1, y1 = windows[i]
+            fit = _fit_sphere(masks[i][y0:y1, x0:x1], frame.depth[y0:y1, x0:x1], (x0, y0), intr, apple, cfg)
+        if fit is not None:
+            centre, radius, apple.size_source = fit.centre, fit.radius, "sphere_fit"
+        else:
+            centre, radius, apple.size_source = centres[k], radii[k], "circle"
+        apple.fruit_centre = _vec(centre)
+        apple.diameter_m = float(2.0 * radius)
+        approach = rays[k]
+        if cfg.approach == "normal" and fit is not None:
+            inward = centre - points[k]
+            length = float(np.linalg.norm(inward))
+            if length > 1e-9:
+                approach = inward / length
+        apple.approach = _vec(approach)
 
 
 def _fit_sphere(mask, depth, offset, intr, apple: Apple, cfg: LocalizeConfig):
@@ -366,6 +429,9 @@ def _fit_sphere(mask, depth, offset, intr, apple: Apple, cfg: LocalizeConfig):
     vs, us = np.nonzero(valid)
     if len(us) < 20:
         return None
+    if len(us) > cfg.sphere_max_points:  # an even subset: the fits need hundreds, not thousands
+        keep = np.linspace(0, len(us) - 1, cfg.sphere_max_points).astype(np.int64)
+        vs, us = vs[keep], us[keep]
     points = intr.deproject(us + offset[0], vs + offset[1], depth[vs, us])
     if cfg.sphere_model == "cone":
         ray, half_angle = _silhouette_cone(intr, apple.centre_px, apple.radius_px)

@@ -100,6 +100,10 @@ class Predictor:
         Model time is measured around the forward pass alone (synchronised on CUDA);
         post-processing covers thresholding and the copy back to numpy.
         """
+        masks, scores, _, timings = self._segment(rgb)
+        return masks, scores, timings
+
+    def _segment(self, rgb: np.ndarray):
         import torch
 
         image = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).to(self.device).float().div_(255.0)
@@ -112,11 +116,11 @@ class Predictor:
             torch.cuda.synchronize()
         model_ms = (time.perf_counter() - start) * 1e3
         start = time.perf_counter()
-        masks, scores = self._postprocess(outputs, rgb.shape[:2])
+        masks, scores, boxes = self._postprocess(outputs, rgb.shape[:2])
         post_ms = (time.perf_counter() - start) * 1e3
-        return masks, scores, {"model": model_ms, "postprocess": post_ms}
+        return masks, scores, boxes, {"model": model_ms, "postprocess": post_ms}
 
-    def _postprocess(self, outputs: Any, size: Tuple[int, int]) -> Tuple[np.ndarray, np.ndarray]:
+    def _postprocess(self, outputs: Any, size: Tuple[int, int]) -> Tuple[np.ndarray, np.ndarray, Optional[np.ndarray]]:
         if not isinstance(outputs, (list, tuple)) or len(outputs) != 1 or not isinstance(outputs[0], dict):
             raise ModelError(f"model {self.model_name} must return a list with one dict per image in eval mode")
         out = outputs[0]
@@ -128,15 +132,18 @@ class Predictor:
         if soft.ndim == 4:
             soft = soft[:, 0]
         if len(keep) == 0:
-            return np.zeros((0,) + tuple(size), bool), np.zeros((0,), np.float32)
+            return np.zeros((0,) + tuple(size), bool), np.zeros((0,), np.float32), None
         masks = (soft[keep] >= self.mask_threshold).cpu().numpy()
-        return masks, scores[keep].astype(np.float32)
+        # boxes of mask models contain their masks (SOLOv2: computed from them; Mask R-CNN: masks
+        # pasted inside); localize uses them to skip scanning each full-frame mask
+        boxes = out["boxes"].detach().float().cpu().numpy().reshape(-1, 4)[keep] if "boxes" in out else None
+        return masks, scores[keep].astype(np.float32), boxes
 
     def predict_frame(self, frame: RGBDFrame) -> Tuple[Dict[str, Any], List[Apple], np.ndarray]:
         """One frame -> (JSON-ready result in schema :data:`SCHEMA`, apples, ``bool[N, H, W]`` masks)."""
-        masks, scores, timings = self.segment(frame.rgb)
+        masks, scores, boxes, timings = self._segment(frame.rgb)
         start = time.perf_counter()
-        apples = localize(masks, frame, scores, self.localize_config)
+        apples = localize(masks, frame, scores, self.localize_config, boxes=boxes)
         timings["localize"] = (time.perf_counter() - start) * 1e3
         return picking_result(frame, apples, self.model_name, self.localize_config, timings), apples, masks
 

@@ -74,7 +74,10 @@ def run_convert(args: argparse.Namespace) -> int:
 
     dataset = _load(args, args.input)
     out = Path(args.output)
-    counts = write_coco(dataset, out, categories=dataset.categories, write_images=args.copy_images)
+    # Without --copy-images the file names point at the original images, relative to the output's folder,
+    # so the written json loads where it is.
+    counts = write_coco(dataset, out, categories=dataset.categories, write_images=args.copy_images,
+                        image_dir=None if args.copy_images else out.parent)
     result = {
         "input": args.input, "format": getattr(dataset, "format", None), "output": str(out),
         "images": counts["images"], "annotations": counts["annotations"], "categories": dataset.categories,

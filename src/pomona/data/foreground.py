@@ -7,13 +7,16 @@ from pixels beyond the threshold: ``keep_missing=True`` keeps the former.
 
 from __future__ import annotations
 
-from typing import Any, Tuple
+import dataclasses
+import os
+from pathlib import Path, PurePath
+from typing import Any, Dict, Iterable, Iterator, Optional, Tuple
 
 import numpy as np
 
 from pomona.errors import ConfigError, DepthError, SizeMismatchError
 
-__all__ = ["DEFAULT_MAX_DEPTH", "foreground_mask", "remove_background"]
+__all__ = ["DEFAULT_MAX_DEPTH", "foreground_mask", "remove_background", "visible_fractions", "foreground_dataset"]
 
 #: The detection paper's threshold in metres.
 DEFAULT_MAX_DEPTH = 1.2
@@ -81,3 +84,104 @@ def remove_background(
     mask = foreground_mask(depth, max_depth, keep_missing=keep_missing)
     foreground_rgb = np.where(mask[:, :, None], rgb, np.uint8(0)).astype(np.uint8, copy=False)
     return foreground_rgb, mask
+
+
+def visible_fractions(instances: Any, foreground: np.ndarray) -> np.ndarray:
+    """Fraction of each instance left visible by a foreground mask.
+
+    Uses the instance masks when there are any, else the pixels of each (rounded) box; an
+    instance with no pixels at all counts as invisible.
+
+    Args:
+        instances: :class:`~pomona.data.sample.Instances` (``boxes``, ``masks``).
+        foreground: ``bool[H, W]``.
+
+    Returns:
+        ``float64[N]`` in 0..1.
+    """
+    n = len(instances.boxes)
+    if instances.masks is not None:
+        masks = instances.masks.reshape(n, -1)
+        area = masks.sum(axis=1)
+        kept = (masks & foreground.reshape(1, -1)).sum(axis=1)
+    else:
+        height, width = foreground.shape
+        # summed-area table: kept pixels of any box in O(1)
+        table = np.pad(foreground.astype(np.int64).cumsum(0).cumsum(1), ((1, 0), (1, 0)))
+        boxes = np.round(instances.boxes).astype(np.int64)
+        x1, x2 = np.clip(boxes[:, 0], 0, width), np.clip(boxes[:, 2], 0, width)
+        y1, y2 = np.clip(boxes[:, 1], 0, height), np.clip(boxes[:, 3], 0, height)
+        area = np.clip(x2 - x1, 0, None) * np.clip(y2 - y1, 0, None)
+        kept = table[y2, x2] - table[y1, x2] - table[y2, x1] + table[y1, x1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(area > 0, kept / np.maximum(area, 1), 0.0)
+
+
+def _safe_relative(name: Any) -> Optional[str]:
+    if not name:
+        return None
+    path = PurePath(str(name))
+    return None if path.is_absolute() or ".." in path.parts else str(path)
+
+
+def foreground_dataset(
+    samples: Iterable[Any],
+    max_depth: float = DEFAULT_MAX_DEPTH,
+    *,
+    keep_missing: bool = False,
+    min_visible: float = 0.0,
+    stats: Optional[Dict[str, Any]] = None,
+    output_dir: Optional[os.PathLike] = None,
+) -> Iterator[Any]:
+    """Foreground-RGB versions of annotated samples, with the same annotations.
+
+    Each output :class:`~pomona.data.sample.Sample` has the foreground image (file name with a
+    ``.png`` suffix: black borders must not be blurred by JPEG), the original depth, intrinsics and
+    instances; instances whose visible fraction (see :func:`visible_fractions`) is below
+    ``min_visible`` are dropped and the others carry ``attributes["visible_fraction"]``.
+
+    Args:
+        stats: when given, filled with ``fractions`` (foreground share per image), ``instances_in``
+            and ``instances_kept``.
+        output_dir: where a writer will put the images; a sample whose output would land on its
+            own source image or depth raises :class:`~pomona.errors.ConfigError`.
+
+    Raises:
+        DepthError: a sample has no depth.
+    """
+    min_visible = float(min_visible)
+    if stats is not None:
+        stats.setdefault("fractions", [])
+        stats.setdefault("instances_in", 0)
+        stats.setdefault("instances_kept", 0)
+    for sample in samples:
+        meta = dict(getattr(sample, "meta", None) or {})
+        source = meta.get("image_path") or sample.file_name or None
+        if sample.depth is None:
+            raise DepthError("the image has no depth; background removal needs registered depth", source)
+        foreground_rgb, mask = remove_background(sample, max_depth, keep_missing=keep_missing)
+        fractions = visible_fractions(sample.instances, mask)
+        keep = fractions >= min_visible if min_visible > 0 else np.ones(len(fractions), bool)
+        instances = sample.instances.select(np.flatnonzero(keep))
+        for attributes, fraction in zip(instances.attributes, fractions[keep]):
+            attributes["visible_fraction"] = round(float(fraction), 4)
+        file_name = str(PurePath(_safe_relative(sample.file_name) or PurePath(str(sample.file_name)).name).with_suffix(".png"))
+        depth_file = _safe_relative(meta.get("depth_file")) or str(PurePath(file_name).with_suffix("")) + "_depth_mm.png"
+        if output_dir is not None:
+            _refuse_overwrite(Path(output_dir), (file_name, depth_file), meta)
+        for key in ("depth_path", "depth_scale", "depth_unit"):
+            meta.pop(key, None)
+        meta["depth_file"] = depth_file
+        if stats is not None:
+            stats["fractions"].append(float(mask.mean()))
+            stats["instances_in"] += len(fractions)
+            stats["instances_kept"] += len(instances)
+        yield dataclasses.replace(sample, image=foreground_rgb, instances=instances, file_name=file_name, meta=meta)
+
+
+def _refuse_overwrite(output_dir: Path, names: Tuple[str, ...], meta: Dict[str, Any]) -> None:
+    sources = {Path(meta[key]).resolve() for key in ("image_path", "depth_path") if meta.get(key)}
+    for name in names:
+        target = (output_dir / name).resolve()
+        if target in sources:
+            raise ConfigError("the output would overwrite this input file; choose another OUT", target)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import io
 import os
 from collections import Counter
-from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -151,7 +151,7 @@ def plot_info(dataset: AnnotatedDataset, out_path: Union[str, "os.PathLike[str]"
         axes[1].hist(sizes, bins=bins, color="tab:red")
         for k, (lo, hi) in enumerate(SOLOV2_SCALE_RANGES):
             if lo < bins[-1]:
-                axes[1].axvspan(lo, min(hi, bins[-1]), alpha=0.08 + 0.04 * k, color="tab:blue")
+                axes[1].axvspan(lo, min(hi, bins[-1]), alpha=0.08 + 0.04 * k, color="tab:blue", zorder=0)
     axes[1].set(xlabel="box size sqrt(w*h) [px] (shaded: SOLOv2 level ranges)", ylabel="instances",
                 title=f"{info['instances']} instances")
     names = [c["name"] for c in info["classes"]]

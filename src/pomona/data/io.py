@@ -223,7 +223,7 @@ def _load_mat(path: Path) -> np.ndarray:
         import scipy.io
     except ImportError:
         raise DepthError("reading .mat depth needs scipy (pip install scipy)", path) from None
-    _read_bytes(path, DepthError)  # missing / unreadable file -> DepthError before scipy sees it
+    _check_mat5_structure(_read_bytes(path, DepthError), path)
     try:
         variables = scipy.io.loadmat(str(path))
     except NotImplementedError:
@@ -241,6 +241,81 @@ def _load_mat(path: Path) -> np.ndarray:
     if not isinstance(array, np.ndarray):
         raise DepthError("the depth variable in the .mat file is not an array", path)
     return array
+
+
+_MI_MATRIX, _MI_COMPRESSED = 14, 15
+_MI_TYPES = {1, 2, 3, 4, 5, 6, 7, 9, 12, 13, 14, 15, 16, 17, 18}  # MAT v5 data types (8, 10, 11 reserved)
+_MI_INT8, _MI_INT32, _MI_UINT32 = 1, 5, 6
+
+
+def _check_mat5_structure(data: bytes, path: PathLike) -> None:
+    """Check the MAT v5 element tree before scipy parses the file.
+
+    scipy's compiled MAT reader trusts element types and sizes and crashes the interpreter
+    (segfault) on, e.g., an unknown data type or a variable name longer than its matrix; a corrupt
+    file must be an error instead. Files that are not MAT v5 (v4, v7.3) are left to scipy, which
+    reads those in Python or refuses them.
+    """
+    if len(data) < 128 or data[126:128] not in (b"IM", b"MI"):
+        return
+    endian = "<" if data[126:128] == b"IM" else ">"
+    _check_mat5_elements(memoryview(data)[128:], endian, path, level=0)
+
+
+def _mat5_elements(buffer: memoryview, endian: str, path: PathLike):
+    """Yield ``(type, body)`` of the data elements in ``buffer``, checking that each one fits."""
+    import struct
+
+    pos = 0
+    while pos < len(buffer):
+        if len(buffer) - pos < 8:
+            raise DepthError("truncated or corrupt MATLAB .mat file (incomplete data element)", path)
+        mtype, nbytes = struct.unpack(endian + "II", buffer[pos : pos + 8])
+        if mtype >> 16:  # "small data element": 1-4 bytes packed in the tag itself
+            mtype, nbytes = mtype & 0xFFFF, mtype >> 16
+            if nbytes > 4 or mtype in (_MI_MATRIX, _MI_COMPRESSED):
+                raise DepthError("corrupt MATLAB .mat file (bad small data element)", path)
+            start, end, step = pos + 4, pos + 4 + nbytes, 8
+        else:
+            start, end = pos + 8, pos + 8 + nbytes
+            step = 8 + nbytes + (0 if mtype == _MI_COMPRESSED else -(8 + nbytes) % 8)
+        if mtype not in _MI_TYPES:
+            raise DepthError(f"corrupt MATLAB .mat file (unknown data type {mtype})", path)
+        if end > len(buffer):
+            raise DepthError("truncated or corrupt MATLAB .mat file (a data element runs past its end)", path)
+        yield mtype, buffer[start:end]
+        pos += step
+
+
+def _check_mat5_elements(buffer: memoryview, endian: str, path: PathLike, level: int) -> None:
+    import zlib
+
+    for mtype, body in _mat5_elements(buffer, endian, path):
+        if mtype == _MI_COMPRESSED:
+            if level > 0:
+                raise DepthError("corrupt MATLAB .mat file (nested compressed element)", path)
+            try:
+                inner = zlib.decompress(body)
+            except zlib.error:
+                raise DepthError("corrupt MATLAB .mat file (compressed data does not decompress)", path) from None
+            _check_mat5_elements(memoryview(inner), endian, path, level + 1)
+        elif mtype == _MI_MATRIX and len(body):
+            parts = list(_mat5_elements(body, endian, path))
+            # flags (uint32 x2), dimensions (int32), name (int8) come first in every matrix
+            kinds = [kind for kind, _ in parts[:3]]
+            if len(parts) < 3 or kinds[0] != _MI_UINT32 or len(parts[0][1]) != 8 or kinds[1] != _MI_INT32 \
+                    or kinds[2] != _MI_INT8:
+                raise DepthError("corrupt MATLAB .mat file (malformed matrix header)", path)
+            if level < 4:
+                for kind, part in parts[3:]:
+                    if kind == _MI_MATRIX:
+                        _check_mat5_elements(bytes(_tagged(kind, part, endian)), endian, path, level + 1)
+
+
+def _tagged(mtype: int, body: memoryview, endian: str) -> bytes:
+    import struct
+
+    return struct.pack(endian + "II", mtype, len(body)) + bytes(body)
 
 
 def read_depth(path: PathLike, *, scale: Optional[float] = None, unit: Optional[str] = None) -> np.ndarray:

@@ -4,10 +4,11 @@
 stay thin; with ``out_dir`` it also writes ``metrics.json``, ``predictions.json`` (COCO results
 format, RLE masks), ``pr_curve.png`` and a few overlay images.
 
-Timing: *model time* is the forward pass (for models that expose a separate ``postprocess``
-timing through ``model.last_timing = {"postprocess_s": ...}`` that part is moved to post-processing);
-*post-processing time* is everything after it that turns the outputs into instances
-(thresholding soft masks, moving to the CPU, RLE encoding). I/O and data decoding are excluded.
+Timing: *model time* is the forward pass up to the end of the network (SOLOv2's ``network``,
+an R-CNN's ``roi_heads``); *post-processing time* is the rest of the forward pass (SOLOv2: Matrix
+NMS, mask upsampling, boxes from masks; R-CNN: pasting masks to the image) plus turning outputs
+into instances (mask thresholding, copy to the CPU, RLE encoding). A model may instead report its
+own split as ``model.last_timing = {"postprocess_s": ...}``. Image decoding and file I/O are excluded.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import io
 import json
 import time
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional, Sequence
+from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -25,11 +26,11 @@ import torch.nn as nn
 from pomona.data.sample import Sample
 from pomona.engine import metrics as M
 from pomona.engine.data import dataset_categories, sample_to_tensors
-from pomona.errors import EmptyDatasetError
+from pomona.errors import DataError, EmptyDatasetError
 from pomona.ops.masks import mask_to_rle
 from pomona.utils.io import atomic_write_bytes, atomic_write_text
 
-__all__ = ["evaluate", "predict_samples", "count_parameters", "count_flops", "ground_truth_of", "draw_overlay"]
+__all__ = ["evaluate", "iter_predictions", "predict_samples", "count_parameters", "count_flops", "ground_truth_of", "draw_overlay"]
 
 
 def count_parameters(model: nn.Module) -> int:
@@ -79,40 +80,80 @@ def _to_numpy(output: Mapping[str, torch.Tensor], mask_threshold: float) -> Dict
     return result
 
 
-def predict_samples(
-    model: nn.Module, samples: Sequence[Sample], device: Any = "cpu", mask_threshold: float = 0.5,
-    batch_size: int = 1, warmup: int = 1,
-) -> tuple[List[Dict[str, Any]], Dict[str, float]]:
-    """Run the model on every sample; return per-image numpy predictions and timing.
+def _network_boundary(model: nn.Module) -> Optional[nn.Module]:
+    """The submodule whose end marks the end of "model time" (post-processing runs after it).
 
-    Returns:
-        (predictions, timing): predictions as dicts of ``boxes float32[N,4]``, ``scores``, ``labels``
-        (1-based), ``masks bool[N,H,W] | None``, ``rles``; timing ``model_s``, ``postprocess_s`` (totals
-        over the timed images), ``images_timed``.
+    SOLOv2 (``model.network``): Matrix NMS, mask resizing and box extraction follow the network.
+    torchvision R-CNNs (``model.roi_heads``): pasting masks back to the image size follows.
+    """
+    for name in ("network", "roi_heads"):
+        sub = getattr(model, name, None)
+        if isinstance(sub, nn.Module):
+            return sub
+    return None
+
+
+def iter_predictions(
+    model: nn.Module, samples: Sequence[Sample], timing: Dict[str, float], device: Any = "cpu",
+    mask_threshold: float = 0.5, batch_size: int = 1, warmup: int = 1,
+) -> Iterator[Tuple[int, Sample, Dict[str, Any]]]:
+    """Yield ``(index, sample, prediction)`` one image at a time (nothing else is kept in memory).
+
+    Predictions are numpy dicts: ``boxes float32[N,4]``, ``scores``, ``labels`` (1-based), ``masks
+    bool[N,H,W] | None``, ``rles``. ``timing`` accumulates ``model_s``, ``postprocess_s`` and
+    ``images_timed`` over the images after the first ``warmup`` ones.
     """
     device = torch.device(device)
     model.eval()
-    predictions: List[Dict[str, Any]] = []
-    model_s = post_s = 0.0
-    timed = 0
-    for start in range(0, len(samples), batch_size):
-        batch = [samples[i] for i in range(start, min(start + batch_size, len(samples)))]
-        images = [sample_to_tensors(s)[0].to(device) for s in batch]
-        _sync(device)
-        t0 = time.perf_counter()
-        with torch.no_grad():
-            outputs = model(images)
-        _sync(device)
-        t1 = time.perf_counter()
-        converted = [_to_numpy(o, mask_threshold) for o in outputs]
-        t2 = time.perf_counter()
-        inner_post = float((getattr(model, "last_timing", None) or {}).get("postprocess_s", 0.0))
-        predictions.extend(converted)
-        if start >= warmup:  # the first forward passes pay for allocation and lazy init
-            model_s += (t1 - t0) - inner_post
-            post_s += (t2 - t1) + inner_post
-            timed += len(batch)
-    return predictions, {"model_s": model_s, "postprocess_s": post_s, "images_timed": timed}
+    boundary_end: List[float] = []
+    boundary = _network_boundary(model)
+    hook = None
+    if boundary is not None:
+        def mark_end(*_: Any) -> None:  # must return None: a hook's return value replaces the output
+            _sync(device)
+            boundary_end.append(time.perf_counter())
+
+        hook = boundary.register_forward_hook(mark_end)
+    timing.setdefault("model_s", 0.0), timing.setdefault("postprocess_s", 0.0), timing.setdefault("images_timed", 0)
+    try:
+        for start in range(0, len(samples), batch_size):
+            batch = [samples[i] for i in range(start, min(start + batch_size, len(samples)))]
+            images = [sample_to_tensors(s)[0].to(device) for s in batch]
+            boundary_end.clear()
+            _sync(device)
+            t0 = time.perf_counter()
+            with torch.no_grad():
+                outputs = model(images)
+            _sync(device)
+            t1 = time.perf_counter()
+            converted = [_to_numpy(o, mask_threshold) for o in outputs]
+            t2 = time.perf_counter()
+            if getattr(model, "last_timing", None):  # a model that times its own post-processing
+                inner_post = float(model.last_timing.get("postprocess_s", 0.0))
+            elif boundary_end:
+                inner_post = max(0.0, t1 - boundary_end[-1])
+            else:
+                inner_post = 0.0
+            if start >= warmup:  # the first forward passes pay for allocation and lazy initialisation
+                timing["model_s"] += (t1 - t0) - inner_post
+                timing["postprocess_s"] += (t2 - t1) + inner_post
+                timing["images_timed"] += len(batch)
+            for offset, (sample, prediction) in enumerate(zip(batch, converted)):
+                yield start + offset, sample, prediction
+    finally:
+        if hook is not None:
+            hook.remove()
+
+
+def predict_samples(
+    model: nn.Module, samples: Sequence[Sample], device: Any = "cpu", mask_threshold: float = 0.5,
+    batch_size: int = 1, warmup: int = 1,
+) -> Tuple[List[Dict[str, Any]], Dict[str, float]]:
+    """All predictions as a list plus timing (see :func:`iter_predictions`)."""
+    timing: Dict[str, float] = {}
+    predictions = [p for _, _, p in iter_predictions(model, samples, timing, device, mask_threshold, batch_size,
+                                                     warmup)]
+    return predictions, timing
 
 
 def ground_truth_of(sample: Sample) -> List[Dict[str, Any]]:
@@ -129,25 +170,29 @@ def ground_truth_of(sample: Sample) -> List[Dict[str, Any]]:
     return anns
 
 
-def _match_all(gt_anns: Sequence[Sequence[Dict[str, Any]]], predictions: Sequence[Dict[str, Any]],
-               iou_type: str, iou_threshold: float) -> Dict[str, np.ndarray]:
-    per_image = []
-    for anns, pred in zip(gt_anns, predictions):
-        anns = [a for a in anns if not a.get("iscrowd")]  # crowd regions count neither as TP nor FN
-        gt_labels = np.array([a["category_id"] for a in anns], np.int64)
-        if iou_type == "segm":
-            ious = M.mask_iou_matrix(pred["rles"], [a["segmentation"] for a in anns])
-            pred_areas = pred["masks"].reshape(len(pred["masks"]), -1).sum(1) if len(pred["scores"]) else None
-            gt_areas = np.array([a["area"] for a in anns], np.float64)
-        else:
-            gt_boxes = np.array([a["bbox"] for a in anns], np.float64).reshape(-1, 4)
-            ious = M.box_iou_matrix(pred["boxes"], gt_boxes)
-            wh = np.clip(pred["boxes"][:, 2:] - pred["boxes"][:, :2], 0, None)
-            pred_areas = wh[:, 0] * wh[:, 1]
-            gt_areas = (gt_boxes[:, 2] - gt_boxes[:, 0]) * (gt_boxes[:, 3] - gt_boxes[:, 1])
-        per_image.append(M.match_image(pred["scores"], pred["labels"], gt_labels, ious, iou_threshold,
-                                       pred_areas, gt_areas))
-    return M.concat_matches(per_image)
+def _match_one(anns: Sequence[Dict[str, Any]], pred: Mapping[str, Any], iou_type: str,
+               iou_threshold: float) -> Dict[str, np.ndarray]:
+    anns = [a for a in anns if not a.get("iscrowd")]  # crowd regions count neither as TP nor FN
+    gt_labels = np.array([a["category_id"] for a in anns], np.int64)
+    if iou_type == "segm":
+        ious = M.mask_iou_matrix(pred["rles"], [a["segmentation"] for a in anns])
+        pred_areas = pred["masks"].reshape(len(pred["masks"]), -1).sum(1).astype(np.float64)
+        gt_areas = np.array([a["area"] for a in anns], np.float64)
+    else:
+        gt_boxes = np.array([a["bbox"] for a in anns], np.float64).reshape(-1, 4)
+        ious = M.box_iou_matrix(pred["boxes"], gt_boxes)
+        wh = np.clip(pred["boxes"][:, 2:] - pred["boxes"][:, :2], 0, None)
+        pred_areas = wh[:, 0] * wh[:, 1]
+        gt_areas = (gt_boxes[:, 2] - gt_boxes[:, 0]) * (gt_boxes[:, 3] - gt_boxes[:, 1])
+    return M.match_image(pred["scores"], pred["labels"], gt_labels, ious, iou_threshold, pred_areas, gt_areas)
+
+
+def _image_id(sample: Sample, index: int, seen: set) -> int:
+    image_id = int(sample.image_id) if sample.image_id else index + 1
+    if image_id in seen:  # duplicate ids would merge images in COCOeval
+        image_id = max(seen) + 1
+    seen.add(image_id)
+    return image_id
 
 
 def evaluate(
@@ -165,7 +210,7 @@ def evaluate(
     flops: bool = True,
     fps_warmup: int = 1,
 ) -> Dict[str, Any]:
-    """Evaluate ``model`` on ``samples`` (a ``Sequence[Sample]``).
+    """Evaluate ``model`` on ``samples`` (a ``Sequence[Sample]``), streaming one image at a time.
 
     Args:
         score_threshold: for the paper's P/R/F1/mIoU; None chooses the F1-maximising threshold on
@@ -173,49 +218,59 @@ def evaluate(
         out_dir: when given, write metrics.json, predictions.json, pr_curve.png, overlays/.
 
     Returns:
-        ``{"num_images", "num_gt", "num_predictions", "segm" | None, "bbox", "paper", "iou_type",
-        "params", "flops", "timing", "files"}`` — see the README of ``pomona val`` for the fields.
+        ``num_images``, ``num_gt``, ``num_predictions``, ``categories``, ``iou_type`` (``segm`` when the
+        data and the model have masks, else ``bbox``), ``segm`` / ``bbox`` (COCO stats, see
+        :func:`pomona.engine.metrics.coco_evaluate`; ``segm`` None for box-only), ``paper`` (see
+        :func:`pomona.engine.metrics.paper_metrics`), ``params``, ``flops``, ``timing`` and, with
+        ``out_dir``, ``files``.
     """
     if len(samples) == 0:
         raise EmptyDatasetError("nothing to evaluate: the dataset is empty", getattr(samples, "source", None))
     cats = list(categories) if categories else dataset_categories(samples)
-    samples_list = [samples[i] for i in range(len(samples))]
     model = model.to(device)
-    predictions, timing = predict_samples(model, samples_list, device, mask_threshold, batch_size, fps_warmup)
-    has_masks = all(s.instances.masks is not None for s in samples_list) and all(
-        p["rles"] is not None for p in predictions)
-    images = [{"id": int(s.image_id) if s.image_id else i + 1, "width": s.width, "height": s.height,
-               "file_name": s.file_name} for i, s in enumerate(samples_list)]
-    if len({im["id"] for im in images}) != len(images):  # duplicate ids would merge images in COCOeval
-        for i, im in enumerate(images):
-            im["id"] = i + 1
-    gt_anns = [ground_truth_of(s) for s in samples_list]
+    timing: Dict[str, float] = {}
+    images, gt_anns, per_image, results_bbox, results_segm, kept = [], [], [], [], [], []
+    iou_type: Optional[str] = None
+    seen_ids: set = set()
+    first: Optional[Sample] = None
+    for index, sample, pred in iter_predictions(model, samples, timing, device, mask_threshold, batch_size,
+                                                fps_warmup):
+        first = first or sample
+        has_masks = sample.instances.masks is not None and pred["rles"] is not None
+        iou_type = iou_type or ("segm" if has_masks else "bbox")
+        if iou_type == "segm" and not has_masks:
+            raise DataError("some images have masks (ground truth and prediction) and this one has not",
+                            sample.file_name or f"image {index}")
+        image_id = _image_id(sample, index, seen_ids)
+        images.append({"id": image_id, "width": sample.width, "height": sample.height, "file_name": sample.file_name})
+        anns = ground_truth_of(sample)
+        gt_anns.append(anns)
+        results_bbox += M.coco_results(image_id, pred["boxes"], pred["scores"], pred["labels"])
+        if iou_type == "segm":
+            results_segm += M.coco_results(image_id, pred["boxes"], pred["scores"], pred["labels"], pred["rles"])
+        per_image.append(_match_one(anns, pred, iou_type, iou_threshold))
+        if len(kept) < max_overlays and out_dir is not None:
+            kept.append((sample, pred))
     gt = M.coco_ground_truth(images, gt_anns, cats)
-    results_bbox, results_segm = [], []
-    for im, pred in zip(images, predictions):
-        results_bbox += M.coco_results(im["id"], pred["boxes"], pred["scores"], pred["labels"])
-        if has_masks:
-            results_segm += M.coco_results(im["id"], pred["boxes"], pred["scores"], pred["labels"], pred["rles"])
-    iou_type = "segm" if has_masks else "bbox"
-    matches = _match_all(gt_anns, predictions, iou_type, iou_threshold)
+    matches = M.concat_matches(per_image)
     paper = M.paper_metrics(matches, score_threshold)
     paper["iou_threshold"] = iou_threshold
     result: Dict[str, Any] = {
-        "num_images": len(samples_list),
+        "num_images": len(images),
         "num_gt": sum(len(a) for a in gt_anns),
-        "num_predictions": int(sum(len(p["scores"]) for p in predictions)),
+        "num_predictions": len(results_bbox),
         "categories": cats,
         "iou_type": iou_type,
-        "segm": M.coco_evaluate(gt, results_segm, "segm") if has_masks else None,
+        "segm": M.coco_evaluate(gt, results_segm, "segm") if iou_type == "segm" else None,
         "bbox": M.coco_evaluate(gt, results_bbox, "bbox"),
         "paper": paper,
         "params": count_parameters(model),
         "timing": _timing_summary(timing),
+        "flops": _flops_summary(model, first, device) if flops and first is not None else None,
     }
-    result["flops"] = _flops_summary(model, samples_list[0], device) if flops else None
     if out_dir is not None:
-        result["files"] = _write_outputs(Path(out_dir), result, results_segm if has_masks else results_bbox,
-                                         matches, samples_list, predictions, max_overlays)
+        result["files"] = _write_outputs(Path(out_dir), result, results_segm if iou_type == "segm" else results_bbox,
+                                         matches, kept)
     return result
 
 
@@ -285,8 +340,8 @@ def _plot_pr_curve(matches: Mapping[str, np.ndarray], paper: Mapping[str, Any]) 
 
 
 def _write_outputs(out_dir: Path, result: Dict[str, Any], coco_results: List[Dict[str, Any]],
-                   matches: Mapping[str, np.ndarray], samples: Sequence[Sample],
-                   predictions: Sequence[Dict[str, Any]], max_overlays: int) -> Dict[str, Any]:
+                   matches: Mapping[str, np.ndarray], overlays: Sequence[Tuple[Sample, Dict[str, Any]]]
+                   ) -> Dict[str, Any]:
     import cv2
 
     files: Dict[str, Any] = {
@@ -298,15 +353,14 @@ def _write_outputs(out_dir: Path, result: Dict[str, Any], coco_results: List[Dic
     atomic_write_text(out_dir / "predictions.json", json.dumps(coco_results))
     atomic_write_bytes(out_dir / "pr_curve.png", _plot_pr_curve(matches, result["paper"]))
     threshold = result["paper"]["score_threshold"]
-    for i in range(min(max_overlays, len(samples))):
-        overlay = draw_overlay(samples[i].image, predictions[i], threshold)
+    for i, (sample, prediction) in enumerate(overlays):
+        overlay = draw_overlay(sample.image, prediction, threshold)
         ok, png = cv2.imencode(".png", cv2.cvtColor(overlay, cv2.COLOR_RGB2BGR))
         if ok:
-            path = out_dir / "overlays" / f"{i:04d}_{samples[i].image_id}.png"
+            path = out_dir / "overlays" / f"{i:04d}_{sample.image_id}.png"
             atomic_write_bytes(path, png.tobytes())
             files["overlays"].append(str(path))
-    result_with_files = dict(result, files=files)
-    atomic_write_text(out_dir / "metrics.json", json.dumps(result_with_files, indent=2, default=_json_default))
+    atomic_write_text(out_dir / "metrics.json", json.dumps(dict(result, files=files), indent=2, default=_json_default))
     return files
 
 

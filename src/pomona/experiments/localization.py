@@ -15,8 +15,8 @@ point on the ray through the fruit centre; the paper's "centre of the bounding r
 depth"), ``centre_m``, ``radius_m`` (mean semi-axis; fruit are ellipsoids), ``visible_fraction``,
 ``picking_point_visible``, ``truncated``, ``pickable`` (the paper's rule applied to the exact visible
 mask). Pickable decisions are scored against two truths: ``rule`` = that attribute, and ``physical`` =
-the picking point is visible, at least half the fruit is visible, it is not cut by the image border
-and it lies within ``max_depth_m``.
+the true picking point is visible (not hidden by a leaf or branch), at least half of the fruit's
+silhouette is visible, the fruit is not cut by the image border, and it lies within ``max_depth_m``.
 """
 
 from __future__ import annotations
@@ -75,16 +75,22 @@ def match_masks(pred: np.ndarray, truth: np.ndarray, iou_threshold: float = 0.5)
 
 def _physical_pickable(attrs: Dict[str, Any], max_depth_m: Optional[float]) -> bool:
     in_range = max_depth_m is None or attrs["picking_point_m"][2] <= max_depth_m
+    # a fruit cut by the image border (``truncated``) cannot be localized from this view: the
+    # centre of its cut silhouette is not the fruit's
     return bool(
         attrs["picking_point_visible"] and attrs["visible_fraction"] >= 0.5 and not attrs["truncated"] and in_range
     )
+
+
+def _rule_pickable(attrs: Dict[str, Any], max_depth_m: Optional[float]) -> bool:
+    return bool(attrs["pickable"]) and (max_depth_m is None or attrs["picking_point_m"][2] <= max_depth_m)
 
 
 def _apple_record(apple: Apple, attrs: Optional[Dict[str, Any]], max_depth_m: Optional[float]) -> Dict[str, Any]:
     rec: Dict[str, Any] = {"pickable": apple.pickable, "reason": apple.reason, "matched": attrs is not None}
     if attrs is None:
         return rec
-    rec["truth_rule"] = bool(attrs["pickable"]) and (max_depth_m is None or attrs["picking_point_m"][2] <= max_depth_m)
+    rec["truth_rule"] = _rule_pickable(attrs, max_depth_m)
     rec["truth_physical"] = _physical_pickable(attrs, max_depth_m)
     if apple.picking_point is not None:
         rec["point_error"] = np.abs(np.subtract(apple.picking_point, attrs["picking_point_m"])).tolist()
@@ -123,7 +129,7 @@ def synthetic_localization(
 
         predictor = load_predictor(masks, device=device, score_threshold=score_threshold)
     records: Dict[str, List[Dict[str, Any]]] = {name: [] for name in methods}
-    missed = {name: 0 for name in methods}
+    missed = {name: {"physical": 0, "rule": 0} for name in methods}
     truth_counts = {"rule": 0, "physical": 0, "apples": 0}
     for index in range(num):
         sample = orchard.generate(index, seed)
@@ -140,12 +146,13 @@ def synthetic_localization(
                 records[name].append(_apple_record(apple, attrs[g] if g >= 0 else None, cfg.max_depth_m))
             # truth apples the masks never found (model masks only) count as missed pickable ones
             found = set(int(g) for g in match if g >= 0)
-            missed[name] += sum(
-                1 for g, a in enumerate(attrs) if g not in found and _physical_pickable(a, cfg.max_depth_m)
-            )
+            for g, a in enumerate(attrs):
+                if g not in found:
+                    missed[name]["physical"] += _physical_pickable(a, cfg.max_depth_m)
+                    missed[name]["rule"] += _rule_pickable(a, cfg.max_depth_m)
         max_depth = next(iter(methods.values())).max_depth_m
         truth_counts["apples"] += len(attrs)
-        truth_counts["rule"] += sum(1 for a in attrs if a["pickable"])
+        truth_counts["rule"] += sum(1 for a in attrs if _rule_pickable(a, max_depth))
         truth_counts["physical"] += sum(1 for a in attrs if _physical_pickable(a, max_depth))
         if progress:
             print(f"scene {index + 1}/{num}: {len(attrs)} apples", flush=True)
@@ -177,7 +184,7 @@ def _stats(values: np.ndarray) -> Dict[str, Any]:
     }
 
 
-def _summarise(recs: List[Dict[str, Any]], missed: int) -> Dict[str, Any]:
+def _summarise(recs: List[Dict[str, Any]], missed: Dict[str, int]) -> Dict[str, Any]:
     """Errors over the apples the method declares pickable *and* that are truly pickable
     (physical truth): what a robot acting on the output would meet."""
     chosen = [r for r in recs if r["pickable"] and r.get("truth_physical")]
@@ -192,7 +199,7 @@ def _summarise(recs: List[Dict[str, Any]], missed: int) -> Dict[str, Any]:
     for truth in ("physical", "rule"):
         tp = sum(1 for r in recs if r["pickable"] and r.get(f"truth_{truth}"))
         fp = sum(1 for r in recs if r["pickable"] and not r.get(f"truth_{truth}"))
-        fn = sum(1 for r in recs if not r["pickable"] and r.get(f"truth_{truth}")) + (missed if truth == "physical" else 0)
+        fn = sum(1 for r in recs if not r["pickable"] and r.get(f"truth_{truth}")) + missed[truth]
         out[f"pickable_vs_{truth}"] = {
             "tp": tp,
             "fp": fp,
@@ -372,19 +379,21 @@ def _box_plots(syn: Dict[str, Any], path: Path) -> None:
 
     from pomona.utils.io import atomic_write_bytes
 
-    fig, panels = plt.subplots(1, 2, figsize=(11, 4.2))
+    fig, panels = plt.subplots(1, 2, figsize=(11, 4.4))
     names = list(syn["records"])
     for panel, key, title in ((panels[0], "point_error", "picking point"), (panels[1], "centre_error", "fruit centre")):
-        data, labels, positions = [], [], []
+        data, positions = [], []
         for m, name in enumerate(names):
             recs = [r for r in syn["records"][name] if r["pickable"] and r.get("truth_physical") and key in r]
             errors = 1000.0 * np.array([r[key] for r in recs]).reshape(-1, 3)
             for a, axis in enumerate(AXES):
                 data.append(errors[:, a] if len(errors) else np.array([np.nan]))
-                labels.append(f"{axis.upper()}\n{name}")
                 positions.append(m * 4 + a)
         panel.boxplot(data, positions=positions, widths=0.7, medianprops={"color": "red"}, showfliers=True)
-        panel.set_xticks(positions, labels, fontsize=7)
+        panel.set_xticks(positions, [axis.upper() for _ in names for axis in AXES])
+        for m, name in enumerate(names):  # method names under their group of three boxes
+            panel.text(m * 4 + 1, -0.1, name.replace("_", " "), transform=panel.get_xaxis_transform(),
+                       ha="center", va="top", fontsize=8)
         panel.set_ylabel("absolute error (mm)")
         panel.set_title(f"{title} error per axis")
         panel.grid(axis="y", alpha=0.3)

@@ -586,3 +586,42 @@ def faster_rcnn_lite0_fpn(
     if weights_path is not None:
         load_detector_weights(model, weights_path, "faster_rcnn_lite0_fpn")
     return model
+
+
+def _solov2_on_lite(
+    variant: str, *, num_classes: int, weights_path, pretrained: Optional[bool], backbone_kwargs: Optional[dict], **kwargs
+) -> nn.Module:
+    from pomona.models.solov2 import build_solov2
+    from pomona.models.solov2.builders import _LITE as CPU_HEAD_DEFAULTS
+
+    options = {**CPU_HEAD_DEFAULTS, "attention": "both", **kwargs}
+    backbone = efficientnet_lite_backbone(variant, weights_path=weights_path, pretrained=pretrained, **(backbone_kwargs or {}))
+    return build_solov2(backbone, num_classes=num_classes, **options)
+
+
+@register_model("solov2_lite0_att")
+def solov2_lite0_att(
+    *, num_classes: int = 1, weights_path=None, pretrained: Optional[bool] = None, backbone_kwargs: Optional[dict] = None, **kwargs
+) -> nn.Module:
+    """Edge SOLOv2: EfficientNet-Lite0 (ImageNet weights when installed) + the paper's Att-Blocks in both branches.
+
+    Heads are the CPU variant's (128-channel FPN and heads, 2 stacked convs, 480/640 input), as
+    ``solov2_mbv3_att``. ``weights_path`` is a backbone state dict, as for the other SOLOv2 builders;
+    ``pretrained`` / ``backbone_kwargs`` go to :func:`efficientnet_lite_backbone`; ``**kwargs`` to
+    :func:`pomona.models.solov2.build_solov2`. The transform normalises to [-1, 1] as the weights expect.
+    """
+    return _solov2_on_lite(
+        "efficientnet_lite0", num_classes=num_classes, weights_path=weights_path, pretrained=pretrained,
+        backbone_kwargs=backbone_kwargs, **kwargs,
+    )
+
+
+@register_model("solov2_lite2_att")
+def solov2_lite2_att(
+    *, num_classes: int = 1, weights_path=None, pretrained: Optional[bool] = None, backbone_kwargs: Optional[dict] = None, **kwargs
+) -> nn.Module:
+    """As :func:`solov2_lite0_att` on EfficientNet-Lite2 (wider, deeper; 260 px ImageNet resolution)."""
+    return _solov2_on_lite(
+        "efficientnet_lite2", num_classes=num_classes, weights_path=weights_path, pretrained=pretrained,
+        backbone_kwargs=backbone_kwargs, **kwargs,
+    )

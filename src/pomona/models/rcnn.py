@@ -140,7 +140,12 @@ class SingleMapRoIPool(nn.Module):
         self, features: Dict[str, Tensor], proposals: List[Tensor], image_shapes: List[Tuple[int, int]]
     ) -> Tensor:
         """features[name]: [B, C, h, w]; proposals: B x [K_i, 4] xyxy -> [sum K_i, C, s, s]."""
-        return self.pool(features[self.featmap_name], proposals)
+        feature = features[self.featmap_name]
+        if feature.dtype in (torch.float16, torch.bfloat16):
+            # torchvision's RoI pooling has no half-precision CPU kernel (and no autocast rule);
+            # pool in float32 under autocast, the box head casts back.
+            return self.pool(feature.float(), [p.float() for p in proposals])
+        return self.pool(feature, proposals)
 
 
 class FCBoxHead(nn.Module):

@@ -19,6 +19,8 @@ __all__ = [
     "mask_bbox",
     "min_enclosing_circle",
     "circle_mask",
+    "disc_pixel_count",
+    "squared_distance_grid",
     "mask_circle_iou",
     "robust_disc_depth",
     "sphere_radius_from_circle",
@@ -52,7 +54,7 @@ class SphereFit:
 def mask_bbox(mask: np.ndarray) -> Optional[Tuple[int, int, int, int]]:
     """``bool[H, W]`` -> ``(x, y, w, h)`` of its non-zero pixels, or ``None`` for an empty mask.
 
-    Uses ``cv2.boundingRect`` on a zero-copy ``uint8`` view (SIMD; ~5x faster than ``np.any``).
+    Uses ``cv2.boundingRect`` on a zero-copy ``uint8`` view of a contiguous mask.
     """
     view = _as_u8(mask)
     x, y, w, h = cv2.boundingRect(view)
@@ -84,44 +86,45 @@ def min_enclosing_circle(mask: np.ndarray, offset: Tuple[float, float] = (0.0, 0
     return Circle(float(u) + offset[0], float(v) + offset[1], float(radius))
 
 
+def squared_distance_grid(height: int, width: int, u: float, v: float) -> np.ndarray:
+    """``float32[height, width]``: squared distance of every pixel centre from ``(u, v)``."""
+    du = np.arange(width, dtype=np.float32) - np.float32(u)
+    dv = np.arange(height, dtype=np.float32) - np.float32(v)
+    return dv[:, None] * dv[:, None] + du[None, :] * du[None, :]
+
+
+def _radius2(radius: float) -> float:
+    # a small tolerance keeps the pixels that define a minimum enclosing circle inside it
+    return radius * radius + 1e-4 * max(radius, 1.0)
+
+
 def circle_mask(height: int, width: int, circle: Circle, radius_scale: float = 1.0) -> np.ndarray:
-    """``bool[height, width]``: the pixels whose centre lies within ``radius_scale * circle.radius``
-    (a small tolerance keeps the pixels that define a minimum enclosing circle inside it)."""
-    radius = circle.radius * radius_scale
-    vs = np.arange(height, dtype=np.float64)[:, None] - circle.v
-    us = np.arange(width, dtype=np.float64)[None, :] - circle.u
-    return us * us + vs * vs <= radius * radius + 1e-6 * max(radius, 1.0)
+    """``bool[height, width]``: the pixels whose centre lies within ``radius_scale * circle.radius``."""
+    return squared_distance_grid(height, width, circle.u, circle.v) <= _radius2(circle.radius * radius_scale)
 
 
-def _circle_window(circle: Circle, radius: float) -> Tuple[int, int, int, int]:
-    """Integer ``(x0, y0, x1, y1)`` (exclusive end) of the pixel centres a circle can contain,
-    unclipped (it may reach outside the image)."""
-    x0 = int(np.ceil(circle.u - radius - 1e-9))
-    y0 = int(np.ceil(circle.v - radius - 1e-9))
-    x1 = int(np.floor(circle.u + radius + 1e-9)) + 1
-    y1 = int(np.floor(circle.v + radius + 1e-9)) + 1
-    return x0, y0, x1, y1
+def disc_pixel_count(circle: Circle) -> int:
+    """Number of pixel centres (integer lattice points) inside ``circle``, wherever it lies
+    (also outside any image); the same count :func:`circle_mask` would give on an unbounded grid."""
+    r2 = _radius2(circle.radius)
+    reach = np.sqrt(r2)
+    rows = np.arange(np.ceil(circle.v - reach), np.floor(circle.v + reach) + 1.0)
+    half = np.sqrt(np.maximum(r2 - (rows - circle.v) ** 2, 0.0))
+    counts = np.floor(circle.u + half) - np.ceil(circle.u - half) + 1.0
+    return int(np.maximum(counts, 0).sum())
 
 
-def mask_circle_iou(mask: np.ndarray, circle: Circle) -> float:
+def mask_circle_iou(mask: np.ndarray, circle: Circle, disc: Optional[np.ndarray] = None) -> float:
     """IoU of ``mask`` (``bool[H, W]``) and the pixel disc of ``circle``.
 
     The disc is counted in full even where it reaches outside the image, so an apple cut by
     the image border scores like one occluded by the border (the robot cannot see it whole
-    either). Only the window around the circle (and the mask outside it) is touched.
+    either). ``disc`` may pass the precomputed ``circle_mask`` of the mask's shape.
     """
-    height, width = mask.shape
-    x0, y0, x1, y1 = _circle_window(circle, circle.radius)
-    local = Circle(circle.u - x0, circle.v - y0, circle.radius)
-    disc = circle_mask(y1 - y0, x1 - x0, local)
-    disc_area = int(disc.sum())
-    cx0, cy0, cx1, cy1 = max(x0, 0), max(y0, 0), min(x1, width), min(y1, height)
-    mask_area = int(np.count_nonzero(mask))
-    if cx1 <= cx0 or cy1 <= cy0:
-        inter = 0
-    else:
-        inter = int(np.count_nonzero(mask[cy0:cy1, cx0:cx1] & disc[cy0 - y0 : cy1 - y0, cx0 - x0 : cx1 - x0]))
-    union = disc_area + mask_area - inter
+    if disc is None:
+        disc = circle_mask(mask.shape[0], mask.shape[1], circle)
+    inter = int(np.count_nonzero(mask & disc))
+    union = disc_pixel_count(circle) + int(np.count_nonzero(mask)) - inter
     return inter / union if union > 0 else 0.0
 
 
@@ -133,6 +136,7 @@ def robust_disc_depth(
     disc_fraction: float = 0.3,
     min_valid_px: int = 5,
     statistic: str = "median",
+    central_disc: Optional[np.ndarray] = None,
 ) -> Tuple[Optional[float], int, str]:
     """A robust depth of the visible fruit surface near the circle centre.
 
@@ -148,29 +152,30 @@ def robust_disc_depth(
     Args:
         depth: ``float32[H, W]`` metres, 0 = no depth.
         mask: ``bool[H, W]``.
+        central_disc: the precomputed ``bool[H, W]`` central disc (then ``disc_fraction`` is unused).
     Returns:
         ``(z or None, number of pixels used, "disc" | "mask" | "none")``.
     """
-    height, width = mask.shape
-    radius = max(circle.radius * disc_fraction, 1.0)
-    x0, y0, x1, y1 = _circle_window(circle, radius)
-    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, width), min(y1, height)
-    if x1 > x0 and y1 > y0:
-        local = Circle(circle.u - x0, circle.v - y0, radius)
-        disc = circle_mask(y1 - y0, x1 - x0, local)
-        window = depth[y0:y1, x0:x1]
-        values = window[disc & mask[y0:y1, x0:x1] & (window > 0)]
-        if values.size >= min_valid_px:
-            return _statistic(values, statistic), int(values.size), "disc"
-    values = depth[mask & (depth > 0)]
+    valid = mask & (depth > 0)
+    if central_disc is None:
+        radius = max(circle.radius * disc_fraction, 1.0)
+        central_disc = circle_mask(mask.shape[0], mask.shape[1], Circle(circle.u, circle.v, radius))
+    values = depth[valid & central_disc]
+    if values.size >= min_valid_px:
+        return _statistic(values, statistic), int(values.size), "disc"
+    values = depth[valid]
     if values.size >= max(1, min_valid_px):
         return _statistic(values, statistic), int(values.size), "mask"
     return None, int(values.size), "none"
 
 
 def _statistic(values: np.ndarray, statistic: str) -> float:
-    if statistic == "median":
-        return float(np.median(values))
+    if statistic == "median":  # np.partition: np.median's generic machinery costs more than the work here
+        k = values.size // 2
+        if values.size % 2:
+            return float(np.partition(values, k)[k])
+        part = np.partition(values, (k - 1, k))
+        return float(0.5 * (float(part[k - 1]) + float(part[k])))
     if statistic == "trimmed":
         lo, hi = np.quantile(values, [0.25, 0.75])
         band = values[(values >= lo) & (values <= hi)]

@@ -17,7 +17,9 @@ Conventions shared by all readers:
 - coordinates overshooting the image by at most :data:`CLIP_TOLERANCE_PX` pixels are clipped silently,
   further out raises :class:`~pomona.errors.AnnotationError`; boxes left with zero area are skipped
   and counted in ``dataset.warnings``;
-- ``has_masks`` is true only when every instance has a mask (or ``box_to_mask`` fills the gaps);
+- ``has_masks`` is true only when every instance has a mask (or ``box_to_mask`` fills the gaps). In a
+  dataset where only some instances have masks, samples carry masks with the missing ones empty and
+  ``attributes["mask_missing"] = True`` (``write_coco`` writes those as box-only again);
 - a missing image raises :class:`~pomona.errors.ImageReadError` naming it when its sample is loaded.
 """
 
@@ -27,13 +29,34 @@ import os
 from pathlib import Path
 from typing import Optional, Sequence, Union
 
-from pomona.data.formats._common import CLIP_TOLERANCE_PX
-from pomona.data.formats.coco import read_coco, write_coco
+from pomona.data.formats._common import CLIP_TOLERANCE_PX, read_label_image
+from pomona.data.formats.coco import decode_attribute_mask, read_coco, write_coco
 from pomona.data.formats.detect import FORMATS, detect_format
+from pomona.data.formats.label_png import read_label_png
+from pomona.data.formats.labelme import read_labelme
+from pomona.data.formats.voc import read_voc
+from pomona.data.formats.yolo import read_yolo
 from pomona.data.sample import AnnotatedDataset
 from pomona.errors import DataError
 
-__all__ = ["load_dataset", "write_coco", "detect_format", "FORMATS", "CLIP_TOLERANCE_PX", "read_coco"]
+__all__ = [
+    "load_dataset",
+    "write_coco",
+    "detect_format",
+    "FORMATS",
+    "CLIP_TOLERANCE_PX",
+    "read_coco",
+    "decode_attribute_mask",
+    "read_labelme",
+    "read_voc",
+    "read_yolo",
+    "read_label_png",
+    "read_label_image",
+]
+
+
+_ALIASES = {"label-png": "label_png", "labelpng": "label_png", "png": "label_png", "pascal_voc": "voc",
+            "pascal-voc": "voc", "ultralytics": "yolo"}
 
 
 def load_dataset(
@@ -62,7 +85,7 @@ def load_dataset(
         :class:`~pomona.data.sample.AnnotatedDataset`.
     """
     path = Path(path)
-    fmt = fmt or detect_format(path)
+    fmt = _ALIASES.get(fmt.lower(), fmt.lower()) if fmt else detect_format(path)
     if fmt not in FORMATS:
         raise DataError(f"unknown dataset format {fmt!r}; expected one of {list(FORMATS)}", path)
     kwargs = dict(image_root=image_root, box_to_mask=box_to_mask, categories=categories)

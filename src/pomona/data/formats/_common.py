@@ -7,7 +7,7 @@ A reader turns an annotation file into a list of *records* (plain dicts, picklab
 - ``boxes`` ``float32[N, 4]`` xyxy, ``labels`` ``int64[N]``, ``attributes`` (one dict per instance);
 - ``segmentations``: one entry per instance, ``None`` (box only) or a dict
   ``{"polygons": [[x0, y0, ...], ...]}`` / ``{"rle": {...}}`` / ``{"circle": (cx, cy, r)}`` /
-  ``{"label_png": path, "value": int}`` (decoded lazily);
+  ``{"label_png": path, "value": int}`` / ``{"union": [entries]}`` (decoded lazily);
 - optional ``depth_path``, ``depth_scale``, ``depth_unit``, ``intrinsics`` (dict), ``embedded_image``
   (the Labelme json holding ``imageData``), ``meta``.
 """

@@ -17,6 +17,9 @@ Schema read and written (a superset of COCO's)::
       "categories": [{"id": int, "name": str, "supercategory": str}]
     }
 
+``info.pomona.masks_derived`` names how masks were derived from boxes (``"ellipse"``); a file without it
+whose annotations carry ``mask_derived: true`` reads as ``masks_derived = "from_boxes"``.
+
 Reading maps category ids to 0-based label indices in the order of increasing id
 (``dataset.category_ids[label]`` gives the COCO id back). Keys of an annotation other than
 ``id, image_id, category_id, bbox, segmentation`` are kept in ``Instances.attributes`` (``iscrowd``,
@@ -43,21 +46,26 @@ from pomona.data.formats._common import (
     check_box,
     check_points,
     check_rle,
+    decode_rle,
     expect,
     finish_record,
-    find_image,
+    image_size,
     make_intrinsics,
     polygons_box,
     read_json,
+    safe_relpath,
 )
 from pomona.data.sample import AnnotatedDataset, Sample
-from pomona.errors import AnnotationError, DataError, EmptyDatasetError, PomonaError
-from pomona.ops.masks import mask_area, mask_to_rle
+from pomona.errors import AnnotationError, DataError, EmptyDatasetError
+from pomona.ops.masks import mask_to_rle
 from pomona.utils.io import atomic_open, atomic_write_bytes
 
-__all__ = ["read_coco", "write_coco", "looks_like_coco"]
+__all__ = ["read_coco", "write_coco", "looks_like_coco", "decode_attribute_mask"]
 
 _STANDARD_KEYS = ("id", "image_id", "category_id", "bbox", "segmentation")
+
+#: ``masks_derived`` when annotations say ``mask_derived`` but the file does not name the method.
+DERIVED_UNKNOWN = "from_boxes"
 
 
 def looks_like_coco(data: Any) -> bool:
@@ -85,6 +93,10 @@ def read_coco(
         EmptyDatasetError: no images.
     """
     path = Path(json_path)
+    if path.is_dir():
+        from pomona.data.formats.detect import single_coco_json
+
+        path = single_coco_json(path)
     loader = RecordLoader(path, box_to_mask)  # validates box_to_mask first
     data = read_json(path)
     if not looks_like_coco(data):
@@ -113,8 +125,13 @@ def read_coco(
     category_ids = [_coco_id_for(i, name, cat_ids, names) for i, name in enumerate(dataset_categories)]
     dataset = build_dataset(dataset_categories, records, loader, path, "coco", warnings, category_ids)
     info = data.get("info")
-    if isinstance(info, dict) and isinstance(info.get("pomona"), dict) and not dataset.masks_derived:
-        derived = info["pomona"].get("masks_derived")
+    if not dataset.masks_derived:
+        derived = info["pomona"].get("masks_derived") if isinstance(info, dict) and isinstance(
+            info.get("pomona"), dict) else None
+        if not isinstance(derived, str) and any(
+            a.get("mask_derived") is True for r in records for a in r["attributes"]
+        ):
+            derived = DERIVED_UNKNOWN
         dataset.masks_derived = derived if isinstance(derived, str) else None
     return dataset
 
@@ -175,8 +192,11 @@ def _read_images(images: list, root: Path, path: Path) -> List[Dict[str, Any]]:
         file_name = im.get("file_name")
         if not isinstance(file_name, str) or not file_name:
             raise AnnotationError(f"image {image_id} has no file_name", path)
-        width = as_int(im.get("width"), f"image {image_id} width", path)
-        height = as_int(im.get("height"), f"image {image_id} height", path)
+        if im.get("width") is None and im.get("height") is None:
+            width, height = image_size(root / file_name)  # some tools omit the size: read the header
+        else:
+            width = as_int(im.get("width"), f"image {image_id} width", path)
+            height = as_int(im.get("height"), f"image {image_id} height", path)
         if width <= 0 or height <= 0:
             raise AnnotationError(f"image {image_id} has size {width}x{height}", path)
         record = {
@@ -268,6 +288,19 @@ def _segmentation_box(seg: dict, height: int, width: int):
     return (x, y, x + w, y + h)
 
 
+def decode_attribute_mask(value: Any, height: int, width: int, source: Any = None) -> np.ndarray:
+    """A mask stored in an instance attribute (RLE dict as :func:`write_coco` writes ``bool[H, W]``
+    attributes, e.g. a synthetic apple's ``amodal_mask``; or already an array) -> ``bool[H, W]``.
+
+    Raises :class:`AnnotationError` when it is neither a valid RLE of that size nor such an array.
+    """
+    if isinstance(value, np.ndarray):
+        if value.shape != (height, width):
+            raise AnnotationError(f"mask attribute has shape {value.shape}, expected {(height, width)}", source)
+        return value.astype(bool)
+    return decode_rle(value, height, width, source)
+
+
 # ============================================================================ writer
 def write_coco(
     samples: Union[AnnotatedDataset, Iterable[Sample]],
@@ -277,6 +310,7 @@ def write_coco(
     image_dir: Optional[Union[str, os.PathLike]] = None,
     write_images: bool = False,
     masks_derived: Optional[str] = None,
+    info: Optional[Dict[str, Any]] = None,
 ) -> Dict[str, int]:
     """Write samples as a COCO instances json (schema in this module's docstring), atomically.
 
@@ -295,13 +329,19 @@ def write_coco(
             decoding any image) or any iterable of :class:`Sample`.
         json_path: output file.
         categories: class names, index = label.
-        image_dir: where images (and depth) are written with ``write_images``; default: the json's folder.
+        image_dir: with ``write_images``: where images (and depth) are written (default: the json's folder).
+            Without: when given, ``file_name`` / ``depth_file`` are rewritten relative to this folder from the
+            samples' known image paths (``sample.meta["image_path"]``), so the json can be read from there;
+            otherwise each sample's ``file_name`` is written as it is.
         write_images: also write each sample's image (PNG/JPEG by ``file_name``) and depth (16-bit mm PNG).
-        masks_derived: recorded in ``info``; default: ``samples.masks_derived`` for a dataset.
+        masks_derived: recorded in ``info``; default: ``samples.masks_derived`` for a dataset, else
+            ``"from_boxes"`` when any instance has ``attributes["mask_derived"]``.
+        info: extra JSON-ready entries for the file's ``info`` (generator name, seed, ...).
     Returns:
         ``{"images": n, "annotations": m}``.
     """
     json_path = Path(json_path)
+    relative_to = Path(image_dir) if image_dir is not None and not write_images else None
     image_dir = Path(image_dir) if image_dir is not None else json_path.parent
     if masks_derived is None:
         masks_derived = getattr(samples, "masks_derived", None)
@@ -314,12 +354,17 @@ def write_coco(
         if image_id is None:
             image_id = max(used_ids | {index}) + 1
         used_ids.add(image_id)
-        entry = _image_entry(sample, image_id, image_dir if write_images else None)
+        entry = _image_entry(sample, image_id, image_dir if write_images else None, relative_to)
         images.append(entry)
         for i in range(len(sample.instances)):
             annotations.append(_annotation(sample, i, image_id, len(annotations) + 1, cat_ids, categories, json_path))
+    if masks_derived is None and any(a.get("mask_derived") is True for a in annotations):
+        masks_derived = DERIVED_UNKNOWN
+    file_info = {"description": "written by pomona"}
+    file_info.update(to_jsonable(dict(info)) if info else {})
+    file_info["pomona"] = dict(file_info.get("pomona") or {}, masks_derived=masks_derived)
     document = {
-        "info": {"description": "written by pomona", "pomona": {"masks_derived": masks_derived}},
+        "info": file_info,
         "images": images,
         "annotations": annotations,
         "categories": [{"id": cid, "name": name, "supercategory": ""} for cid, name in zip(cat_ids, categories)],
@@ -345,6 +390,9 @@ class _RecordSample:
         for key in ("depth_scale", "depth_unit"):
             if record.get(key) is not None:
                 meta[key] = record[key]
+        meta["image_path"] = os.fspath(record["image_path"])
+        if record.get("depth_path"):
+            meta["depth_path"] = os.fspath(record["depth_path"])
         self.meta = meta
 
 
@@ -357,21 +405,27 @@ def _iter_for_writing(samples, write_images: bool):
         yield from samples
 
 
-def _image_entry(sample, image_id: int, image_dir: Optional[Path]) -> dict:
+def _image_entry(sample, image_id: int, image_dir: Optional[Path], relative_to: Optional[Path]) -> dict:
+    meta = getattr(sample, "meta", None) or {}
     file_name = sample.file_name or f"{image_id:06d}.png"
+    if relative_to is not None and meta.get("image_path"):
+        file_name = safe_relpath(Path(meta["image_path"]).resolve(), relative_to.resolve())
     entry: Dict[str, Any] = {"id": image_id, "file_name": file_name, "width": int(sample.width),
                              "height": int(sample.height)}
-    meta = getattr(sample, "meta", None) or {}
     if meta.get("depth_file"):
         entry["depth_file"] = str(meta["depth_file"])
+        if relative_to is not None and meta.get("depth_path"):
+            entry["depth_file"] = safe_relpath(Path(meta["depth_path"]).resolve(), relative_to.resolve())
         for key in ("depth_unit", "depth_scale"):
             if meta.get(key) is not None:
                 entry[key] = meta[key]
     if image_dir is not None:
-        _write_image(image_dir / file_name, sample.image)
+        file_name = _inside(file_name)
+        entry["file_name"] = file_name
+        _write_unless_source(image_dir / file_name, meta.get("image_path"), _write_image, sample.image)
         if sample.depth is not None:
-            depth_file = entry.get("depth_file") or str(Path(file_name).with_suffix("")) + "_depth_mm.png"
-            _write_depth_mm(image_dir / depth_file, sample.depth)
+            depth_file = _inside(entry.get("depth_file") or str(Path(file_name).with_suffix("")) + "_depth_mm.png")
+            _write_unless_source(image_dir / depth_file, meta.get("depth_path"), _write_depth_mm, sample.depth)
             entry.update(depth_file=depth_file, depth_unit="mm")
             entry.pop("depth_scale", None)
     if getattr(sample, "intrinsics", None) is not None:
@@ -391,8 +445,9 @@ def _annotation(sample, i: int, image_id: int, ann_id: int, cat_ids, categories,
                            "bbox": [x1, y1, x2 - x1, y2 - y1]}
     attrs = inst.attributes[i] if i < len(inst.attributes) else {}
     if inst.masks is not None and not attrs.get("mask_missing"):
-        ann["segmentation"] = mask_to_rle(inst.masks[i])
-        ann["area"] = float(mask_area(inst.masks[i : i + 1])[0])
+        rle = mask_to_rle(inst.masks[i])
+        ann["segmentation"] = rle
+        ann["area"] = float(mask_utils.area({"size": rle["size"], "counts": rle["counts"].encode("ascii")}))
     else:
         ann["segmentation"] = []
         ann["area"] = (x2 - x1) * (y2 - y1)
@@ -436,6 +491,20 @@ def to_jsonable(value: Any) -> Any:
     if hasattr(value, "to_dict"):
         return to_jsonable(value.to_dict())
     return _SKIP
+
+
+def _inside(relative: str) -> str:
+    """A path that stays inside the output folder: absolute or ``..`` paths keep only their file name."""
+    path = Path(relative)
+    return path.name if path.is_absolute() or ".." in path.parts else path.as_posix()
+
+
+def _write_unless_source(target: Path, source: Optional[str], write, data) -> None:
+    """Write ``data`` to ``target`` unless ``target`` is the very file the sample was read from
+    (writing the images into the dataset's own folder must never re-encode the originals)."""
+    if source and target.exists() and Path(source).exists() and os.path.samefile(target, source):
+        return
+    write(target, data)
 
 
 def _write_image(path: Path, rgb: np.ndarray) -> None:

@@ -47,7 +47,7 @@ def detect_format(path: Path) -> str:
     - ``.xml``: VOC. ``.yaml``/``.yml``: YOLO data file.
     - folder: ``Annotations/`` or ``*.xml`` -> VOC; ``labels/`` or ``*.txt`` beside images -> YOLO;
       ``masks/`` beside ``images/`` or ``*_instances.png`` -> label PNG; ``*.json`` with ``shapes`` -> Labelme;
-      a single COCO json -> COCO.
+      a folder holding exactly one COCO json -> COCO (that file is read).
     """
     path = Path(path)
     if path.is_file():
@@ -94,7 +94,23 @@ def _detect_folder(path: Path) -> str:
         if looks_like_coco(data):
             coco.append(p)
     if len(coco) == 1:
-        raise DataError(f"folder holds one COCO file; pass it directly: {coco[0]}", path)
+        return "coco"
+    if len(coco) > 1:
+        raise DataError(f"folder holds {len(coco)} COCO files ({', '.join(p.name for p in coco[:4])}); pass one", path)
     if any(p.suffix.lower() == ".txt" for p in files) and any(p.suffix.lower() in IMAGE_EXTENSIONS for p in files):
         return "yolo"
     raise DataError("cannot tell the dataset format of this folder (no COCO/Labelme json, xml, labels/, masks/)", path)
+
+
+def single_coco_json(folder: Path) -> Path:
+    """The one COCO json in ``folder`` (for ``load_dataset(folder)`` on a COCO folder)."""
+    found = []
+    for p in sorted(folder.glob("*.json")):
+        try:
+            if looks_like_coco(read_json(p)):
+                found.append(p)
+        except AnnotationError:
+            continue
+    if len(found) != 1:
+        raise DataError(f"expected one COCO json in the folder, found {len(found)}", folder)
+    return found[0]

@@ -28,6 +28,7 @@ from pomona.data.formats._common import (
     check_points,
     expect,
     finish_record,
+    image_size,
     polygons_box,
     read_json,
     resolve_categories,
@@ -94,8 +95,11 @@ def _parse_file(json_path: Path, data: Any, image_root: Any) -> Tuple[dict, List
     base = Path(image_root) if image_root is not None else json_path.parent
     # Labelme on Windows writes backslashes.
     image_path = base / Path(image_path_value.replace("\\", "/"))
-    width = as_int(data.get("imageWidth"), "imageWidth", json_path)
-    height = as_int(data.get("imageHeight"), "imageHeight", json_path)
+    if data.get("imageWidth") is None and data.get("imageHeight") is None and image_path.is_file():
+        width, height = image_size(image_path)
+    else:
+        width = as_int(data.get("imageWidth"), "imageWidth", json_path)
+        height = as_int(data.get("imageHeight"), "imageHeight", json_path)
     if width <= 0 or height <= 0:
         raise AnnotationError(f"image size {width}x{height}", json_path)
     record: Dict[str, Any] = {

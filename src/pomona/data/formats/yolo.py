@@ -38,7 +38,7 @@ from pomona.data.formats._common import (
     safe_relpath,
 )
 from pomona.data.sample import AnnotatedDataset
-from pomona.errors import AnnotationError, ConfigError, DataError, EmptyDatasetError, ImageReadError
+from pomona.errors import AnnotationError, ConfigError, DataError, EmptyDatasetError
 
 __all__ = ["read_yolo", "read_yolo_yaml"]
 

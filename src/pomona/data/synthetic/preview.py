@@ -41,7 +41,7 @@ def _mask_overlay(sample: Sample) -> np.ndarray:
         elif attrs.get("visible_fraction", 1.0) < 0.5 and not attrs.get("background_row"):
             cv2.drawContours(out, contours, -1, (255, 140, 0), 1)
         if not attrs.get("background_row") and attrs.get("picking_point_px") is not None:
-            u, v = (int(round(x)) for x in attrs["picking_point_px"])
+            u, v = (int(np.floor(x + 0.5)) for x in attrs["picking_point_px"])
             cv2.drawMarker(out, (u, v), (255, 255, 0) if attrs.get("picking_point_visible") else (255, 0, 0),
                            cv2.MARKER_CROSS, 6, 1)
     return out

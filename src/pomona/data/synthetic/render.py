@@ -65,13 +65,16 @@ def pixel_rays(intrinsics: Intrinsics) -> RayTable:
     return RayTable(np.ascontiguousarray(x), np.ascontiguousarray(y), w, h)
 
 
-def bounding_rects(lo: np.ndarray, hi: np.ndarray, intrinsics: Intrinsics, pad: int = 1) -> Tuple[np.ndarray, np.ndarray]:
+def bounding_rects(lo: np.ndarray, hi: np.ndarray, intrinsics: Intrinsics, pad: int = 1,
+                   corners: np.ndarray | None = None) -> Tuple[np.ndarray, np.ndarray]:
     """Pixel rectangles covering the projection of axis-aligned boxes.
 
     Args:
         lo, hi: ``float[N, 3]`` box corners in the camera frame.
         intrinsics: the camera.
         pad: pixels added on each side (rounding; distortion bends box edges slightly).
+        corners: optional ``float[N, K, 3]`` points whose convex hull holds each object (tighter
+            than the box's 8 corners, e.g. a planar rectangle's 4); ``lo``/``hi`` must bound them.
 
     Returns:
         ``int64[N, 4]`` inclusive ``u0, v0, u1, v1`` clipped to the image, and ``bool[N]`` for
@@ -80,8 +83,11 @@ def bounding_rects(lo: np.ndarray, hi: np.ndarray, intrinsics: Intrinsics, pad: 
     n = len(lo)
     if n == 0:
         return np.zeros((0, 4), np.int64), np.zeros(0, bool)
-    corners = np.stack(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij"), -1).reshape(8, 3)
-    pts = np.where(corners[None].astype(bool), hi[:, None, :], lo[:, None, :])  # [N, 8, 3]
+    if corners is None:
+        pick = np.stack(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij"), -1).reshape(8, 3).astype(bool)
+        pts = np.where(pick[None], hi[:, None, :], lo[:, None, :])  # [N, 8, 3]
+    else:
+        pts = np.array(corners, np.float64)
     in_front = lo[:, 2] > _NEAR
     pts[..., 2] = np.maximum(pts[..., 2], _NEAR)
     uv = intrinsics.project(pts)
@@ -128,8 +134,9 @@ def intersect_ellipsoids(dx: np.ndarray, dy: np.ndarray, centres: np.ndarray, wo
     Returns:
         ``float32[F]`` depth z of the first hit, ``inf`` where the ray misses.
     """
-    origin = -np.einsum("nij,nj->ni", world_to_local, centres)  # the camera in the unit-sphere frame
-    return _ellipsoid_hits(dx, dy, origin, world_to_local)
+    m = np.asarray(world_to_local, np.float64)
+    origin = -np.einsum("nij,nj->ni", m, np.asarray(centres, np.float64))  # the camera in the unit-sphere frame
+    return _ellipsoid_hits(np.asarray(dx, np.float64), np.asarray(dy, np.float64), origin, m)
 
 
 def _ellipsoid_hits(dx, dy, origin, m) -> np.ndarray:
@@ -169,20 +176,20 @@ def leaf_planes(centres: np.ndarray, axis_length: np.ndarray, axis_width: np.nda
     return np.ascontiguousarray(np.stack(rows), dtype=np.float32)
 
 
-def intersect_leaves(dx: np.ndarray, dy: np.ndarray, planes: np.ndarray, obj: np.ndarray
+def intersect_leaves(dx: np.ndarray, dy: np.ndarray, planes: np.ndarray, counts: np.ndarray
                      ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Hits of rays ``(dx, dy, 1)`` with planar leaves.
 
     Args:
         dx, dy: ``float32[F]``.
         planes: :func:`leaf_planes` of all leaves.
-        obj: ``int[F]`` the leaf of each ray.
+        counts: ``int[N]`` consecutive rays per leaf (``F = counts.sum()``), as from :func:`rect_fragments`.
 
     Returns:
         ``float32[F]`` depth (``inf`` = miss) and the local coordinates ``s``, ``w`` of the hit
         (normalised by the half length / width).
     """
-    p = [row[obj] for row in planes]
+    p = [np.repeat(row, counts) for row in planes]  # rays come in runs per leaf: repeat beats gather
     denom = p[0] * dx + p[1] * dy + p[2]
     with np.errstate(divide="ignore", invalid="ignore"):
         t = p[3] / denom
@@ -263,24 +270,28 @@ class Geometry:
     leaf_local: np.ndarray
 
 
-def _background(scene: Scene, rays: RayTable, hedge_visible) -> Tuple[np.ndarray, np.ndarray]:
-    """Depth and ids of ground, foliage walls and sky for every pixel."""
+def _background(scene: Scene, rays: RayTable, hedge_visible, depth: np.ndarray, ids: np.ndarray) -> None:
+    """Ground, foliage walls and sky behind the objects (``depth``/``ids`` updated in place).
+
+    Foliage walls are tested only where no nearer object or ground was hit: their texture-driven
+    outline is the costly part."""
     up, fwd = scene.up, scene.forward
     d_up = rays.x * up[0] + rays.y * up[1] + up[2]
-    d_fwd = rays.x * fwd[0] + rays.y * fwd[1] + fwd[2]
     with np.errstate(divide="ignore"):
-        depth = np.where(d_up < -1e-6, -scene.camera_height / d_up, np.inf).astype(np.float32)
-    ids = np.where(np.isfinite(depth), GROUND, SKY).astype(np.int32)
+        ground = np.where(d_up < -1e-6, -scene.camera_height / d_up, np.inf).astype(np.float32)
+    closer = ground < depth
+    depth[closer] = ground[closer]
+    ids[closer] = GROUND
     for k, hedge in enumerate(scene.hedges):
+        idx = np.flatnonzero(depth > 0.7 * hedge.distance)  # a wall this far cannot win nearer pixels
+        d_fwd = rays.x[idx] * fwd[0] + rays.y[idx] * fwd[1] + fwd[2]
         with np.errstate(divide="ignore"):
             t = np.where(d_fwd > 1e-6, hedge.distance / d_fwd, np.inf).astype(np.float32)
-        closer = t < depth
-        idx = np.flatnonzero(closer)
-        hit = hedge_visible(hedge, idx, t[idx])
-        idx = idx[hit]
-        depth[idx] = t[idx]
-        ids[idx] = HEDGE - k
-    return depth, ids
+        keep = t < depth[idx]
+        idx, t = idx[keep], t[keep]
+        hit = hedge_visible(hedge, idx, t)
+        depth[idx[hit]] = t[hit]
+        ids[idx[hit]] = HEDGE - k
 
 
 def cast_scene(scene: Scene, intrinsics: Intrinsics, rays: RayTable | None = None, hedge_visible=None) -> Geometry:
@@ -300,7 +311,8 @@ def cast_scene(scene: Scene, intrinsics: Intrinsics, rays: RayTable | None = Non
     h, w = intrinsics.height, intrinsics.width
     if hedge_visible is None:
         hedge_visible = lambda hedge, idx, t: np.ones(len(idx), bool)  # noqa: E731
-    depth, ids = _background(scene, rays, hedge_visible)
+    depth = np.full(h * w, np.inf, np.float32)
+    ids = np.full(h * w, SKY, np.int32)
 
     apples, leaves, caps = scene.apples, scene.leaves, scene.capsules
     leaf_base, capsule_base = len(apples), len(apples) + len(leaves)
@@ -312,9 +324,12 @@ def cast_scene(scene: Scene, intrinsics: Intrinsics, rays: RayTable | None = Non
     r = apples.semi_axes.max(1)[:, None]
     a_rects, a_valid = bounding_rects(apples.centres - r, apples.centres + r, intrinsics)
     obj, pix, start = rect_fragments(a_rects, a_valid, w)
-    m = apples.world_to_local
-    origin = -np.einsum("nij,nj->ni", m, apples.centres)
-    t = _ellipsoid_hits(rays.x[pix], rays.y[pix], origin[obj], m[obj])
+    # float64: silhouette pixels of far fruit are a near-cancellation in float32 (few fragments, cheap).
+    m = apples.world_to_local.astype(np.float64)
+    origin = -np.einsum("nij,nj->ni", m, apples.centres.astype(np.float64))
+    counts = np.diff(start)
+    t = _ellipsoid_hits(rays.x[pix].astype(np.float64), rays.y[pix].astype(np.float64),
+                        np.repeat(origin, counts, axis=0), np.repeat(m, counts, axis=0))
     amodal: List[np.ndarray | None] = []
     for i in range(len(apples)):
         if not a_valid[i]:
@@ -326,13 +341,15 @@ def cast_scene(scene: Scene, intrinsics: Intrinsics, rays: RayTable | None = Non
     frag_pix.append(pix[hit]), frag_t.append(t[hit]), frag_id.append(obj[hit])
 
     # Leaves: exact box of the planar ellipse that bounds the outline.
-    extent = np.sqrt((leaves.axis_length * leaves.half_length[:, None]) ** 2
-                     + (leaves.axis_width * leaves.half_width[:, None] * 1.05) ** 2)
-    l_rects, l_valid = bounding_rects(leaves.centres - extent, leaves.centres + extent, intrinsics)
-    obj, pix, _ = rect_fragments(l_rects, l_valid, w)
+    # The outline lies in the leaf's planar rectangle: its projected corners bound it tightly.
+    along = leaves.axis_length * leaves.half_length[:, None]
+    across = leaves.axis_width * leaves.half_width[:, None] * 1.05
+    corners = np.stack([leaves.centres + sa * along + sw * across for sa in (-1, 1) for sw in (-1, 1)], 1)
+    l_rects, l_valid = bounding_rects(corners.min(1), corners.max(1), intrinsics, corners=corners)
+    obj, pix, start = rect_fragments(l_rects, l_valid, w)
     planes = leaf_planes(leaves.centres, leaves.axis_length, leaves.axis_width, leaves.half_length,
                          leaves.half_width)
-    t, s, lw = intersect_leaves(rays.x[pix], rays.y[pix], planes, obj)
+    t, s, lw = intersect_leaves(rays.x[pix], rays.y[pix], planes, np.diff(start))
     hit = np.isfinite(t)
     leaf_pix, leaf_s, leaf_w = pix[hit], s[hit], lw[hit]
     frag_pix.append(leaf_pix), frag_t.append(t[hit]), frag_id.append(obj[hit] + leaf_base)
@@ -341,9 +358,9 @@ def cast_scene(scene: Scene, intrinsics: Intrinsics, rays: RayTable | None = Non
     rad = caps.radius[:, None]
     c_rects, c_valid = bounding_rects(np.minimum(caps.start, caps.end) - rad, np.maximum(caps.start, caps.end) + rad,
                                       intrinsics)
-    obj, pix, _ = rect_fragments(c_rects, c_valid, w)
+    obj, pix, start = rect_fragments(c_rects, c_valid, w)
     consts = capsule_constants(caps.start, caps.end, caps.radius)
-    t = _capsule_hits(rays.x[pix], rays.y[pix], [row[obj] for row in consts])
+    t = _capsule_hits(rays.x[pix], rays.y[pix], [np.repeat(row, np.diff(start)) for row in consts])
     hit = np.isfinite(t)
     frag_pix.append(pix[hit]), frag_t.append(t[hit]), frag_id.append(obj[hit] + capsule_base)
 
@@ -353,6 +370,7 @@ def cast_scene(scene: Scene, intrinsics: Intrinsics, rays: RayTable | None = Non
     np.minimum.at(depth, all_pix, all_t)
     winner = all_t <= depth[all_pix]
     ids[all_pix[winner]] = all_id[winner]
+    _background(scene, rays, hedge_visible, depth, ids)
 
     leaf_local = np.zeros((h * w, 2), np.float32)
     leaf_frag_id = frag_id[1]

@@ -34,6 +34,7 @@ __all__ = [
     "LIGHTINGS",
     "BRANCH",
     "WIRE",
+    "NEAR_ROW_MAX_Z",
     "sample_scene",
 ]
 
@@ -41,6 +42,8 @@ __all__ = [
 VARIETIES = ("red", "green", "bicolour", "blushed")
 #: Lighting conditions.
 LIGHTINGS = ("sun", "overcast", "night-flash")
+#: Near-row fruit centres lie closer than this (camera z, metres); the next row's lie beyond 2 m.
+NEAR_ROW_MAX_Z = 1.18
 #: :attr:`Capsules.kind` values (trunks count as branches: a trunk hides fruit like a branch does).
 BRANCH, WIRE = 0, 1
 
@@ -365,7 +368,7 @@ def _sample_trees(
         for a, b in zip(pts[:-1], pts[1:]):
             _add_capsule(row, a, b, trunk_r, BRANCH, bark)
         # Lateral branches trained along the wall.
-        for h in np.arange(rng.uniform(0.5, 0.7), top_h - 0.2, rng.uniform(0.22, 0.38)):
+        for h in np.arange(rng.uniform(0.5, 0.7), top_h - 0.2, rng.uniform(0.22, 0.38) * scale):
             base = bottom + np.array([lean[0] * h, h, lean[1] * h])
             if not y_range[0] - 0.5 < base[1] < y_range[1] + 0.5:
                 continue
@@ -512,6 +515,10 @@ def sample_scene(rng: np.random.Generator, intrinsics: Intrinsics, config: Scene
     spurs = _sample_trees(rng, near, x_range, y_range, row_z, cam_h)
     n_apples = int(rng.poisson(config.apple_density * wall_area))
     a_centres, a_radii = _sample_apples(rng, spurs, n_apples, config, x_range, y_range, row_z)
+    # The near row is what a robot can reach: keep its fruit within NEAR_ROW_MAX_Z of the camera.
+    cam_z = a_centres @ rot[2]
+    reachable = (cam_z > 0.3) & (cam_z < NEAR_ROW_MAX_Z)
+    a_centres, a_radii = a_centres[reachable], a_radii[reachable]
     n_leaves = int(rng.poisson(config.leaf_density * wall_area))
     leaves = _sample_leaves(rng, n_leaves, spurs, x_range, y_range, (row_z - 0.16, row_z + 0.32), toward_camera=0.5)
     leaf_base = np.array([0.035, 0.085, 0.02]) * rng.uniform(0.8, 1.2, 3)
@@ -533,11 +540,11 @@ def sample_scene(rng: np.random.Generator, intrinsics: Intrinsics, config: Scene
             far_area = (fx_range[1] - fx_range[0]) * (fy_range[1] - fy_range[0])
             far_spurs = _sample_trees(rng, far, fx_range, fy_range, next_z, cam_h, scale=1.5, wires=False)
             far_config = dataclasses.replace(config, overlap_rate=config.overlap_rate * 0.6)
-            f_centres, f_radii = _sample_apples(rng, far_spurs, int(rng.poisson(config.apple_density * 0.2 * far_area)),
+            f_centres, f_radii = _sample_apples(rng, far_spurs, int(rng.poisson(config.apple_density * 0.12 * far_area)),
                                                 far_config, fx_range, fy_range, next_z - 0.1)
-            n_far = int(rng.poisson(min(config.leaf_density, 500.0) * 0.07 * far_area))
+            n_far = int(rng.poisson(min(config.leaf_density, 500.0) * 0.05 * far_area))
             far_leaves = _sample_leaves(rng, n_far, far_spurs, fx_range, fy_range, (next_z - 0.25, next_z + 0.1),
-                                        toward_camera=0.3, size=2.5)
+                                        toward_camera=0.3, size=2.0)
         hedges.append(Hedge(next_z + 0.12, rng.uniform(2.6, 3.2), rng.uniform(0.6, 0.72),
                             tuple(leaf_base * rng.uniform(0.45, 0.65)), tuple(rng.uniform(0, 512, 2))))
         hedges.append(Hedge(next_z + rng.uniform(2.5, 3.5), rng.uniform(2.4, 3.0), 1.0,

@@ -42,16 +42,34 @@ def sample_texture(kind: str, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     n = u.size
     if n == 0:
         return np.zeros(shape, np.float32)
-    # cv2.remap wants 2-D maps with sides below 32767; wrap first so fixed-point coordinates stay small.
+    # cv2.remap wants 2-D maps with sides below 32767; BORDER_WRAP tiles (texel coordinates must stay
+    # within +-32767, which every caller's scale keeps).
     cols = 1024
     rows = -(-n // cols)
-    map_u = np.zeros(rows * cols, np.float32)
-    map_v = np.zeros(rows * cols, np.float32)
-    map_u[:n] = np.mod(u.ravel(), _TEX)
-    map_v[:n] = np.mod(v.ravel(), _TEX)
+    map_u = np.empty(rows * cols, np.float32)
+    map_v = np.empty(rows * cols, np.float32)
+    map_u[:n], map_u[n:] = u.ravel(), 0.0
+    map_v[:n], map_v[n:] = v.ravel(), 0.0
     out = cv2.remap(noise_texture(kind), map_u.reshape(rows, cols), map_v.reshape(rows, cols), cv2.INTER_LINEAR,
                     borderMode=cv2.BORDER_WRAP)
     return out.ravel()[:n].reshape(shape)
+
+
+def _rgb(values) -> np.ndarray:
+    """A float32 colour constant (float64 constants would silently upcast whole images)."""
+    return np.asarray(values, np.float32)
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot product of ``[N, 3]`` arrays (or one of them ``(3,)``)."""
+    a, b = np.asarray(a), np.asarray(b)
+    a0, a1, a2 = (a[..., 0], a[..., 1], a[..., 2])
+    b0, b1, b2 = (b[..., 0], b[..., 1], b[..., 2])
+    return a0 * b0 + a1 * b1 + a2 * b2
+
+
+def _normalize(a: np.ndarray) -> np.ndarray:
+    return a / np.sqrt(np.maximum(_dot(a, a), 1e-18))[:, None]
 
 
 def _smoothstep(lo: float, hi: float, x: np.ndarray) -> np.ndarray:
@@ -99,16 +117,15 @@ def _apple_material(scene: Scene, obj: np.ndarray, points: np.ndarray):
     """Albedo, normal, specular strength and shininess on visible apple pixels."""
     ap = scene.apples
     local = np.einsum("nij,nj->ni", ap.world_to_local[obj], points - ap.centres[obj])
-    normal = np.einsum("nij,nj->ni", ap.rotations[obj], local / ap.semi_axes[obj])
-    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
-    q = local / np.linalg.norm(local, axis=1, keepdims=True)
+    normal = _normalize(np.einsum("nij,nj->ni", ap.rotations[obj], local / ap.semi_axes[obj]))
+    q = _normalize(local)
     lon = np.arctan2(q[:, 1], q[:, 0])
     lat = q[:, 2]
     off = ap.texture_offset[obj]
     streak = sample_texture("coarse", lon * 70 + off[:, 0], lat * 6 + off[:, 1])
     mottle = sample_texture("coarse", lon * 12 + off[:, 0], lat * 12 + off[:, 1] + 100)
-    dots = sample_texture("fine", lon * 160 + off[:, 0], lat * 160 + off[:, 1])
-    sun_side = (q * ap.blush[obj]).sum(1)
+    dots = sample_texture("fine", lon * 260 + off[:, 0], lat * 260 + off[:, 1])
+    sun_side = _dot(q, ap.blush[obj])
     variety = ap.variety[obj]
     base = np.zeros_like(points)
     second = np.zeros_like(points)
@@ -119,7 +136,7 @@ def _apple_material(scene: Scene, obj: np.ndarray, points: np.ndarray):
         if name == "red":
             amount[sel] = np.clip(0.6 + (streak[sel] - 0.5) * 2.0, 0, 1)  # darker streaks
             yellow = _smoothstep(-0.5, -0.95, sun_side[sel]) * 0.6
-            base[sel] = base[sel] * (1 - yellow[:, None]) + np.array([0.35, 0.25, 0.04]) * yellow[:, None]
+            base[sel] = base[sel] * (1 - yellow[:, None]) + _rgb([0.35, 0.25, 0.04]) * yellow[:, None]
         elif name == "green":
             amount[sel] = _smoothstep(0.3, 0.9, sun_side[sel]) * 0.6 + (mottle[sel] - 0.5)
         elif name == "bicolour":
@@ -130,11 +147,11 @@ def _apple_material(scene: Scene, obj: np.ndarray, points: np.ndarray):
     albedo = base * (1 - amount) + second * amount
     albedo *= np.exp(0.12 * ap.colour_jitter[obj])
     albedo *= (0.85 + 0.3 * mottle)[:, None]
-    lenticel = _smoothstep(0.72, 0.8, dots)[:, None]
-    albedo = albedo * (1 - 0.5 * lenticel) + np.array([0.45, 0.42, 0.25]) * 0.5 * lenticel
+    lenticel = _smoothstep(0.74, 0.82, dots)[:, None] * 0.3
+    albedo = albedo * (1 - lenticel) + _rgb([0.35, 0.32, 0.18]) * lenticel
     # Stalk cavity and calyx are darker and browner.
     cavity = (_smoothstep(0.9, 0.99, lat) + _smoothstep(-0.93, -0.99, lat))[:, None]
-    albedo = albedo * (1 - 0.7 * cavity) + np.array([0.08, 0.07, 0.02]) * 0.7 * cavity
+    albedo = albedo * (1 - 0.7 * cavity) + _rgb([0.08, 0.07, 0.02]) * 0.7 * cavity
     spec = np.full(len(obj), 0.35, np.float32)
     return albedo.astype(np.float32), normal.astype(np.float32), spec, 45.0
 
@@ -142,7 +159,7 @@ def _apple_material(scene: Scene, obj: np.ndarray, points: np.ndarray):
 def _leaf_material(scene: Scene, obj: np.ndarray, local_sw: np.ndarray, view: np.ndarray):
     lv = scene.leaves
     normal = lv.normals[obj]
-    facing = (normal * view).sum(1)
+    facing = _dot(normal, view)
     back = facing < 0
     normal[back] *= -1
     s, w = local_sw[:, 0], local_sw[:, 1]
@@ -151,9 +168,9 @@ def _leaf_material(scene: Scene, obj: np.ndarray, local_sw: np.ndarray, view: np
     blotch = sample_texture("coarse", s * 15 + off[:, 0], w * 8 + off[:, 1])
     albedo = lv.shade[obj] * (0.75 + 0.5 * blotch + 0.25 * (veins - 0.5))[:, None]
     midrib = _smoothstep(0.09, 0.02, np.abs(w))[:, None]
-    albedo = albedo * (1 - 0.5 * midrib) + np.array([0.12, 0.2, 0.05]) * 0.5 * midrib
+    albedo = albedo * (1 - 0.5 * midrib) + _rgb([0.12, 0.2, 0.05]) * 0.5 * midrib
     # The underside of apple leaves is paler and greyer (hairy).
-    albedo[back] = albedo[back] * 0.6 + np.array([0.06, 0.09, 0.05]) * 0.8
+    albedo[back] = albedo[back] * 0.6 + _rgb([0.06, 0.09, 0.05]) * 0.8
     spec = np.where(back, 0.03, 0.16).astype(np.float32)
     return albedo.astype(np.float32), normal.astype(np.float32), spec, 18.0
 
@@ -162,11 +179,9 @@ def _capsule_material(scene: Scene, obj: np.ndarray, points: np.ndarray):
     cp = scene.capsules
     a, b = cp.start[obj], cp.end[obj]
     ba = b - a
-    along = np.clip(((points - a) * ba).sum(1) / (ba * ba).sum(1), 0, 1)
-    axis_point = a + along[:, None] * ba
-    normal = points - axis_point
-    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-9)
-    length = np.linalg.norm(ba, axis=1)
+    along = np.clip(_dot(points - a, ba) / _dot(ba, ba), 0, 1)
+    normal = _normalize(points - (a + along[:, None] * ba))
+    length = np.sqrt(_dot(ba, ba))
     off = cp.texture_offset[obj]
     ang = np.arctan2(normal[:, 1], normal[:, 0])
     bark = sample_texture("fine", along * length * 300 + off[:, 0], ang * 6 + off[:, 1])
@@ -180,8 +195,8 @@ def _ground_material(scene: Scene, points: np.ndarray):
     x, _, z = _world_coords(scene, points)
     patches = sample_texture("coarse", x * 8, z * 8)
     grain = sample_texture("fine", x * 90, z * 90)
-    grass = np.array([0.07, 0.11, 0.025])
-    soil = np.array([0.13, 0.095, 0.06])
+    grass = _rgb([0.07, 0.11, 0.025])
+    soil = _rgb([0.13, 0.095, 0.06])
     # The tractor alley is mown grass; bare soil in the tree line (world Z near the rows).
     soil_amount = np.clip(_smoothstep(0.55, 0.7, patches) + _smoothstep(0.3, 0.0, np.abs(z - scene.row_distance)),
                           0, 1)[:, None]
@@ -195,26 +210,26 @@ def _hedge_material(scene: Scene, points: np.ndarray, hedge: Hedge):
     ou, ov = hedge.texture_offset
     leaves = sample_texture("fine", x * 150 + ou, height * 150 + ov)
     clumps = sample_texture("coarse", x * 30 + ou, height * 30 + ov)
-    albedo = np.asarray(hedge.shade) * (0.35 + 1.3 * clumps * (0.5 + leaves))[:, None]
-    normal = -np.broadcast_to(scene.forward, points.shape) + 0.6 * (np.stack([leaves, clumps, leaves * 0], 1) - 0.4)
-    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    albedo = _rgb(hedge.shade) * (0.35 + 1.3 * clumps * (0.5 + leaves))[:, None]
+    normal = _normalize(-np.broadcast_to(scene.forward, points.shape)
+                        + 0.6 * (np.stack([leaves, clumps, leaves * 0], 1) - 0.4))
     return albedo.astype(np.float32), normal.astype(np.float32), np.full(len(points), 0.05, np.float32), 10.0
 
 
 def _sky(scene: Scene, dirs: np.ndarray) -> np.ndarray:
-    unit = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
-    elevation = np.clip(unit @ scene.up, -1, 1)
+    unit = _normalize(dirs)
+    elevation = np.clip(_dot(unit, scene.up), -1, 1)
     kind = scene.lighting.kind
     if kind == "night-flash":
         return np.broadcast_to(np.array([0.004, 0.004, 0.007], np.float32), dirs.shape)
     cloud = sample_texture("coarse", unit[:, 0] * 300, elevation * 400)
     if kind == "overcast":
         grey = (0.75 + 0.25 * elevation + 0.15 * (cloud - 0.5))[:, None]
-        return (np.array([0.85, 0.87, 0.9]) * grey).astype(np.float32)
+        return (_rgb([0.85, 0.87, 0.9]) * grey).astype(np.float32)
     mix = np.clip(elevation * 1.8, 0, 1)[:, None]
-    blue = np.array([0.62, 0.72, 0.85]) * (1 - mix) + np.array([0.2, 0.38, 0.78]) * mix
+    blue = _rgb([0.62, 0.72, 0.85]) * (1 - mix) + _rgb([0.2, 0.38, 0.78]) * mix
     white = _smoothstep(0.5, 0.75, cloud)[:, None] * 0.7
-    return (blue * (1 - white) + np.array([0.9, 0.9, 0.92]) * white).astype(np.float32)
+    return (blue * (1 - white) + _rgb([0.9, 0.9, 0.92]) * white).astype(np.float32)
 
 
 # ---------------------------------------------------------------------------------------- lights
@@ -223,13 +238,13 @@ def _light(scene: Scene, points: np.ndarray, normal: np.ndarray, view: np.ndarra
     """Radiance and the specular term (for the sensor's specular dropouts) of shaded points."""
     light = scene.lighting
     up = scene.up
-    n_up = normal @ up
+    n_up = _dot(normal, up)
     if light.kind == "night-flash":
         direction = view
-        dist2 = (points * points).sum(1)
+        dist2 = _dot(points, points)
         # The flash sits at the camera: inverse-square falloff; 1 at 0.8 m.
         irradiance = light.intensity * 0.64 / np.maximum(dist2, 0.04)
-        diffuse = irradiance * np.clip((normal * direction).sum(1), 0, 1) + 0.004
+        diffuse = irradiance * np.clip(_dot(normal, direction), 0, 1) + 0.004
         spec_strength = irradiance
     elif light.kind == "sun":
         direction = np.broadcast_to(light.sun_direction, points.shape)
@@ -238,7 +253,7 @@ def _light(scene: Scene, points: np.ndarray, normal: np.ndarray, view: np.ndarra
         shadow = np.where(canopy, 0.12 + 0.88 * _smoothstep(0.42, 0.58, dapple), 1.0)
         depth_in = np.clip(points[:, 2] - scene.row_distance + 0.1, 0, None)
         inner = np.where(canopy & (points[:, 2] < scene.row_distance + 0.6), np.clip(1 - 1.6 * depth_in, 0.25, 1), 1)
-        direct = light.intensity * 1.1 * np.clip((normal * direction).sum(1), 0, 1) * shadow * inner
+        direct = light.intensity * 1.1 * np.clip(_dot(normal, direction), 0, 1) * shadow * inner
         diffuse = direct + (0.2 + 0.1 * n_up) * inner
         spec_strength = light.intensity * shadow * inner
     else:  # overcast: the whole sky is the light; soft, from above
@@ -247,9 +262,8 @@ def _light(scene: Scene, points: np.ndarray, normal: np.ndarray, view: np.ndarra
         inner = np.where(canopy & (points[:, 2] < scene.row_distance + 0.6), np.clip(1 - 1.3 * depth_in, 0.3, 1), 1)
         diffuse = light.intensity * (0.55 + 0.3 * n_up) * inner
         spec_strength = 0.35 * light.intensity * inner
-    half = direction + view
-    half = half / np.maximum(np.linalg.norm(half, axis=1, keepdims=True), 1e-9)
-    spec_term = np.clip((normal * half).sum(1), 0, 1) ** shininess * spec * spec_strength
+    half = _normalize(direction + view)
+    spec_term = np.clip(_dot(normal, half), 0, 1) ** shininess * spec * spec_strength
     radiance = albedo * diffuse[:, None] + spec_term[:, None] * np.array([1.0, 0.98, 0.95], np.float32)
     return radiance.astype(np.float32), spec_term.astype(np.float32)
 
@@ -281,7 +295,7 @@ def shade_scene(scene: Scene, geometry: Geometry, rays: RayTable) -> Dict[str, n
         t = depth[idx]
         dirs = np.stack([rays.x[idx], rays.y[idx], np.ones(len(idx), np.float32)], 1)
         points = dirs * t[:, None]
-        view = -dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+        view = -_normalize(dirs)
         canopy = np.ones(len(idx), bool)
         if name == "apple":
             albedo, normal, spec, shininess = _apple_material(scene, ids[idx], points)

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 from pomona.camera import Intrinsics
-from pomona.data.synthetic.render import Geometry, intersect_ellipsoids
+from pomona.data.synthetic.render import HEDGE, Geometry, intersect_ellipsoids
 from pomona.data.synthetic.scene import BRANCH, VARIETIES, Scene
 
 __all__ = ["paper_pickable", "apple_truths", "OCCLUDER_TYPES"]
@@ -54,7 +54,7 @@ def paper_pickable(mask: np.ndarray, iou_threshold: float = 0.5, offset: Tuple[i
     intersection = int((in_circle & on_mask).sum())
     union = int(mask.sum()) + int(in_circle.sum()) - intersection
     iou = intersection / union if union else 0.0
-    pu, pv = int(round(cu)), int(round(cv))
+    pu, pv = int(np.floor(cu + 0.5)), int(np.floor(cv + 0.5))  # the pixel holding the centre
     centre_on_mask = bool(0 <= pu < w and 0 <= pv < h and mask[pv, pu])
     return {
         "pickable": bool(iou >= iou_threshold and centre_on_mask),
@@ -67,6 +67,7 @@ def paper_pickable(mask: np.ndarray, iou_threshold: float = 0.5, offset: Tuple[i
 def _occluder_name(scene: Scene, geometry: Geometry, object_id: np.ndarray) -> np.ndarray:
     """Object ids -> index into :data:`OCCLUDER_TYPES` (-1 for none of them)."""
     out = np.full(object_id.shape, -1, np.int64)
+    out[object_id <= HEDGE] = 0  # the next row's foliage wall is leaves too
     out[(object_id >= 0) & (object_id < geometry.leaf_base)] = 3
     out[(object_id >= geometry.leaf_base) & (object_id < geometry.capsule_base)] = 0
     caps = object_id >= geometry.capsule_base
@@ -75,7 +76,7 @@ def _occluder_name(scene: Scene, geometry: Geometry, object_id: np.ndarray) -> n
     return out
 
 
-def _r(x: Any, nd: int = 6):
+def _r(x: Any, nd: int = 7):
     """Round floats (and nested lists of them) for compact, stable JSON."""
     if isinstance(x, (list, tuple, np.ndarray)):
         return [_r(v, nd) for v in x]
@@ -133,7 +134,7 @@ def _record(scene: Scene, geometry: Geometry, intrinsics: Intrinsics, i: int, vi
     kinds = _occluder_name(scene, geometry, ids[amodal & ~visible])
     counts = np.bincount(kinds[kinds >= 0], minlength=len(OCCLUDER_TYPES))
     point, pixel = _picking_point(scene, i, intrinsics)
-    pu, pv = int(round(pixel[0])), int(round(pixel[1]))
+    pu, pv = int(np.floor(pixel[0] + 0.5)), int(np.floor(pixel[1] + 0.5))
     point_visible = bool(0 <= pu < w and 0 <= pv < h and geometry.object_id[pv, pu] == i)
     rule = paper_pickable(visible, offset=(u0, v0))
     truncated = bool((u0 == 0 and amodal[:, 0].any()) or (v0 == 0 and amodal[0].any())
@@ -155,7 +156,7 @@ def _record(scene: Scene, geometry: Geometry, intrinsics: Intrinsics, i: int, vi
         "occluder_types": [OCCLUDER_TYPES[k] for k in range(len(OCCLUDER_TYPES)) if counts[k]],
         "occluder_pixels": {OCCLUDER_TYPES[k]: int(counts[k]) for k in range(len(OCCLUDER_TYPES)) if counts[k]},
         "picking_point_m": _r(point),
-        "picking_point_px": _r(pixel, 3),
+        "picking_point_px": [float(pixel[0]), float(pixel[1])],
         "picking_point_visible": point_visible,
         "pickable": rule["pickable"],
         "enclosing_circle": None if rule["circle"] is None else _r(rule["circle"], 3),
