@@ -93,13 +93,16 @@ def main() -> None:
         "robust + free RANSAC sphere fit": LocalizeConfig(method="robust", sphere_fit=True, sphere_model="free"),
     }
     pickable = {name: sum(a.pickable for a in localize(masks, frame, config=cfg)) for name, cfg in variants.items()}
-    times = {name: median_ms(lambda cfg=cfg: localize(masks, frame, config=cfg), args.repeats) for name, cfg in variants.items()}
+    times = {}
+    for name, cfg in variants.items():
+        times[name] = median_ms(lambda cfg=cfg: localize(masks, frame, config=cfg), args.repeats)
     boxes = masks_to_boxes(masks)  # as a model delivers them: no scan of each full-frame mask
     for name in ("paper", "robust"):
-        cfg = variants[name]
-        times[f"{name}, with the model's boxes"] = median_ms(lambda cfg=cfg: localize(masks, frame, config=cfg, boxes=boxes), args.repeats)
-        pickable[f"{name}, with the model's boxes"] = pickable[name]
-    print(f"{args.apples} masks at {intr.width}x{intr.height}, median of {args.repeats} repeats: wall ms (thread CPU ms)")
+        cfg, key = variants[name], f"{name}, with the model's boxes"
+        times[key] = median_ms(lambda cfg=cfg: localize(masks, frame, config=cfg, boxes=boxes), args.repeats)
+        pickable[key] = pickable[name]
+    print(f"{args.apples} masks at {intr.width}x{intr.height}, median of {args.repeats} repeats: "
+          "wall ms (thread CPU ms)")
     for name, (ms, cpu) in peers.items():
         print(f"  peer   {name:38s} {ms:8.3f} ({cpu:7.3f})")
     naive = peers["naive per-mask circles"][1]

@@ -172,7 +172,9 @@ def test_from_camera_info_ros1_dict_and_ros2_object():
 def test_from_camera_info_refuses_what_it_cannot_represent():
     info = {"width": 640, "height": 480, "K": [600, 0, 320, 0, 600, 240, 0, 0, 1]}
     with pytest.raises(CameraError, match="k4..k6"):
-        Intrinsics.from_camera_info({**info, "D": [0.1, 0, 0, 0, 0, 0.2, 0, 0], "distortion_model": "rational_polynomial"})
+        Intrinsics.from_camera_info(
+            {**info, "D": [0.1, 0, 0, 0, 0, 0.2, 0, 0], "distortion_model": "rational_polynomial"}
+        )
     with pytest.raises(CameraError, match="equidistant"):
         Intrinsics.from_camera_info({**info, "D": [0.1, 0, 0, 0], "distortion_model": "equidistant"})
     with pytest.raises(CameraError, match="9 numbers"):
@@ -265,7 +267,9 @@ def test_parity_with_librealsense(model):
     rs_uv = np.array([rs.rs2_project_point_to_pixel(intr, [float(c) for c in p]) for p in xyz])
     np.testing.assert_allclose(uv, rs_uv, atol=2e-3)  # librealsense computes in float32
     if model != "modified_brown_conrady":  # librealsense cannot deproject it (returns the pinhole ray)
-        rs_xyz = np.array([rs.rs2_deproject_pixel_to_point(intr, [float(a), float(b)], float(c)) for a, b, c in zip(u, v, z)])
+        rs_xyz = np.array(
+            [rs.rs2_deproject_pixel_to_point(intr, [float(a), float(b)], float(c)) for a, b, c in zip(u, v, z)]
+        )
         np.testing.assert_allclose(xyz, rs_xyz, atol=1e-5 * 5.0)
 
 

@@ -135,6 +135,23 @@ def test_sharded_batches_cover_the_global_batches_and_resume():
         ShardedBatchSampler(11, 3, world_size=2)
 
 
+def test_dataset_sections_build_seeded_subsets():
+    from pomona.engine.data import build_dataset
+    from pomona.errors import EmptyDatasetError
+
+    spec = {"source": "factory", "factory": "test_engine_tiny_model:tiny_circles", "kwargs": {"num_images": 10},
+            "limit": 4, "subset_seed": 1}
+    a, b = build_dataset(spec), build_dataset(spec)
+    other = build_dataset(dict(spec, subset_seed=2))
+    ids = lambda d: [d[i].image_id for i in range(len(d))]  # noqa: E731
+    assert len(a) == 4 and ids(a) == ids(b) and ids(a) != ids(other) and a.categories == ["apple"]
+    assert ids(build_dataset(dict(spec, subset_seed=None))) == [1, 2, 3, 4]
+    with pytest.raises(ConfigError, match="has no callable 'nope'"):
+        build_dataset(dict(spec, factory="test_engine_tiny_model:nope"))
+    with pytest.raises(EmptyDatasetError, match="holds no images"):
+        build_dataset(dict(spec, kwargs={"num_images": 0}))
+
+
 def _sample_with_mask():
     mask = np.zeros((1, 20, 30), bool)
     mask[0, 5:9, 2:12] = True
@@ -227,6 +244,16 @@ def test_interrupted_and_resumed_run_equals_an_uninterrupted_one(tmp_path, stop_
     assert its == list(range(1, 9))
 
 
+def test_bf16_autocast_and_iteration_checkpoints(tmp_path):
+    result = train(_tiny_config(tmp_path, "solver.amp=bf16", "solver.epochs=1", "train.checkpoint_every_iters=2",
+                                "train.stop_after_iters=3"))
+    assert result["stopped_early"] and np.isfinite(result["last_losses"]["loss"])
+    state = torch.load(tmp_path / "checkpoint_last.pt", weights_only=True)
+    assert (state["iteration"], state["epoch"], state["epoch_iter"]) == (3, 0, 3)
+    with pytest.raises(ConfigError, match="fp16 needs a CUDA device"):
+        train(_tiny_config(tmp_path / "fp16", "solver.amp=fp16", "train.device=cpu"))
+
+
 def test_resume_without_checkpoint_and_with_another_model_fail_clearly(tmp_path):
     from pomona.errors import CheckpointError
 
@@ -288,6 +315,11 @@ def test_cli_train_then_val(tmp_path, capsys):
     metrics = json.loads(capsys.readouterr().out)
     assert metrics["num_images"] == 2 and {"segm", "bbox", "paper", "timing", "flops"} <= set(metrics)
     assert (tmp_path / "val" / "predictions.json").is_file()
+    # A run's YAML config finds the run's last checkpoint through output_dir.
+    assert main(["val", str(config), "data.val.source=factory", "data.val.factory=test_engine_tiny_model:tiny_circles",
+                 "data.val.kwargs={num_images: 1}", "eval.flops=false", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["checkpoint"] == str(ckpt)
+    assert (tmp_path / "run" / "eval" / "metrics.json").is_file()
     assert main(["train", str(config), "solver.lrr=1"]) == 2
     assert "unknown key 'solver.lrr'" in capsys.readouterr().err
     assert main(["val", str(tmp_path / "none.pt")]) == 2

@@ -51,7 +51,7 @@ class TinySegmenter(nn.Module):
             ys, xs = np.nonzero(m)
             masks.append(torch.from_numpy(m))
             boxes.append([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1])
-            scores.append(float(prob[torch.from_numpy(m)].mean()))
+            scores.append(float(prob.detach()[torch.from_numpy(m)].mean()))
         h, w = prob.shape
         if not masks:
             return {"boxes": torch.zeros((0, 4)), "labels": torch.zeros((0,), dtype=torch.int64),

@@ -149,6 +149,26 @@ def test_kinect_mat_depth(tmp_path):
         read_depth(tmp_path / "other.mat")
 
 
+def test_corrupt_mat_files_are_errors_not_crashes(tmp_path):
+    """An unknown element type segfaults scipy's compiled reader (checked: scipy 1.17); both must be errors."""
+    scipy_io = pytest.importorskip("scipy.io", reason="scipy is needed for .mat depth")
+    import io
+    import struct
+
+    buf = io.BytesIO()
+    scipy_io.savemat(buf, {"transformed_depth": mm_depth(8, 8)})
+    good = buf.getvalue()
+    name = good.index(b"transformed_depth")
+    assert struct.unpack("<II", good[name - 8 : name]) == (1, 17)  # miINT8 tag of the 17-byte name
+    long_name = good[: name - 4] + struct.pack("<I", 0x1011) + good[name:]
+    bad_type = bytearray(good)
+    bad_type[name + 24] = 197  # the data element's type (miUINT16 = 4) -> no such type
+    for blob, message in ((long_name, "runs past its end"), (bytes(bad_type), "unknown data type 197")):
+        (tmp_path / "bad.mat").write_bytes(blob)
+        with pytest.raises(DepthError, match=f"bad.mat: .*{message}"):
+            read_depth(tmp_path / "bad.mat")
+
+
 def test_mat_without_scipy_is_a_clear_error(tmp_path, monkeypatch):
     (tmp_path / "x.mat").write_bytes(b"MATLAB 5.0 MAT-file")
     monkeypatch.setitem(sys.modules, "scipy.io", None)
@@ -220,7 +240,8 @@ def test_load_frame_size_mismatches(pair, tmp_path):
     color_path, depth_path, rgb, raw = pair
     small = raw[::2, ::2]
     write_png(tmp_path / "small.png", small)
-    with pytest.raises(SizeMismatchError, match=r"small.png: depth is 16x12 but the colour image .*f_color.png is 32x24"):
+    message = r"small.png: depth is 16x12 but the colour image .*f_color.png is 32x24"
+    with pytest.raises(SizeMismatchError, match=message):
         load_frame(color_path, tmp_path / "small.png")
     frame = load_frame(color_path, tmp_path / "small.png", resize_depth=True)
     rows, cols = np.mgrid[0:24, 0:32]
@@ -302,15 +323,17 @@ def test_real_azure_kinect_frames_load_in_metres(shared_data, name):
 
 
 # ---------------------------------------------------------------- fuzz: only our errors escape
-def _real_samples(shared_root, scratch):
-    """Small files cut from the real frames, in every format the readers take."""
+def _fuzz_samples(shared_root, scratch):
+    """Small files cut from the real frames (synthetic ones without shared data), in every format."""
     import scipy.io
 
-    folder = shared_root / "azure-kinect-orchard"
-    color = next(folder.glob("*_color.png"))
-    depth_png = next(folder.glob("*_depth_mm.png"))
-    bgr = cv2.imread(str(color))[500:564, 900:964]
-    raw = cv2.imread(str(depth_png), cv2.IMREAD_UNCHANGED)[500:564, 900:964]
+    folder = shared_root / "azure-kinect-orchard" if shared_root is not None else None
+    if folder is not None:
+        color = next(folder.glob("*_color.png"))
+        bgr = cv2.imread(str(color))[500:564, 900:964]
+        raw = cv2.imread(str(next(folder.glob("*_depth_mm.png"))), cv2.IMREAD_UNCHANGED)[500:564, 900:964]
+    else:
+        bgr, raw = rgb_image(64, 64), mm_depth(64, 64)
     samples = {
         ".png": cv2.imencode(".png", bgr)[1].tobytes(),
         ".jpg": cv2.imencode(".jpg", bgr)[1].tobytes(),
@@ -327,8 +350,10 @@ def _real_samples(shared_root, scratch):
     buf = io.BytesIO()
     scipy.io.savemat(buf, {"transformed_depth": raw})
     samples[".mat"] = buf.getvalue()
-    samples["intrinsics.json"] = (folder / "intrinsics.json").read_bytes()
-    samples["full_color.png"] = color.read_bytes()  # one full-size real file as well
+    samples["intrinsics.json"] = json.dumps(Intrinsics(64, 64, 60.0, 60.0, 31.5, 31.5).to_dict()).encode()
+    if folder is not None:
+        samples["intrinsics.json"] = (folder / "intrinsics.json").read_bytes()
+        samples["full_color.png"] = color.read_bytes()  # one full-size real file as well
     return samples
 
 
@@ -340,14 +365,19 @@ def _read_any(path, name):
     return read_color(path)
 
 
-@pytest.mark.realdata
-def test_fuzz_readers_with_random_and_mutated_real_files(shared_data, tmp_path_factory):
+def test_fuzz_readers_with_random_and_mutated_real_files(request, tmp_path_factory):
     pytest.importorskip("scipy.io")
-    samples = _real_samples(shared_data, tmp_path_factory.mktemp("samples"))
+    try:
+        shared_root = request.getfixturevalue("shared_data")
+    except pytest.skip.Exception:
+        shared_root = None  # still fuzz, on synthetic files
+    samples = _fuzz_samples(shared_root, tmp_path_factory.mktemp("samples"))
     names = sorted(samples)
     folder = tmp_path_factory.mktemp("fuzz")
 
-    @settings(max_examples=int(os.environ.get("POMONA_FUZZ_EXAMPLES", "60")), deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+    examples = int(os.environ.get("POMONA_FUZZ_EXAMPLES", "60"))  # raise it locally for a longer hunt
+
+    @settings(max_examples=examples, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
     @given(
         name=st.sampled_from(names),
         mode=st.sampled_from(["random", "truncate", "flip", "truncate+flip"]),

@@ -7,6 +7,8 @@ import math
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pomona.camera import Intrinsics
 from pomona.ops.geometry import (
@@ -175,3 +177,23 @@ def test_disc_pixel_count_matches_rasterised_disc():
         c = Circle(rng.uniform(30, 70), rng.uniform(30, 70), rng.uniform(0.5, 25))
         assert disc_pixel_count(c) == circle_mask(100, 100, c).sum()
     assert disc_pixel_count(Circle(10.0, 10.0, 0.0)) == 1
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.integers(2, 37), st.integers(2, 37), st.integers(1, 6)), min_size=1, max_size=4))
+def test_enclosing_circle_and_iou_properties(blobs):
+    """Random unions of discs: the circle encloses every pixel centre, is no larger than the
+    circle around the mask's bounding box, and the IoU agrees with a brute-force count."""
+    mask = np.zeros((40, 40), bool)
+    for u, v, r in blobs:
+        mask |= disc(40, 40, u, v, r)
+    c = min_enclosing_circle(mask)
+    vs, us = np.nonzero(mask)
+    assert np.sqrt((us - c.u) ** 2 + (vs - c.v) ** 2).max() <= c.radius + 1e-3
+    assert c.radius <= 0.5 * np.hypot(us.max() - us.min(), vs.max() - vs.min()) + 1e-3
+    iou = mask_circle_iou(mask, c)
+    big = np.zeros((120, 120), bool)  # the same mask far from any border: brute force on a full grid
+    big[40:80, 40:80] = mask
+    disc_big = circle_mask(120, 120, Circle(c.u + 40, c.v + 40, c.radius))
+    brute = (big & disc_big).sum() / (big | disc_big).sum()
+    assert 0.0 < iou <= 1.0 and iou == pytest.approx(brute, abs=1e-9)

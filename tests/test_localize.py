@@ -84,13 +84,14 @@ def test_paper_point_is_eq_12_13_at_the_centre_pixel():
     depth, masks = ray_trace(INTR, SPHERES[:1])
     (apple,) = localize(masks, make_frame(depth), config=LocalizeConfig(method="paper"))
     u, v = apple.centre_px
-    z = float(depth[int(round(v)), int(round(u))])
+    z = float(depth[int(np.floor(v + 0.5)), int(np.floor(u + 0.5))])  # the pixel holding the centre
     assert apple.depth_m == z and apple.depth_source == "centre_pixel"
     assert apple.picking_point == pytest.approx(((u - INTR.cx) * z / INTR.fx, (v - INTR.cy) * z / INTR.fy, z))
 
 
 def test_deprojection_is_distortion_aware():
-    intr = Intrinsics(640, 480, 610.0, 605.0, 318.0, 243.0, model="brown_conrady", coeffs=(-0.2, 0.05, 0.001, -0.001, 0.0))
+    coeffs = (-0.2, 0.05, 0.001, -0.001, 0.0)
+    intr = Intrinsics(640, 480, 610.0, 605.0, 318.0, 243.0, model="brown_conrady", coeffs=coeffs)
     depth, masks = ray_trace(INTR, SPHERES[:1])  # pixel content does not matter for this check
     (apple,) = localize(masks, make_frame(depth, intr), config=LocalizeConfig(method="paper"))
     u, v = apple.centre_px
@@ -112,7 +113,7 @@ def test_circle_model_size_without_sphere_fit():
 def test_depth_hole_at_centre_paper_fails_robust_survives():
     depth, masks = ray_trace(INTR, SPHERES[:1])
     (probe,) = localize(masks, make_frame(depth), config=LocalizeConfig(method="paper"))
-    u, v = int(round(probe.centre_px[0])), int(round(probe.centre_px[1]))
+    u, v = (int(np.floor(c + 0.5)) for c in probe.centre_px)
     holed = depth.copy()
     holed[v - 3 : v + 4, u - 3 : u + 4] = 0  # a 7x7 hole (sunlight, specular) over the centre
     (paper,) = localize(masks, make_frame(holed), config=LocalizeConfig(method="paper"))
@@ -125,7 +126,7 @@ def test_depth_hole_at_centre_paper_fails_robust_survives():
 def test_flying_pixel_at_centre_misleads_paper_not_robust():
     depth, masks = ray_trace(INTR, SPHERES[:1])
     (probe,) = localize(masks, make_frame(depth), config=LocalizeConfig(method="paper"))
-    u, v = int(round(probe.centre_px[0])), int(round(probe.centre_px[1]))
+    u, v = (int(np.floor(c + 0.5)) for c in probe.centre_px)
     spiked = depth.copy()
     spiked[v, u] = 1.5  # one mixed/flying pixel
     (paper,) = localize(masks, make_frame(spiked), config=LocalizeConfig(method="paper"))
@@ -283,3 +284,11 @@ def test_apple_cut_by_the_image_border():
     assert robust.reason == "occluded"
     (lenient,) = localize(masks, make_frame(depth), config=LocalizeConfig(method="robust", border_px=-1))
     assert lenient.pickable
+
+
+def test_soft_masks_are_thresholded_at_half():
+    depth, masks = ray_trace(INTR, SPHERES)
+    soft = masks.astype(np.float32) * 0.8 + 0.2  # background 0.2, fruit 1.0
+    hard = localize(masks, make_frame(depth))
+    from_soft = localize(soft, make_frame(depth))
+    assert [(a.centre_px, a.picking_point) for a in from_soft] == [(a.centre_px, a.picking_point) for a in hard]

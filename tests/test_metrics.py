@@ -237,3 +237,16 @@ def test_evaluate_with_a_shifted_oracle_matches_the_hand_value():
     # Every IoU is in [0.5, 0.75): all found at IoU 0.5, none at 0.75.
     assert result["segm"]["AP50"] == pytest.approx(1.0)
     assert result["segm"]["AP75"] == 0.0
+
+
+class _Nothing(torch.nn.Module):
+    def forward(self, images, targets=None):
+        return [{"boxes": torch.zeros((0, 4)), "labels": torch.zeros(0, dtype=torch.int64), "scores": torch.zeros(0),
+                 "masks": torch.zeros((0, 1) + tuple(im.shape[-2:]))} for im in images]
+
+
+def test_evaluate_a_model_that_finds_nothing(tmp_path):
+    result = evaluate(_Nothing(), _square_samples(), out_dir=tmp_path, flops=False)
+    assert result["segm"]["AP"] == 0.0 and result["bbox"]["AR100"] == 0.0
+    assert (result["paper"]["tp"], result["paper"]["fn"], result["paper"]["f1"]) == (0, 3, 0.0)
+    assert json.loads((tmp_path / "predictions.json").read_text()) == []

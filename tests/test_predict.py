@@ -58,7 +58,8 @@ def test_predictor_runs_contract_model_then_localize():
     frame, masks = scene()
     model = MasksModel(masks, [0.95, 0.8, 0.2])
     cfg = LocalizeConfig(method="robust", sphere_fit=True)
-    result, apples, kept = Predictor(model, score_threshold=0.5, localize_config=cfg, model_name="fake").predict_frame(frame)
+    predictor = Predictor(model, score_threshold=0.5, localize_config=cfg, model_name="fake")
+    result, apples, kept = predictor.predict_frame(frame)
     assert model.calls == [[(3, 480, 640)]]
     assert result["schema"] == SCHEMA == "pomona.picking/1"
     assert result["frame_id"] == "f0" and result["timestamp"] == 12.5 and result["model"] == "fake"
@@ -115,7 +116,8 @@ def test_cli_predict_with_label_png_over_a_frame_folder(tmp_path, capsys):
         labels[m] = 10 * (k + 1)
     cv2.imwrite(str(tmp_path / "labels.png"), labels)
     out = tmp_path / "out"
-    code = main(["predict", "--masks", str(tmp_path / "labels.png"), str(folder), "--out", str(out), "--method", "paper", "--json"])
+    labels_png = str(tmp_path / "labels.png")
+    code = main(["predict", "--masks", labels_png, str(folder), "--out", str(out), "--method", "paper", "--json"])
     assert code == 0
     summary = json.loads(capsys.readouterr().out)
     (entry,) = summary["frames"]
@@ -193,9 +195,22 @@ def test_cli_predict_with_a_real_checkpoint(tmp_path, capsys):
     cv2.imwrite(str(tmp_path / "s_depth.png"), np.full((96, 128), 700, np.uint16))
     small.intrinsics.save(tmp_path / "intrinsics.json")
     out = tmp_path / "out"
-    code = main(["predict", "--model", str(ckpt), str(tmp_path), "--out", str(out), "--score-threshold", "0.0", "--json"])
+    args = ["predict", "--model", str(ckpt), str(tmp_path), "--out", str(out), "--score-threshold", "0.0", "--json"]
+    code = main(args)
     assert code == 0
     (entry,) = json.loads(capsys.readouterr().out)["frames"]
     result = json.loads(Path(entry["json"]).read_text())
     assert result["model"] == "solov2_r18_lite" and result["timings_ms"]["model"] > 0
     assert result["num_apples"] == len(result["apples"])
+
+
+def test_cli_predict_gt_masks_of_a_dataset_folder(tmp_path):
+    """A folder that is both a frame folder and a dataset is read as the dataset for --masks gt."""
+    frame, masks = scene()
+    write_frame_files(tmp_path, frame)
+    coco = coco_of(masks, depth_file="a_depth.png", depth_unit="mm", intrinsics=INTR.to_dict())
+    (tmp_path / "annotations.json").write_text(json.dumps(coco))
+    out = tmp_path / "out"
+    assert main(["predict", "--masks", "gt", str(tmp_path), "--out", str(out), "--no-overlay"]) == 0
+    result = json.loads((out / "a_color.json").read_text())
+    assert result["num_apples"] == 3 and not (out / "a_color_overlay.png").exists()

@@ -197,7 +197,8 @@ def test_zf_parameter_count_and_layout(zf_model):
     assert zf_model.rpn.anchor_generator.num_anchors_per_location() == [9]
     assert isinstance(zf_model.roi_heads.box_roi_pool, SingleMapRoIPool)
     with torch.no_grad():
-        pooled = zf_model.roi_heads.box_roi_pool({"c4": torch.zeros(1, 256, 8, 8)}, [torch.tensor([[0.0, 0, 64, 64]])], [(128, 128)])
+        features = {"c4": torch.zeros(1, 256, 8, 8)}
+        pooled = zf_model.roi_heads.box_roi_pool(features, [torch.tensor([[0.0, 0, 64, 64]])], [(128, 128)])
     assert pooled.shape == (1, 256, 6, 6)
     assert zf_model.backbone.output_shape() == {"c4": (256, 16)}
     # About the 225 MB of trained ZF weights the detection paper reports (float32).

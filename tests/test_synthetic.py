@@ -322,3 +322,56 @@ def test_cli_writes_a_set_and_reports_errors(tmp_path, capsys):
     assert report["images"] == 1 and (out / "rgb" / "000000.png").is_file()
     assert main(["synth", "--out", str(out), "--num", "1", "--camera", "nonsense"]) == 2
     assert "unknown camera" in capsys.readouterr().err
+
+
+def test_culling_and_leaf_spans_change_no_pixel():
+    from pomona.data.synthetic import SyntheticOrchard
+    from pomona.data.synthetic.render import cast_scene
+    from pomona.data.synthetic.shading import hedge_visible
+
+    orchard = SyntheticOrchard(size=(320, 240))
+    for index in (0, 1):
+        scene = orchard.scene(index, seed=0)
+        culled = cast_scene(scene, orchard.intrinsics, orchard.rays, hedge_visible(scene, orchard.rays))
+        full = cast_scene(scene, orchard.intrinsics, orchard.rays, hedge_visible(scene, orchard.rays),
+                          cull_hidden=False, leaf_spans=False)
+        np.testing.assert_array_equal(culled.depth, full.depth)
+        np.testing.assert_array_equal(culled.object_id, full.object_id)
+
+
+def test_distorted_camera_depth_follows_the_deprojected_rays():
+    camera = Intrinsics(240, 180, 200.0, 200.0, 119.5, 89.5, model="brown_conrady", coeffs=(-0.08, 0.01, 0, 0, 0))
+    sample = generate_scene(0, seed=4, camera=camera, sensor=SensorModel.ideal())
+    assert len(sample.instances) > 0
+    for k, attrs in enumerate(sample.instances.attributes):
+        vs, us = np.nonzero(sample.instances.masks[k])
+        rays = camera.deproject(us, vs, 1.0)
+        centre, rot, scale = (np.asarray(attrs[key], float) for key in ("centre_m", "axes", "semi_axes_m"))
+        d, o = (rays @ rot) / scale, -(centre @ rot) / scale
+        a, b, c = (d * d).sum(1), 2 * (d * o).sum(1), (o * o).sum() - 1
+        z = (-b - np.sqrt(np.maximum(b * b - 4 * a * c, 0))) / (2 * a)
+        np.testing.assert_allclose(sample.depth[vs, us], z, atol=1e-4)
+
+
+def test_scene_without_apples_and_hard_occlusion_preset():
+    empty = generate_scene(0, seed=0, size=(160, 120), apple_density=0.0, next_row_distance=None)
+    assert len(empty.instances) == 0 and empty.instances.masks.shape == (0, 120, 160)
+    default = [a["visible_fraction"] for i in range(3)
+               for a in generate_scene(i, seed=9, size=(160, 120)).instances.attributes if not a["background_row"]]
+    hard = [a["visible_fraction"] for i in range(3)
+            for a in generate_scene(i, seed=9, size=(160, 120), preset="hard-occlusion").instances.attributes
+            if not a["background_row"]]
+    assert np.mean(hard) < np.mean(default)
+
+
+def test_written_set_reads_back_with_the_dataset_readers(tmp_path):
+    from pomona.data.formats import load_dataset
+
+    write_synthetic(tmp_path, 1, seed=2, size=(160, 120))
+    dataset = load_dataset(tmp_path / "annotations.json")
+    sample, original = dataset[0], generate_scene(0, seed=2, size=(160, 120))
+    assert sample.intrinsics == original.intrinsics
+    np.testing.assert_allclose(sample.depth, original.depth, atol=1e-6)
+    np.testing.assert_array_equal(sample.instances.masks, original.instances.masks)
+    assert [a["pickable"] for a in sample.instances.attributes] == [a["pickable"] for a in
+                                                                   original.instances.attributes]

@@ -1,5 +1,10 @@
 """Pinhole camera intrinsics with lens distortion: load/save, project, deproject.
 
+Build them from pomona's JSON, a RealSense intrinsics object or dict (:meth:`Intrinsics.from_realsense`),
+a ROS ``sensor_msgs/CameraInfo`` (:meth:`Intrinsics.from_camera_info`) or Open3D's
+``PinholeCameraIntrinsic`` JSON (:meth:`Intrinsics.from_open3d`); :meth:`Intrinsics.load` reads any of
+these JSON forms.
+
 Conventions: pixel coordinates ``(u, v)`` with ``u`` to the right and ``v`` down,
 the centre of the top-left pixel at ``(0, 0)``; camera coordinates ``(x, y, z)``
 in metres with ``z`` along the optical axis (the same as OpenCV and librealsense).

@@ -8,20 +8,29 @@ the circle centre pixel must lie on the mask (not on a leaf or branch); ``z`` is
 that single pixel, and ``(x, y)`` follow from Eq. 12-13 through ``Intrinsics.deproject``
 (which also undoes lens distortion when the intrinsics carry it).
 
-``method="robust"`` keeps the same 2-D checks (plus: at least ``centre_coverage`` of the
-central disc must be mask, and a mask touching the image border, within ``border_px``, counts as
-occluded, because the centre of a cut silhouette is not the fruit's) but reads depth as the median of the valid depth of the mask pixels
-in the central disc (radius ``disc_fraction`` x circle radius), falling back to all mask pixels
-when the disc has fewer than ``min_valid_px`` readings, so holes at the centre pixel and
-single flying pixels do not matter.
+``method="robust"`` keeps the same 2-D checks, plus two: at least ``centre_coverage`` of the
+central disc must be mask, and a mask touching the image border (within ``border_px``) is
+occluded, since the centre of a cut silhouette is not the fruit's. It reads depth as the median
+of the valid depth of the mask pixels in the central disc (radius ``disc_fraction`` x circle
+radius), falling back to all mask pixels when the disc has fewer than ``min_valid_px`` readings,
+so holes at the centre pixel and single flying pixels do not matter.
 
 In both methods the picking point is the circle centre deprojected at that depth: a point on
 the *visible surface* of the fruit (the point the gripper meets first), not the fruit centre.
-The fruit centre and diameter come from a RANSAC sphere fit to the mask's 3D points when
-``sphere_fit=True`` (radius gated to ``radius_range_m``); otherwise (or when the fit fails)
-from the circle: a sphere whose image circle has radius r px and whose apex lies at depth
-z has radius ``R = t z (t + sqrt(1 + t^2))`` with ``t = r / f``; the centre is R behind the
-picking point along the ray.
+The robust z is that surface depth too, with a bias of 0.023 R behind the apex (< 1 mm for
+apples; see :func:`~pomona.ops.geometry.robust_disc_depth`); nothing is subtracted or added.
+
+Fruit centre and diameter: with ``sphere_fit=True`` from a sphere fitted to the mask's 3D
+points, radius gated to ``radius_range_m``: ``sphere_model="cone"`` (default) places the sphere
+inscribed in the silhouette's viewing cone along the ray by the median of closed-form per-point
+distances; ``"free"`` is RANSAC + least squares over all four parameters. Otherwise (or when
+the fit fails) from the circle: a sphere whose image circle has radius r px and whose apex lies
+at depth z has radius ``R = t z (t + sqrt(1 + t^2))`` with ``t = r / f``; the centre is R behind
+the picking point along the ray. ``size_source`` says which was used.
+
+Approach: ``"ray"`` = along the camera ray through the picking point; ``"normal"`` = from the
+picking point to the fitted centre (the surface normal, pointing into the fruit), which falls
+back to the ray without a sphere fit.
 
 Picking order: pickable apples first; among them front-most first, in depth layers of
 ``order_depth_bin_m`` (5 cm), and within a layer the least occluded (highest circle IoU)
@@ -77,17 +86,17 @@ class LocalizeConfig:
             ``occluded``: cut by the frame, its circle centre is not the fruit's (-1 disables).
         depth_statistic: ``"median"`` or ``"trimmed"`` (interquartile mean) (robust).
         sphere_fit: fit a sphere to the mask's 3D points for fruit centre and diameter.
-        sphere_model: ``"free"``: RANSAC + least squares over all four sphere parameters;
-            ``"cone"``: the sphere inscribed in the silhouette's viewing cone, placed along the
-            ray by the median of per-point closed-form distances (one unknown; robust to the
-            grazing-angle depth bias of time-of-flight cameras; relies on the focal length).
+        sphere_model: ``"cone"`` (default): the sphere inscribed in the silhouette's viewing cone,
+            placed along the ray by the median of per-point closed-form distances (one unknown; robust to the
+            grazing-angle depth bias of time-of-flight cameras; relies on the focal length);
+            ``"free"``: RANSAC + least squares over all four sphere parameters.
         radius_range_m: physical gate on the fitted radius (metres).
         ransac_threshold_m: inlier distance of the sphere fit.
         ransac_iterations: hypotheses tried.
         sphere_erode_px: mask pixels this close to the mask edge are left out of the fit (mixed depth).
         sphere_max_points: the fit uses an even subset of at most this many points.
         approach: ``"ray"`` (along the camera ray through the picking point) or ``"normal"``
-            (along the fitted surface normal, pointing into the fruit).
+            (along the fitted surface normal, pointing into the fruit; the ray without a fit).
         order_depth_bin_m: width of the depth layers used for the picking order.
     """
 
@@ -101,7 +110,7 @@ class LocalizeConfig:
     border_px: int = 0
     depth_statistic: str = "median"
     sphere_fit: bool = False
-    sphere_model: str = "free"
+    sphere_model: str = "cone"
     radius_range_m: Tuple[float, float] = (0.025, 0.060)
     ransac_threshold_m: float = 0.003
     ransac_iterations: int = 100
@@ -188,9 +197,9 @@ def localize(
     """Localize every masked apple of one frame.
 
     Args:
-        masks: ``bool[N, H', W']`` instance masks; when ``(H', W')`` differs from the frame's
-            size they are resized to it with nearest-neighbour interpolation (same aspect
-            ratio required).
+        masks: ``bool[N, H', W']`` instance masks (float masks are thresholded at 0.5); when
+            ``(H', W')`` differs from the frame's size they are resized to it with
+            nearest-neighbour interpolation (same aspect ratio required).
         frame: the RGB-D frame (depth in metres, 0 = none; intrinsics of the colour camera).
             Without depth every apple that passes the 2-D checks is ``no_valid_depth``.
         scores: ``float[N]`` detection scores, or ``None``.
@@ -205,6 +214,8 @@ def localize(
     """
     config = config or LocalizeConfig()
     masks = np.asarray(masks)
+    if masks.dtype.kind == "f":  # soft masks in 0..1
+        masks = masks >= 0.5
     if masks.ndim == 2:
         masks = masks[None]
     if masks.ndim != 3:
@@ -222,12 +233,10 @@ def localize(
         if masks.shape[1:] != (frame.height, frame.width):
             boxes = boxes * np.array([frame.width / masks.shape[2], frame.height / masks.shape[1]] * 2)
     masks = resize_masks(masks, frame.height, frame.width, source=frame.frame_id)
-    measured = [
-        _localize_one(
-            i, masks[i], frame, None if scores is None else float(scores[i]), config, None if boxes is None else boxes[i]
-        )
-        for i in range(len(masks))
-    ]
+    measured = []
+    for i in range(len(masks)):
+        score = None if scores is None else float(scores[i])
+        measured.append(_localize_one(i, masks[i], frame, score, config, None if boxes is None else boxes[i]))
     apples = [apple for apple, _ in measured]
     _add_3d(apples, [window for _, window in measured], masks, frame, config)
     picking_order(apples, config.order_depth_bin_m)
@@ -333,6 +342,11 @@ def _localize_one(
     return apple, (x0, y0, x1, y1)
 
 
+def centre_pixel(circle: Circle) -> Tuple[int, int]:
+    """The pixel ``(u, v)`` holding the circle centre (halves round up, unlike Python's ``round``)."""
+    return int(np.floor(circle.u + 0.5)), int(np.floor(circle.v + 0.5))
+
+
 def _cut_by_border(bbox: Tuple[int, int, int, int], frame: RGBDFrame, cfg: LocalizeConfig) -> bool:
     if cfg.method == "paper" or cfg.border_px < 0:
         return False
@@ -344,7 +358,7 @@ def _cut_by_border(bbox: Tuple[int, int, int, int], frame: RGBDFrame, cfg: Local
 def _centre_on_mask(mask: np.ndarray, circle: Circle, central: np.ndarray, cfg: LocalizeConfig) -> bool:
     """Paper step 4: the circle centre pixel is on the apple. The robust method also wants
     ``centre_coverage`` of the central disc on the apple (a thin branch across the centre)."""
-    u, v = int(round(circle.u)), int(round(circle.v))
+    u, v = centre_pixel(circle)
     h, w = mask.shape
     if not (0 <= u < w and 0 <= v < h) or not mask[v, u]:
         return False
@@ -367,7 +381,8 @@ def _read_depth(
         # the depth of whatever covers the centre, so it is not read at all.
         if centre_off:
             return
-        z = float(depth[int(round(circle.v)), int(round(circle.u))])
+        u, v = centre_pixel(circle)
+        z = float(depth[v, u])
         if z > 0:
             apple.depth_m, apple.depth_source, apple.depth_pixels = z, "centre_pixel", 1
         return

@@ -13,6 +13,7 @@ pixel at (0, 0))::
       "localization": {...},             # the LocalizeConfig used (method, thresholds, ...)
       "timings_ms": {"model": float, "postprocess": float, "localize": float},
       "num_apples": int, "num_pickable": int,
+      "mask_source": {"path": str, ...},  # only with external masks (--masks): file, label ids / image
       "picking_order": [int, ...],       # apple indices, first to pick first
       "apples": [                        # one per mask, in mask order
         {"index", "score", "pickable", "reason", "centre_px": [u, v], "radius_px", "circle_iou",
@@ -37,7 +38,7 @@ import cv2
 import numpy as np
 
 from pomona.data.frame import RGBDFrame
-from pomona.errors import ImageReadError, ModelError
+from pomona.errors import ConfigError, ImageReadError, ModelError
 from pomona.localize import Apple, LocalizeConfig, localize
 from pomona.utils.io import atomic_write_bytes
 
@@ -76,6 +77,9 @@ class Predictor:
         mask_threshold: soft masks are binarised at it.
         localize_config: :class:`LocalizeConfig` (default: robust).
         model_name: written into the JSON.
+
+    The model's ``boxes`` (when it gives them) are passed to :func:`localize` to narrow the
+    search for each mask; mask models' boxes contain their masks.
     """
 
     def __init__(
@@ -256,6 +260,7 @@ def iter_input_frames(
     depth: Optional[Sequence[PathLike]] = None,
     intrinsics: Optional[PathLike] = None,
     depth_unit: Optional[str] = None,
+    prefer_datasets: bool = False,
 ):
     """Frames from a mix of inputs, lazily, as :class:`InputFrame`.
 
@@ -264,13 +269,14 @@ def iter_input_frames(
     ``color/`` + ``depth/`` or ``*_color.png`` + ``*_depth.png``, with its ``intrinsics.json``); an
     annotated dataset (file or folder in any format :func:`pomona.data.formats.load_dataset`
     reads; its ground truth rides along for ``--masks gt``); or a folder of plain images.
+    A folder is read as frames first, as a dataset first with ``prefer_datasets`` (``--masks gt``).
     """
     from pomona.data.io import COLOR_EXTENSIONS, load_frame
 
     images = [p for p in inputs if os.path.isfile(p) and os.path.splitext(str(p))[1].lower() in COLOR_EXTENSIONS]
     depth = list(depth or [])
     if depth and len(depth) != len(images):
-        raise ImageReadError(f"{len(depth)} --depth files for {len(images)} image inputs (give one per image)")
+        raise ConfigError(f"{len(depth)} --depth files for {len(images)} image inputs (give one per image)")
     depth_of = dict(zip(map(str, images), depth))
     for path in inputs:
         if not os.path.exists(path):
@@ -279,28 +285,34 @@ def iter_input_frames(
             frame = load_frame(path, depth_of.get(str(path)), intrinsics, depth_unit=depth_unit)
             yield InputFrame(frame, os.fspath(path), file_name=os.path.basename(path))
         elif os.path.isdir(path):
-            yield from _iter_folder(path, intrinsics, depth_unit)
+            yield from _iter_folder(path, intrinsics, depth_unit, prefer_datasets)
         else:
             yield from _iter_dataset(path, intrinsics)
 
 
-def _iter_folder(path: PathLike, intrinsics: Optional[PathLike], depth_unit: Optional[str]):
+def _iter_folder(path: PathLike, intrinsics: Optional[PathLike], depth_unit: Optional[str], prefer_datasets: bool):
     from pomona.data.io import COLOR_EXTENSIONS, load_frame, read_frame_folder
     from pomona.errors import DataError, EmptyDatasetError
 
-    try:
-        folder = read_frame_folder(path, intrinsics=intrinsics, depth_unit=depth_unit, require_depth=False)
-    except EmptyDatasetError:
-        folder = None
-    if folder is not None:
-        for (frame_id, color, _), frame in zip(folder.pairs, folder):
-            yield InputFrame(frame, os.fspath(color), file_name=os.path.basename(color))
-        return
-    try:
-        yield from _iter_dataset(path, intrinsics)
-        return
-    except DataError:
-        pass
+    def as_dataset():
+        try:
+            return _iter_dataset(path, intrinsics)
+        except DataError:
+            return None
+
+    def as_frames():
+        try:
+            folder = read_frame_folder(path, intrinsics=intrinsics, depth_unit=depth_unit, require_depth=False)
+        except EmptyDatasetError:
+            return None
+        return (InputFrame(frame, os.fspath(color), file_name=os.path.basename(color))
+                for (_, color, _), frame in zip(folder.pairs, folder))
+
+    for reader in (as_dataset, as_frames) if prefer_datasets else (as_frames, as_dataset):
+        frames = reader()
+        if frames is not None:
+            yield from frames
+            return
     plain = sorted(p for p in os.listdir(path) if os.path.splitext(p)[1].lower() in COLOR_EXTENSIONS)
     if not plain:
         raise EmptyDatasetError("no frames, dataset or images found in the folder", path)
@@ -310,11 +322,17 @@ def _iter_folder(path: PathLike, intrinsics: Optional[PathLike], depth_unit: Opt
 
 
 def _iter_dataset(path: PathLike, intrinsics: Optional[PathLike]):
+    """Reads the annotations now (so a path that is no dataset fails here) and returns a lazy
+    iterator over its frames."""
     from pomona.camera import Intrinsics
     from pomona.data.formats import load_dataset
 
     dataset = load_dataset(path)
     override = Intrinsics.load(intrinsics) if intrinsics is not None else None
+    return _dataset_frames(dataset, path, override)
+
+
+def _dataset_frames(dataset, path: PathLike, override):
     for sample in dataset:
         frame = RGBDFrame(
             sample.image,
@@ -348,9 +366,9 @@ class ExternalMasks:
 
             labels = read_label_image(self.source)
             self._label_ids = [int(i) for i in np.unique(labels) if i != 0]
-            self._label_masks = (
-                np.stack([labels == i for i in self._label_ids]) if self._label_ids else np.zeros((0,) + labels.shape, bool)
-            )
+            self._label_masks = np.zeros((len(self._label_ids),) + labels.shape, bool)
+            for k, label in enumerate(self._label_ids):
+                self._label_masks[k] = labels == label
         else:
             from pomona.data.formats import load_dataset
 
@@ -375,7 +393,9 @@ class ExternalMasks:
             return truth.masks, None, {"path": "gt"}
         if self._label_masks is not None:
             if self._used_label_png:
-                raise ImageReadError("a label PNG holds the masks of one frame, but several frames were given", self.source)
+                raise ImageReadError(
+                    "a label PNG holds the masks of one frame, but several frames were given", self.source
+                )
             self._used_label_png = True
             return self._label_masks, None, {"path": self.source, "label_ids": self._label_ids}
         index = self._match(item)

@@ -31,7 +31,9 @@ def register(subparsers) -> None:
     )
     parser.add_argument("input", metavar="IN", help="frame folder or annotated dataset")
     parser.add_argument("output", metavar="OUT", help="output folder (or .json path for a dataset)")
-    parser.add_argument("--max-depth", type=float, default=1.2, help="metres; farther pixels become black (default 1.2)")
+    parser.add_argument(
+        "--max-depth", type=float, default=1.2, help="metres; farther pixels become black (default 1.2)"
+    )
     parser.add_argument("--keep-missing", action="store_true", help="keep pixels without depth (default: remove them)")
     parser.add_argument(
         "--min-visible",
@@ -42,8 +44,14 @@ def register(subparsers) -> None:
     )
     parser.add_argument("--mode", choices=("auto", "folder", "dataset"), default="auto",
                         help="how to read IN (auto: a folder with colour/depth pairs is a frame folder)")
-    parser.add_argument("--depth-unit", default=None, help="unit of stored depth values (mm, m, ...), if not declared")
-    parser.add_argument("--depth-scale", type=float, default=None, help="metres per stored depth unit")
+    parser.add_argument(
+        "--depth-unit", default=None,
+        help="frame folders: unit of the stored depth values (mm, m, ...) when intrinsics.json does not say",
+    )
+    parser.add_argument(
+        "--depth-scale", type=float, default=None,
+        help="frame folders: metres per stored depth unit (overrides --depth-unit)",
+    )
     add_json_flag(parser)
     parser.set_defaults(func=run)
 
@@ -84,7 +92,8 @@ def _detect_mode(source: Path) -> str:
 def _describe(summary: Dict[str, Any]) -> str:
     lines = [
         f"{summary['images']} {summary['mode'] == 'folder' and 'frames' or 'images'} -> {summary['output']}",
-        f"max depth {summary['max_depth']:g} m, pixels without depth {'kept' if summary['keep_missing'] else 'removed'}",
+        f"max depth {summary['max_depth']:g} m, pixels without depth "
+        f"{'kept' if summary['keep_missing'] else 'removed'}",
         f"foreground: {100 * summary['mean_foreground_fraction']:.1f}% of pixels on average",
     ]
     if summary["mode"] == "dataset":

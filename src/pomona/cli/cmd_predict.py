@@ -42,6 +42,10 @@ def register(subparsers) -> None:
     p.add_argument("--intrinsics", metavar="J", help="intrinsics JSON of the colour camera")
     p.add_argument("--method", choices=("paper", "robust"), default="robust", help="depth read-out (default robust)")
     p.add_argument("--sphere-fit", action="store_true", help="fit a sphere for fruit centre and diameter")
+    p.add_argument(
+        "--sphere-model", choices=("cone", "free"), default="cone",
+        help="cone: sphere in the silhouette's viewing cone (default); free: RANSAC over all parameters",
+    )
     p.add_argument("--approach", choices=("ray", "normal"), default="ray", help="approach direction")
     p.add_argument("--iou-threshold", type=float, default=0.5, help="mask/circle IoU of a pickable apple")
     p.add_argument("--max-depth", type=float, default=1.2, help="metres; farther apples are out_of_range")
@@ -61,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
     config = LocalizeConfig(
         method=args.method,
         sphere_fit=args.sphere_fit,
+        sphere_model=args.sphere_model,
         approach=args.approach,
         iou_threshold=args.iou_threshold,
         max_depth_m=args.max_depth if args.max_depth > 0 else None,
@@ -79,7 +84,10 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     summary: List[Dict[str, Any]] = []
     used_names: Dict[str, int] = {}
-    for item in iter_input_frames(args.inputs, args.depth, args.intrinsics, args.depth_unit):
+    frames = iter_input_frames(
+        args.inputs, args.depth, args.intrinsics, args.depth_unit, prefer_datasets=args.masks == "gt"
+    )
+    for item in frames:
         frame = item.frame
         if predictor is not None:
             result, apples, masks = predictor.predict_frame(frame)
@@ -104,7 +112,8 @@ def run(args: argparse.Namespace) -> int:
             overlay_path = out / f"{stem}_overlay.png"
             from pomona.localize import resize_masks
 
-            write_overlay(frame, apples, overlay_path, resize_masks(masks, frame.height, frame.width) if len(masks) else None)
+            tinted = resize_masks(masks, frame.height, frame.width) if len(masks) else None
+            write_overlay(frame, apples, overlay_path, tinted)
             entry["overlay"] = os.fspath(overlay_path)
         summary.append(entry)
     emit(args, {"out": os.fspath(out), "frames": summary}, _text)

@@ -32,7 +32,9 @@ def _check_max_depth(max_depth: float) -> float:
     return max_depth
 
 
-def foreground_mask(depth: np.ndarray, max_depth: float = DEFAULT_MAX_DEPTH, *, keep_missing: bool = False) -> np.ndarray:
+def foreground_mask(
+    depth: np.ndarray, max_depth: float = DEFAULT_MAX_DEPTH, *, keep_missing: bool = False
+) -> np.ndarray:
     """Pixels to keep: ``0 < depth <= max_depth`` (plus ``depth == 0`` with ``keep_missing``).
 
     Args:
@@ -165,7 +167,9 @@ def foreground_dataset(
         instances = sample.instances.select(np.flatnonzero(keep))
         for attributes, fraction in zip(instances.attributes, fractions[keep]):
             attributes["visible_fraction"] = round(float(fraction), 4)
-        file_name = str(PurePath(_safe_relative(sample.file_name) or PurePath(str(sample.file_name)).name).with_suffix(".png"))
+        # never write outside the output folder: absolute or '..' names keep only their base name
+        file_name = _safe_relative(sample.file_name) or PurePath(str(sample.file_name)).name
+        file_name = str(PurePath(file_name).with_suffix(".png"))
         depth_file = _safe_relative(meta.get("depth_file")) or str(PurePath(file_name).with_suffix("")) + "_depth_mm.png"
         if output_dir is not None:
             _refuse_overwrite(Path(output_dir), (file_name, depth_file), meta)

@@ -133,7 +133,9 @@ def _to_uint8(image: np.ndarray, path: PathLike) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------- depth
-def _metres_per_unit(scale: Optional[float], unit: Optional[str], floating: bool, path: PathLike) -> Tuple[float, str]:
+def _metres_per_unit(
+    scale: Optional[float], unit: Optional[str], floating: bool, path: PathLike
+) -> Tuple[float, str]:
     """The factor from stored values to metres and a description of it for messages."""
     if scale is not None:
         try:
@@ -157,19 +159,22 @@ def _load_depth_array(path: Path) -> np.ndarray:
         return _load_npy(path)
     if suffix == ".mat":
         return _load_mat(path)
-    if suffix == ".exr" and not cv2.haveImageReader(os.fspath(path)):
+    if suffix == ".exr":
         return _load_exr(path)
-    image = _decode(_read_bytes(path, DepthError), path, DepthError)
+    return _single_channel(_decode(_read_bytes(path, DepthError), path, DepthError), path)
+
+
+def _single_channel(image: np.ndarray, path: PathLike) -> np.ndarray:
     if image.ndim == 3:
         if image.shape[2] == 1:
-            image = image[:, :, 0]
-        elif suffix == ".exr" and image.dtype.kind == "f" and np.array_equal(image[..., 0], image[..., -1]):
-            image = image[..., 0]  # depth saved as grey EXR comes back replicated over channels
-        else:
-            raise DepthError(
-                f"depth must be a single-channel image, got {image.shape[2]} channels (a colourised depth view?)",
-                path,
-            )
+            return image[:, :, 0]
+        colour = image[..., :3]  # an alpha channel may differ
+        if image.dtype.kind == "f" and all(np.array_equal(colour[..., 0], colour[..., i], equal_nan=True)
+                                           for i in range(1, colour.shape[2])):
+            return image[..., 0]  # grey float depth (EXR) can come back replicated over channels
+        raise DepthError(
+            f"depth must be a single-channel image, got {image.shape[2]} channels (a colourised depth view?)", path
+        )
     return image
 
 
@@ -189,12 +194,15 @@ def _load_npy(path: Path) -> np.ndarray:
 
 
 def _load_exr(path: Path) -> np.ndarray:
-    """OpenEXR through the ``OpenEXR`` package, for OpenCV builds without EXR (pip wheels >= 5)."""
+    """OpenEXR through the ``OpenEXR`` package when installed (OpenCV's pip wheels >= 5 lack EXR),
+    else through OpenCV (which needs OPENCV_IO_ENABLE_OPENEXR, set at the top of this module)."""
     data = _read_bytes(path, DepthError)
     try:
         import OpenEXR
     except ImportError:
-        raise DepthError("this OpenCV cannot read OpenEXR; pip install openexr to read .exr depth", path) from None
+        if not cv2.haveImageReader(os.fspath(path)):
+            raise DepthError("this OpenCV cannot read OpenEXR; pip install openexr to read .exr depth", path) from None
+        return _single_channel(_decode(data, path, DepthError), path)
     if not data.startswith(b"\x76\x2f\x31\x01"):
         raise DepthError("not an OpenEXR file (bad magic number)", path)
     try:
@@ -210,11 +218,7 @@ def _load_exr(path: Path) -> np.ndarray:
         if len(channels) != 1:
             raise DepthError(f"OpenEXR file with channels {sorted(channels)}; expected one depth channel", path)
         array = next(iter(channels.values()))
-    if array.ndim == 3:
-        if not all(np.array_equal(array[..., 0], array[..., i], equal_nan=True) for i in range(1, min(3, array.shape[2]))):
-            raise DepthError("OpenEXR colour image given as depth (channels differ)", path)
-        array = array[..., 0]
-    return array
+    return _single_channel(array, path)
 
 
 def _load_mat(path: Path) -> np.ndarray:
@@ -252,7 +256,7 @@ def _check_mat5_structure(data: bytes, path: PathLike) -> None:
     """Check the MAT v5 element tree before scipy parses the file.
 
     scipy's compiled MAT reader trusts element types and sizes and crashes the interpreter
-    (segfault) on, e.g., an unknown data type or a variable name longer than its matrix; a corrupt
+    (segfault) on, e.g., an element of unknown data type (seen with scipy 1.17); a corrupt
     file must be an error instead. Files that are not MAT v5 (v4, v7.3) are left to scipy, which
     reads those in Python or refuses them.
     """
@@ -299,23 +303,37 @@ def _check_mat5_elements(buffer: memoryview, endian: str, path: PathLike, level:
             except zlib.error:
                 raise DepthError("corrupt MATLAB .mat file (compressed data does not decompress)", path) from None
             _check_mat5_elements(memoryview(inner), endian, path, level + 1)
-        elif mtype == _MI_MATRIX and len(body):
-            parts = list(_mat5_elements(body, endian, path))
-            # flags (uint32 x2), dimensions (int32), name (int8) come first in every matrix
-            kinds = [kind for kind, _ in parts[:3]]
-            if len(parts) < 3 or kinds[0] != _MI_UINT32 or len(parts[0][1]) != 8 or kinds[1] != _MI_INT32 \
-                    or kinds[2] != _MI_INT8:
-                raise DepthError("corrupt MATLAB .mat file (malformed matrix header)", path)
-            if level < 4:
-                for kind, part in parts[3:]:
-                    if kind == _MI_MATRIX:
-                        _check_mat5_elements(bytes(_tagged(kind, part, endian)), endian, path, level + 1)
+        elif mtype == _MI_MATRIX:
+            _check_mat5_matrix(body, endian, path, level)
 
 
-def _tagged(mtype: int, body: memoryview, endian: str) -> bytes:
+_MI_NUMERIC_SIZES = {1: 1, 2: 1, 3: 2, 4: 2, 5: 4, 6: 4, 7: 4, 9: 8, 12: 8, 13: 8}  # bytes per value
+_MX_NUMERIC_CLASSES = range(6, 16)  # double, single, int8 ... uint64
+
+
+def _check_mat5_matrix(body: memoryview, endian: str, path: PathLike, level: int) -> None:
     import struct
 
-    return struct.pack(endian + "II", mtype, len(body)) + bytes(body)
+    if not len(body):
+        return  # an empty matrix element is legal
+    parts = list(_mat5_elements(body, endian, path))
+    # every matrix starts with its flags (2 x uint32), dimensions (int32) and name (int8)
+    kinds = [kind for kind, _ in parts[:3]]
+    if kinds != [_MI_UINT32, _MI_INT32, _MI_INT8] or len(parts[0][1]) != 8 or len(parts[1][1]) % 4:
+        raise DepthError("corrupt MATLAB .mat file (malformed matrix header)", path)
+    array_class = struct.unpack(endian + "I", parts[0][1][:4])[0] & 0xFF
+    if not 1 <= array_class <= 17:
+        raise DepthError(f"corrupt MATLAB .mat file (unknown array class {array_class})", path)
+    if array_class in _MX_NUMERIC_CLASSES:
+        dims = struct.unpack(f"{endian}{len(parts[1][1]) // 4}i", parts[1][1])
+        count = int(np.prod(dims, dtype=np.int64)) if all(d >= 0 for d in dims) else -1
+        for kind, part in parts[3:]:  # real (and imaginary) values: numeric, one per element
+            if kind not in _MI_NUMERIC_SIZES or len(part) != count * _MI_NUMERIC_SIZES[kind]:
+                raise DepthError("corrupt MATLAB .mat file (array data does not match its size)", path)
+    elif level < 4:  # cells and structs hold matrices; deeper nesting is not depth data
+        for kind, part in parts[3:]:
+            if kind == _MI_MATRIX:
+                _check_mat5_matrix(part, endian, path, level + 1)
 
 
 def read_depth(path: PathLike, *, scale: Optional[float] = None, unit: Optional[str] = None) -> np.ndarray:
@@ -350,12 +368,23 @@ def read_depth(path: PathLike, *, scale: Optional[float] = None, unit: Optional[
     if raw.dtype.kind not in "uif":
         raise DepthError(f"unsupported depth dtype {raw.dtype}", path)
     metres_per_unit, declared = _metres_per_unit(scale, unit, raw.dtype.kind == "f", path)
-    depth = raw.astype(np.float32) if metres_per_unit == 1.0 else (raw * metres_per_unit).astype(np.float32)
+    depth = _to_metres(raw, metres_per_unit)
     if raw.dtype.kind in "if":
         # NaN / inf / negative mean "no reading" in every tool we know; 0 is ours.
         depth[~np.isfinite(depth) | (depth < 0)] = 0.0
     _check_depth_range(depth, declared, path)
     return depth
+
+
+def _to_metres(raw: np.ndarray, metres_per_unit: float) -> np.ndarray:
+    """``float32`` metres without a float64 temporary; dividing by 1000 (not multiplying by 0.001)
+    keeps millimetre values correctly rounded."""
+    if metres_per_unit == 1.0:
+        return raw.astype(np.float32)
+    units_per_metre = 1.0 / metres_per_unit
+    if abs(units_per_metre - round(units_per_metre)) < 1e-9 * units_per_metre:
+        return np.divide(raw, np.float32(round(units_per_metre)), dtype=np.float32)
+    return np.multiply(raw, np.float32(metres_per_unit), dtype=np.float32)
 
 
 def _check_depth_range(depth: np.ndarray, declared: str, path: PathLike) -> None:
@@ -456,7 +485,10 @@ def _split_suffix(stem: str, suffixes: Sequence[str]) -> Optional[str]:
     return None
 
 
-def _index(files: Sequence[Path], suffixes: Optional[Sequence[str]], extensions: Sequence[str]) -> Dict[str, Path]:
+def _index(
+    files: Sequence[Path], suffixes: Optional[Sequence[str]], extensions: Sequence[str]
+) -> Dict[str, Path]:
+    """``{stem: path}`` of the files with one of ``extensions`` (and, if given, one of ``suffixes``)."""
     found: Dict[str, Path] = {}
     for file in files:
         if file.suffix.lower() not in extensions or file.name.startswith("."):
@@ -521,7 +553,8 @@ class FrameFolder(Sequence[RGBDFrame]):
             yield self[index]
 
     def __repr__(self) -> str:
-        return f"FrameFolder({os.fspath(self.folder)!r}, {len(self)} frames, intrinsics={'yes' if self.intrinsics else 'no'})"
+        has_intrinsics = "yes" if self.intrinsics else "no"
+        return f"FrameFolder({os.fspath(self.folder)!r}, {len(self)} frames, intrinsics={has_intrinsics})"
 
 
 def _depth_unit_from_json(path: Path) -> Tuple[Optional[float], Optional[str]]:

@@ -9,7 +9,7 @@ of data-loader workers and of processes, and lets an interrupted run resume exac
 from __future__ import annotations
 
 import dataclasses
-from typing import Optional, Sequence, Tuple
+from typing import Tuple
 
 import cv2
 import numpy as np

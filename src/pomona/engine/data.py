@@ -7,7 +7,6 @@ generator streamed on the fly, or anything a ``factory`` returns.
 from __future__ import annotations
 
 import importlib
-import math
 from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np

@@ -176,7 +176,8 @@ def _match_one(anns: Sequence[Dict[str, Any]], pred: Mapping[str, Any], iou_type
     gt_labels = np.array([a["category_id"] for a in anns], np.int64)
     if iou_type == "segm":
         ious = M.mask_iou_matrix(pred["rles"], [a["segmentation"] for a in anns])
-        pred_areas = pred["masks"].reshape(len(pred["masks"]), -1).sum(1).astype(np.float64)
+        masks = pred["masks"]
+        pred_areas = masks.reshape(len(masks), -1).sum(1).astype(np.float64) if len(masks) else np.zeros(0)
         gt_areas = np.array([a["area"] for a in anns], np.float64)
     else:
         gt_boxes = np.array([a["bbox"] for a in anns], np.float64).reshape(-1, 4)

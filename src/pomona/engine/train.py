@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import contextlib
 import importlib
-import math
 import random
 import signal
 import time
@@ -145,6 +144,7 @@ class _Trainer:
         self.config, self.info, self.out_dir = config, info, out_dir
         self.solver, self.run_cfg = config["solver"], config["train"]
         self.device = torch.device(info.device)
+        _autocast(self.solver["amp"], self.device)  # reject an AMP mode the device lacks before building
         seed = int(config["seed"])
         _seed_everything(seed)  # identical initial weights on every process
         self.model = build_model_from_config(config).to(self.device)
@@ -335,6 +335,8 @@ def train(
         raise ConfigError("no training data: set data.train.source", "data.train")
     if len(train_dataset) == 0:
         raise EmptyDatasetError("the training set is empty", "data.train")
+    if out.exists() and not out.is_dir():
+        raise ConfigError("the run folder exists and is not a folder", out)
     if info.is_main:
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_text(out / "config.yaml", dump_config(config))

@@ -255,8 +255,8 @@ def reference_spheres(data_dir: "os.PathLike[str] | str") -> Dict[str, Any]:
         for name in only:
             cfg = variants[name]
             apples = localize(masks, f, config=cfg)
-            out[name] = {t: (a.diameter_m if a.size_source == ("circle" if name == "circle" else "sphere_fit") else None)
-                         for t, a in zip(tags, apples)}
+            wanted = "circle" if name == "circle" else "sphere_fit"  # a failed fit falls back to the circle
+            out[name] = {t: (a.diameter_m if a.size_source == wanted else None) for t, a in zip(tags, apples)}
         return out
 
     grid = np.arange(850.0, 1200.0, 2.0)
@@ -270,11 +270,35 @@ def reference_spheres(data_dir: "os.PathLike[str] | str") -> Dict[str, Any]:
     focals = {"factory": factory.fx, "authors": AUTHORS_FOCAL_PX, "self_calibrated": best}
     return {
         "frame": stem,
+        "tagged_objects": _tagged_object_decisions(labels, frame),
         "truth_diameter_m": REFERENCE_TAGS,
         "depth_m": {t: a.depth_m for t, a in zip(tags, localize(masks, frame, config=variants["cone"]))},
         "focal_px": focals,
         "diameters_m": {name: diameters(f) for name, f in focals.items()},
     }
+
+
+def _tagged_object_decisions(labels: np.ndarray, frame: RGBDFrame) -> Dict[str, Any]:
+    """Paper vs robust on all tagged objects of the real frame (sparse Kinect depth: ~25 % valid)."""
+    ids = [int(i) for i in np.unique(labels) if i != 0]
+    masks = np.stack([labels == i for i in ids])
+    out: Dict[str, Any] = {"objects": len(ids)}
+    depths = {}
+    for name in ("paper", "robust"):
+        apples = localize(masks, frame, config=LocalizeConfig(method=name, max_depth_m=2.5))
+        reasons: Dict[str, int] = {}
+        for a in apples:
+            reasons[a.reason or "pickable"] = reasons.get(a.reason or "pickable", 0) + 1
+        out[name] = reasons
+        depths[name] = np.array([np.nan if a.depth_m is None else a.depth_m for a in apples])
+    both = np.isfinite(depths["paper"]) & np.isfinite(depths["robust"])
+    diff = np.abs(depths["paper"][both] - depths["robust"][both]) * 1000.0
+    out["paper_vs_robust_depth_mm"] = {
+        "n": int(both.sum()),
+        "median": float(np.median(diff)) if diff.size else None,
+        "max": float(np.max(diff)) if diff.size else None,
+    }
+    return out
 
 
 # ---------------------------------------------------------------------------- orchestration and report
@@ -320,6 +344,10 @@ def _jsonable(obj: Any) -> Any:
     return str(obj)
 
 
+def _reasons_text(reasons: Dict[str, int]) -> str:
+    return ", ".join(f"{k} {v}" for k, v in sorted(reasons.items()))
+
+
 def _fmt(x: Optional[float], nd: int = 2) -> str:
     return "-" if x is None else f"{x:.{nd}f}"
 
@@ -333,9 +361,14 @@ def markdown_report(result: Dict[str, Any]) -> str:
             f"masks: {syn['masks']}; {syn['truth_counts']['apples']} apples, "
             f"{syn['truth_counts']['physical']} truly pickable (physical truth).",
             "",
+            "Methods: paper = single centre-pixel depth, size from the circle; robust = median depth of the "
+            "central disc, border rule, cone-constrained sphere fit; robust_free_sphere = the same with the "
+            "free RANSAC sphere fit. Picking-point truth: first surface point on the ray through the fruit centre.",
+            "",
             "Errors over apples declared pickable that are truly pickable; mm, median / max.",
             "",
-            "| method | n | pick X | pick Y | pick Z | pick 3D | centre X | centre Y | centre Z | diameter abs (bias) |",
+            "| method | n | pick X | pick Y | pick Z | pick 3D | centre X | centre Y | centre Z "
+            "| diameter abs (bias) |",
             "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for name, s in syn["summary"].items():
@@ -344,11 +377,14 @@ def markdown_report(result: Dict[str, Any]) -> str:
             cells += [f"{_fmt(ce[a]['median_mm'])} / {_fmt(ce[a]['max_mm'])}" for a in AXES]
             cells.append(f"{_fmt(de['median_mm'])} / {_fmt(de['max_mm'])} ({_fmt(s['diameter_bias_mm'])})")
             lines.append(f"| {name} | {s['evaluated_apples']} | " + " | ".join(cells) + " |")
-        lines += ["", "| method | precision (physical) | recall (physical) | precision (rule) | recall (rule) | reasons |",
-                  "|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            "| method | precision (physical) | recall (physical) | precision (rule) | recall (rule) | reasons |",
+            "|---|---|---|---|---|---|",
+        ]
         for name, s in syn["summary"].items():
             ph, ru = s["pickable_vs_physical"], s["pickable_vs_rule"]
-            reasons = ", ".join(f"{k} {v}" for k, v in sorted(s["reasons"].items()))
+            reasons = _reasons_text(s["reasons"])
             lines.append(
                 f"| {name} | {_fmt(ph['precision'], 3)} | {_fmt(ph['recall'], 3)} | {_fmt(ru['precision'], 3)} | "
                 f"{_fmt(ru['recall'], 3)} | {reasons} |"
@@ -360,9 +396,21 @@ def markdown_report(result: Dict[str, Any]) -> str:
                   "| focal length | fx px | cone fit | free RANSAC fit | circle model |", "|---|---|---|---|---|"]
         for name, focal in ref["focal_px"].items():
             d = ref["diameters_m"][name]
-            cells = [" / ".join(_fmt(None if v is None else 1000 * v, 1) for v in d[m].values()) for m in ("cone", "free", "circle")]
+            cells = [
+                " / ".join(_fmt(None if v is None else 1000 * v, 1) for v in d[m].values())
+                for m in ("cone", "free", "circle")
+            ]
             lines.append(f"| {name} | {focal:.1f} | " + " | ".join(cells) + " |")
-        lines.append("")
+        tagged = ref["tagged_objects"]
+        diff = tagged["paper_vs_robust_depth_mm"]
+        lines += [
+            "",
+            f"All {tagged['objects']} tagged objects of the real frame (max depth 2.5 m): "
+            f"paper {_reasons_text(tagged['paper'])}; robust {_reasons_text(tagged['robust'])}. "
+            f"Where both read a depth ({diff['n']}), they differ by {_fmt(diff['median'], 1)} mm median, "
+            f"{_fmt(diff['max'], 1)} mm max.",
+            "",
+        ]
     if not syn and not ref:
         lines.append("Nothing was run (no synthetic scenes and no real data).")
     return "\n".join(lines) + "\n"

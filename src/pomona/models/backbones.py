@@ -44,6 +44,7 @@ __all__ = [
     "build_backbone",
     "list_backbones",
     "load_state_dict_file",
+    "tiny_convnet",
 ]
 
 logger = logging.getLogger("pomona.models")
@@ -297,3 +298,16 @@ def mobilenet_v3_large(*, weights_path=None, norm_eval: bool = True) -> StagedBa
     net = torchvision.models.mobilenet_v3_large(weights=None)
     _load_into(net, weights_path, "mobilenet_v3_large", ignore_prefixes=("classifier.",))
     return StagedBackbone(net.features, {"c2": 3, "c3": 6, "c4": 12, "c5": 16}, norm_eval=norm_eval)
+
+
+@register_backbone("tiny_convnet")
+def tiny_convnet(*, weights_path=None, norm_eval: bool = False, widths: Sequence[int] = (16, 32, 48, 64, 96)) -> StagedBackbone:
+    """A five-conv stride-2 trunk (~0.1M params) for tests and smoke runs, not for accuracy."""
+    layers: List[nn.Module] = []
+    in_ch = 3
+    for width in widths:
+        layers.append(nn.Sequential(nn.Conv2d(in_ch, width, 3, 2, 1, bias=False), nn.BatchNorm2d(width), nn.ReLU(inplace=True)))
+        in_ch = width
+    trunk = nn.Sequential(*layers)
+    _load_into(trunk, weights_path, "tiny_convnet", ignore_prefixes=())
+    return StagedBackbone(trunk, {"c2": 1, "c3": 2, "c4": 3, "c5": 4}, norm_eval=norm_eval)

@@ -252,10 +252,15 @@ def _single_map_faster_rcnn(
     return model
 
 
-def _finish(model: nn.Module, name: str, weights_path: Optional[PathLike], backbone_loaded: bool) -> nn.Module:
+def _finish(
+    model: nn.Module, name: str, weights_path: Optional[PathLike], backbone_weights_path: Optional[PathLike]
+) -> nn.Module:
+    """Load whole-detector weights if given; say in one log line what was initialised how."""
     if weights_path is not None:
         load_detector_weights(model, weights_path, name)
-    elif not backbone_loaded:
+    elif backbone_weights_path is not None:
+        logger.info("%s: backbone weights from %s, heads randomly initialised", name, os.fspath(backbone_weights_path))
+    else:
         logger.warning("%s: no weights_path or backbone_weights_path given, using random initialisation", name)
     return model
 
@@ -296,7 +301,7 @@ def faster_rcnn_zf(
         backbone, num_classes=num_classes, min_size=min_size, max_size=max_size, roi_output_size=6,
         roi_op=roi_op, anchor_sizes=anchor_sizes, aspect_ratios=aspect_ratios, hidden=4096, **kwargs,
     )
-    return _finish(model, "faster_rcnn_zf", weights_path, backbone_weights_path is not None)
+    return _finish(model, "faster_rcnn_zf", weights_path, backbone_weights_path)
 
 
 @register_model("faster_rcnn_vgg16")
@@ -339,7 +344,7 @@ def faster_rcnn_vgg16(
             _load_matching(model.roi_heads.box_head, head_state, backbone_weights_path, "VGG16 fc6/fc7")
         else:
             logger.info("faster_rcnn_vgg16: %s has no classifier weights; fc6/fc7 stay random", backbone_weights_path)
-    return _finish(model, "faster_rcnn_vgg16", weights_path, backbone_weights_path is not None)
+    return _finish(model, "faster_rcnn_vgg16", weights_path, backbone_weights_path)
 
 
 def _strip_prefix(state: Dict[str, Tensor], prefix: str) -> Dict[str, Tensor]:
@@ -383,7 +388,7 @@ def faster_rcnn_r50_fpn(
     _check_num_classes(num_classes)
     backbone = _resnet50_fpn(backbone_weights_path, trainable_backbone_layers)
     model = FasterRCNN(backbone, num_classes=num_classes + 1, min_size=min_size, max_size=max_size, **kwargs)
-    return _finish(model, "faster_rcnn_r50_fpn", weights_path, backbone_weights_path is not None)
+    return _finish(model, "faster_rcnn_r50_fpn", weights_path, backbone_weights_path)
 
 
 @register_model("mask_rcnn_r50_fpn")
@@ -405,4 +410,4 @@ def mask_rcnn_r50_fpn(
     _check_num_classes(num_classes)
     backbone = _resnet50_fpn(backbone_weights_path, trainable_backbone_layers)
     model = MaskRCNN(backbone, num_classes=num_classes + 1, min_size=min_size, max_size=max_size, **kwargs)
-    return _finish(model, "mask_rcnn_r50_fpn", weights_path, backbone_weights_path is not None)
+    return _finish(model, "mask_rcnn_r50_fpn", weights_path, backbone_weights_path)

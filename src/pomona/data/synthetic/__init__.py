@@ -8,6 +8,23 @@ ray cast exactly so that colour, depth, visible and amodal masks and 3D truth ag
     dataset = SyntheticDataset(100, seed=0, camera="azure-kinect", size=(640, 360), preset="hard-occlusion")
     write_synthetic("synth/", num=50, seed=1, camera="kinect-v2", preview=True)
 
+Ground truth per apple (``Sample.instances.attributes[k]``, copied into the COCO annotations):
+``centre_m`` (camera frame), ``radius_m`` (mean semi-axis), ``semi_axes_m`` and ``axes`` (ellipsoid;
+columns of ``axes`` are the local axes), ``diameter_mm``, ``variety``, ``visible_area``,
+``amodal_area``, ``visible_fraction`` (= visible / amodal pixels inside the image), ``truncated``
+(cut by the image border), ``occluder_types`` / ``occluder_pixels`` (``leaf``, ``branch`` (trunks
+too), ``wire``, ``fruit``: what is seen in the amodal pixels where the apple is not; the next row's
+foliage wall counts as ``leaf``), ``picking_point_m`` (first surface point on the ray through the
+centre), ``picking_point_px``, ``picking_point_visible``, ``pickable`` / ``enclosing_circle`` /
+``circle_iou`` (the segmentation paper's rule, :func:`paper_pickable`, on the true visible mask),
+``background_row`` and ``amodal_mask`` (``bool[H, W]``; RLE in the COCO file).
+
+Decisions: every apple with at least one visible pixel is an instance, the next row's too
+(``background_row: true``, centres beyond 1.2 m; near-row centres are closer than 1.18 m), so users
+filter instead of losing data; boxes come from the visible masks; all scenes of a set share one
+``intrinsics.json`` (also stored per image in the COCO file); depth is z along the optical axis,
+``float32`` metres in memory (0 = no reading) and 16-bit millimetres on disk.
+
 Modules: :mod:`.scene` (sampling), :mod:`.render` (ray casting), :mod:`.shading` (materials and light),
 :mod:`.sensor` (depth model), :mod:`.cameras` (presets), :mod:`.truth` (per-apple truth and the
 paper's pickability rule), :mod:`.dataset` (Sample / Dataset / files), :mod:`.preview`.

@@ -106,7 +106,8 @@ class SyntheticOrchard:
         shaded = shade_scene(scene, geometry, self.rays)
         image = to_srgb8(shaded["radiance"], scene.lighting.exposure, image_rng)
         luminance = (image.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)) / 255.0
-        depth = apply_sensor(geometry.depth, luminance, shaded["specular"], self.camera, self.config.sensor, sensor_rng)
+        depth = apply_sensor(geometry.depth, luminance, shaded["specular"], self.camera, self.config.sensor, sensor_rng,
+                             scene.lighting.kind)
         masks, attributes = apple_truths(scene, geometry, self.intrinsics)
         instances = Instances(masks_to_boxes(masks), np.zeros(len(masks), np.int64), masks, attributes)
         name = f"{index:06d}"

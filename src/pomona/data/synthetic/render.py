@@ -25,6 +25,7 @@ __all__ = [
     "pixel_rays",
     "bounding_rects",
     "rect_fragments",
+    "quad_fragments",
     "intersect_ellipsoids",
     "intersect_leaves",
     "leaf_planes",
@@ -38,6 +39,7 @@ __all__ = [
 SKY, GROUND, HEDGE = -1, -2, -3  # hedge k has id HEDGE - k
 
 _NEAR = 0.05  # nothing is rendered nearer than this (m)
+_FAR_ROW_MIN_Z = 1.5  # next-row objects lie beyond this (m); see sample_scene
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,8 +93,13 @@ def bounding_rects(lo: np.ndarray, hi: np.ndarray, intrinsics: Intrinsics, pad: 
     in_front = lo[:, 2] > _NEAR
     pts[..., 2] = np.maximum(pts[..., 2], _NEAR)
     uv = intrinsics.project(pts)
-    umin, vmin = np.floor(uv[..., 0].min(1)) - pad, np.floor(uv[..., 1].min(1)) - pad
-    umax, vmax = np.ceil(uv[..., 0].max(1)) + pad, np.ceil(uv[..., 1].max(1)) + pad
+    umin, vmin, umax, vmax = uv[..., 0].min(1), uv[..., 1].min(1), uv[..., 0].max(1), uv[..., 1].max(1)
+    if intrinsics.model != "none":
+        # Lens distortion bends the box's edges: grow the rectangle by 5 % and 3 px (mild distortion).
+        grow_u, grow_v = 0.05 * (umax - umin) + 3, 0.05 * (vmax - vmin) + 3
+        umin, umax, vmin, vmax = umin - grow_u, umax + grow_u, vmin - grow_v, vmax + grow_v
+    umin, vmin = np.floor(umin) - pad, np.floor(vmin) - pad
+    umax, vmax = np.ceil(umax) + pad, np.ceil(vmax) + pad
     w, h = intrinsics.width, intrinsics.height
     valid = in_front & (umax >= 0) & (vmax >= 0) & (umin <= w - 1) & (vmin <= h - 1)
     rects = np.stack([np.clip(umin, 0, w - 1), np.clip(vmin, 0, h - 1), np.clip(umax, 0, w - 1),
@@ -294,8 +301,119 @@ def _background(scene: Scene, rays: RayTable, hedge_visible, depth: np.ndarray, 
         ids[idx[hit]] = HEDGE - k
 
 
-def cast_scene(scene: Scene, intrinsics: Intrinsics, rays: RayTable | None = None, hedge_visible=None) -> Geometry:
+def _apple_fragments(apples, sel: np.ndarray, intrinsics: Intrinsics, rays: RayTable):
+    """Hits of the apples ``sel``: (pix, t, ids, rects, valid, start, t_all) with ``t_all`` per fragment."""
+    r = apples.semi_axes[sel].max(1)[:, None]
+    centres = apples.centres[sel]
+    rects, valid = bounding_rects(centres - r, centres + r, intrinsics)
+    obj, pix, start = rect_fragments(rects, valid, intrinsics.width)
+    # float64: silhouette pixels of far fruit are a near-cancellation in float32 (few fragments, cheap).
+    m = apples.world_to_local[sel].astype(np.float64)
+    origin = -np.einsum("nij,nj->ni", m, centres.astype(np.float64))
+    counts = np.diff(start)
+    t = _ellipsoid_hits(rays.x[pix].astype(np.float64), rays.y[pix].astype(np.float64),
+                        np.repeat(origin, counts, axis=0), np.repeat(m, counts, axis=0))
+    hit = np.isfinite(t)
+    return pix[hit], t[hit], sel[obj[hit]], rects, valid, start, t
+
+
+def _leaf_fragments(leaves, sel: np.ndarray, intrinsics: Intrinsics, rays: RayTable, spans: bool = True):
+    """Hits of the leaves ``sel``: (pix, t, ids, s, w)."""
+    # The outline lies strictly inside the leaf's planar rectangle (2 % longer, 5 % wider than the
+    # outline's extent): its projected corners bound it tightly.
+    centres = leaves.centres[sel]
+    along = leaves.axis_length[sel] * leaves.half_length[sel, None] * 1.02
+    across = leaves.axis_width[sel] * leaves.half_width[sel, None] * 1.18
+    corners = np.stack([centres + sa * along + sw * across for sa, sw in ((-1, -1), (-1, 1), (1, 1), (1, -1))], 1)
+    rects, valid = bounding_rects(corners.min(1), corners.max(1), intrinsics, corners=corners)
+    if spans and intrinsics.model == "none":
+        obj, pix, start = quad_fragments(intrinsics.project(corners), rects, valid, intrinsics.width)
+    else:
+        obj, pix, start = rect_fragments(rects, valid, intrinsics.width)
+    planes = leaf_planes(centres, leaves.axis_length[sel], leaves.axis_width[sel], leaves.half_length[sel],
+                         leaves.half_width[sel])
+    t, s, lw = intersect_leaves(rays.x[pix], rays.y[pix], planes, np.diff(start))
+    hit = np.isfinite(t)
+    return pix[hit], t[hit], sel[obj[hit]], s[hit], lw[hit]
+
+
+def quad_fragments(quads: np.ndarray, rects: np.ndarray, valid: np.ndarray, width: int
+                   ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Like :func:`rect_fragments`, but only the pixels of each row that a convex quad covers.
+
+    Args:
+        quads: ``float[N, 4, 2]`` projected corners in order around each quad (pinhole projection
+            keeps straight edges straight).
+        rects, valid: from :func:`bounding_rects` of the same quads.
+        width: image width.
+
+    Returns:
+        ``obj``, ``pix`` and ``start`` as :func:`rect_fragments` (fragments of object i consecutive).
+    """
+    heights = np.where(valid, rects[:, 3] - rects[:, 1] + 1, 0)
+    n_pairs = int(heights.sum())
+    pair_obj = np.repeat(np.arange(len(rects)), heights)
+    first = np.concatenate([[0], np.cumsum(heights)[:-1]])
+    row = rects[pair_obj, 1] + np.arange(n_pairs) - first[pair_obj]
+    y = row.astype(np.float64)
+    x_min = np.full(n_pairs, np.inf)
+    x_max = np.full(n_pairs, -np.inf)
+    q = quads[pair_obj]  # [P, 4, 2]
+    for e in range(4):
+        ax, ay = q[:, e, 0], q[:, e, 1]
+        bx, by = q[:, (e + 1) % 4, 0], q[:, (e + 1) % 4, 1]
+        crosses = (y >= np.minimum(ay, by)) & (y <= np.maximum(ay, by))
+        dy = by - ay
+        flat = np.abs(dy) < 1e-9
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = np.where(flat, ax, ax + (y - ay) / np.where(flat, 1.0, dy) * (bx - ax))
+        x_lo = np.where(flat, np.minimum(ax, bx), x)
+        x_hi = np.where(flat, np.maximum(ax, bx), x)
+        x_min = np.where(crosses, np.minimum(x_min, x_lo), x_min)
+        x_max = np.where(crosses, np.maximum(x_max, x_hi), x_max)
+    has = np.isfinite(x_min)
+    # One pixel of slack on each side for rounding.
+    u0 = np.maximum(np.where(has, np.ceil(x_min) - 1, 0), rects[pair_obj, 0]).astype(np.int64)
+    u1 = np.minimum(np.where(has, np.floor(x_max) + 1, -1), rects[pair_obj, 2]).astype(np.int64)
+    counts = np.where(has, np.maximum(u1 - u0 + 1, 0), 0)
+    pair_start = np.concatenate([[0], np.cumsum(counts)])
+    total = int(pair_start[-1])
+    pair = np.repeat(np.arange(n_pairs, dtype=np.int32), counts)
+    local = np.arange(total, dtype=np.int32) - np.repeat(pair_start[:-1].astype(np.int32), counts)
+    pix = np.repeat((row * width + u0).astype(np.int32), counts) + local
+    per_obj = np.bincount(pair_obj, weights=counts, minlength=len(rects)).astype(np.int64)
+    start = np.concatenate([[0], np.cumsum(per_obj)])
+    obj = np.repeat(np.arange(len(rects), dtype=np.int32), per_obj)
+    del pair
+    return obj, pix, start
+
+
+def _capsule_fragments(caps, sel: np.ndarray, intrinsics: Intrinsics, rays: RayTable):
+    """Hits of the capsules ``sel``: (pix, t, ids)."""
+    a, b, radius = caps.start[sel], caps.end[sel], caps.radius[sel]
+    rects, valid = bounding_rects(np.minimum(a, b) - radius[:, None], np.maximum(a, b) + radius[:, None], intrinsics)
+    obj, pix, start = rect_fragments(rects, valid, intrinsics.width)
+    consts = capsule_constants(a, b, radius)
+    t = _capsule_hits(rays.x[pix], rays.y[pix], [np.repeat(row, np.diff(start)) for row in consts])
+    hit = np.isfinite(t)
+    return pix[hit], t[hit], sel[obj[hit]]
+
+
+def _unhidden(sel: np.ndarray, lo: np.ndarray, hi: np.ndarray, open_sum: np.ndarray, intrinsics: Intrinsics):
+    """The objects of ``sel`` whose pixel rectangle has at least one pixel not yet covered by the near row."""
+    rects, valid = bounding_rects(lo, hi, intrinsics)
+    u0, v0, u1, v1 = rects.T
+    free = open_sum[v1 + 1, u1 + 1] - open_sum[v0, u1 + 1] - open_sum[v1 + 1, u0] + open_sum[v0, u0]
+    return sel[valid & (free > 0)]
+
+
+def cast_scene(scene: Scene, intrinsics: Intrinsics, rays: RayTable | None = None, hedge_visible=None,
+               cull_hidden: bool = True, leaf_spans: bool = True) -> Geometry:
     """Cast every pixel's ray into the scene.
+
+    The near row is cast first; next-row objects whose pixel rectangle the near row already covers
+    completely (at a nearer depth than :data:`_FAR_ROW_MIN_Z`) are skipped, which halves the work behind a dense
+    canopy without changing any pixel.
 
     Args:
         scene: the scene (camera frame).
@@ -303,79 +421,76 @@ def cast_scene(scene: Scene, intrinsics: Intrinsics, rays: RayTable | None = Non
         rays: precomputed :func:`pixel_rays` (recomputed when ``None``).
         hedge_visible: ``(hedge, pixel_index, depth) -> bool`` mask of foliage-wall hits
             (the ragged top and gaps are texture driven, so the shading module supplies it).
+        cull_hidden: skip next-row objects hidden behind the near row (same result, faster).
+        leaf_spans: intersect leaves only on the rows' spans their projected rectangle covers
+            (same result, about half the work of the whole bounding rectangle).
 
     Returns:
         :class:`Geometry`.
     """
+    import cv2
+
     rays = rays or pixel_rays(intrinsics)
     h, w = intrinsics.height, intrinsics.width
     if hedge_visible is None:
         hedge_visible = lambda hedge, idx, t: np.ones(len(idx), bool)  # noqa: E731
     depth = np.full(h * w, np.inf, np.float32)
     ids = np.full(h * w, SKY, np.int32)
-
     apples, leaves, caps = scene.apples, scene.leaves, scene.capsules
     leaf_base, capsule_base = len(apples), len(apples) + len(leaves)
-    frag_pix: List[np.ndarray] = []
-    frag_t: List[np.ndarray] = []
-    frag_id: List[np.ndarray] = []
+    pieces: List[Tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    leaf_hits: List[Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+    apple_passes = []
 
-    # Apples: bounding box of the bounding sphere (largest semi-axis).
-    r = apples.semi_axes.max(1)[:, None]
-    a_rects, a_valid = bounding_rects(apples.centres - r, apples.centres + r, intrinsics)
-    obj, pix, start = rect_fragments(a_rects, a_valid, w)
-    # float64: silhouette pixels of far fruit are a near-cancellation in float32 (few fragments, cheap).
-    m = apples.world_to_local.astype(np.float64)
-    origin = -np.einsum("nij,nj->ni", m, apples.centres.astype(np.float64))
-    counts = np.diff(start)
-    t = _ellipsoid_hits(rays.x[pix].astype(np.float64), rays.y[pix].astype(np.float64),
-                        np.repeat(origin, counts, axis=0), np.repeat(m, counts, axis=0))
-    amodal: List[np.ndarray | None] = []
-    for i in range(len(apples)):
-        if not a_valid[i]:
-            amodal.append(None)
-            continue
-        u0, v0, u1, v1 = a_rects[i]
-        amodal.append(np.isfinite(t[start[i]:start[i + 1]]).reshape(v1 - v0 + 1, u1 - u0 + 1))
-    hit = np.isfinite(t)
-    frag_pix.append(pix[hit]), frag_t.append(t[hit]), frag_id.append(obj[hit])
+    near_apples = np.flatnonzero(~apples.background_row)
+    near_leaves = np.flatnonzero(~leaves.background_row)
+    near_caps = np.flatnonzero(~caps.background_row)
+    far_apples = np.flatnonzero(apples.background_row)
+    far_leaves = np.flatnonzero(leaves.background_row)
+    far_caps = np.flatnonzero(caps.background_row)
+    for stage in ("near", "far"):
+        if stage == "far" and cull_hidden:
+            # Cull next-row objects hidden behind the near row (summed-area table of open pixels).
+            open_sum = cv2.integral((depth.reshape(h, w) > _FAR_ROW_MIN_Z).astype(np.uint8))
+            r = apples.semi_axes[far_apples].max(1)[:, None]
+            far_apples = _unhidden(far_apples, apples.centres[far_apples] - r, apples.centres[far_apples] + r,
+                                   open_sum, intrinsics)
+            ext = (leaves.half_length[far_leaves] * 1.25)[:, None]  # the outline reaches 1.17 half lengths
+            far_leaves = _unhidden(far_leaves, leaves.centres[far_leaves] - ext, leaves.centres[far_leaves] + ext,
+                                   open_sum, intrinsics)
+            a, b, rad = caps.start[far_caps], caps.end[far_caps], caps.radius[far_caps, None]
+            far_caps = _unhidden(far_caps, np.minimum(a, b) - rad, np.maximum(a, b) + rad, open_sum, intrinsics)
+        sel_apples, sel_leaves, sel_caps = ((near_apples, near_leaves, near_caps) if stage == "near"
+                                            else (far_apples, far_leaves, far_caps))
+        pix, t, obj, rects, valid, start, t_all = _apple_fragments(apples, sel_apples, intrinsics, rays)
+        apple_passes.append((sel_apples, rects, valid, start, t_all))
+        stage_pieces = [(pix, t, obj)]
+        pix, t, obj, s, lw = _leaf_fragments(leaves, sel_leaves, intrinsics, rays, leaf_spans)
+        leaf_hits.append((pix, obj + leaf_base, s, lw))
+        stage_pieces.append((pix, t, obj + leaf_base))
+        pix, t, obj = _capsule_fragments(caps, sel_caps, intrinsics, rays)
+        stage_pieces.append((pix, t, obj + capsule_base))
+        for pix, t, _ in stage_pieces:
+            np.minimum.at(depth, pix, t)
+        pieces.extend(stage_pieces)
 
-    # Leaves: exact box of the planar ellipse that bounds the outline.
-    # The outline lies in the leaf's planar rectangle: its projected corners bound it tightly.
-    along = leaves.axis_length * leaves.half_length[:, None]
-    across = leaves.axis_width * leaves.half_width[:, None] * 1.05
-    corners = np.stack([leaves.centres + sa * along + sw * across for sa in (-1, 1) for sw in (-1, 1)], 1)
-    l_rects, l_valid = bounding_rects(corners.min(1), corners.max(1), intrinsics, corners=corners)
-    obj, pix, start = rect_fragments(l_rects, l_valid, w)
-    planes = leaf_planes(leaves.centres, leaves.axis_length, leaves.axis_width, leaves.half_length,
-                         leaves.half_width)
-    t, s, lw = intersect_leaves(rays.x[pix], rays.y[pix], planes, np.diff(start))
-    hit = np.isfinite(t)
-    leaf_pix, leaf_s, leaf_w = pix[hit], s[hit], lw[hit]
-    frag_pix.append(leaf_pix), frag_t.append(t[hit]), frag_id.append(obj[hit] + leaf_base)
-
-    # Capsules: box of the segment grown by the radius.
-    rad = caps.radius[:, None]
-    c_rects, c_valid = bounding_rects(np.minimum(caps.start, caps.end) - rad, np.maximum(caps.start, caps.end) + rad,
-                                      intrinsics)
-    obj, pix, start = rect_fragments(c_rects, c_valid, w)
-    consts = capsule_constants(caps.start, caps.end, caps.radius)
-    t = _capsule_hits(rays.x[pix], rays.y[pix], [np.repeat(row, np.diff(start)) for row in consts])
-    hit = np.isfinite(t)
-    frag_pix.append(pix[hit]), frag_t.append(t[hit]), frag_id.append(obj[hit] + capsule_base)
-
-    all_pix = np.concatenate(frag_pix)
-    all_t = np.concatenate(frag_t)
-    all_id = np.concatenate(frag_id).astype(np.int32)
-    np.minimum.at(depth, all_pix, all_t)
-    winner = all_t <= depth[all_pix]
-    ids[all_pix[winner]] = all_id[winner]
+    for pix, t, obj in pieces:
+        winner = t <= depth[pix]
+        ids[pix[winner]] = obj[winner]
     _background(scene, rays, hedge_visible, depth, ids)
 
+    rects_all = np.zeros((len(apples), 4), np.int64)
+    valid_all = np.zeros(len(apples), bool)
+    amodal: List[np.ndarray | None] = [None] * len(apples)
+    for sel, rects, valid, start, t_all in apple_passes:
+        rects_all[sel], valid_all[sel] = rects, valid
+        for k in np.flatnonzero(valid):
+            u0, v0, u1, v1 = rects[k]
+            amodal[sel[k]] = np.isfinite(t_all[start[k]:start[k + 1]]).reshape(v1 - v0 + 1, u1 - u0 + 1)
     leaf_local = np.zeros((h * w, 2), np.float32)
-    leaf_frag_id = frag_id[1]
-    on_top = ids[leaf_pix] == leaf_frag_id
-    leaf_local[leaf_pix[on_top], 0] = leaf_s[on_top]
-    leaf_local[leaf_pix[on_top], 1] = leaf_w[on_top]
-    return Geometry(depth.reshape(h, w), ids.reshape(h, w), leaf_base, capsule_base, a_rects, a_valid, amodal,
+    for pix, gid, s, lw in leaf_hits:
+        on_top = ids[pix] == gid
+        leaf_local[pix[on_top], 0] = s[on_top]
+        leaf_local[pix[on_top], 1] = lw[on_top]
+    return Geometry(depth.reshape(h, w), ids.reshape(h, w), leaf_base, capsule_base, rects_all, valid_all, amodal,
                     leaf_local.reshape(h, w, 2))

@@ -68,7 +68,7 @@ class SceneConfig:
     """
 
     apple_density: float = 45.0
-    leaf_density: float = 420.0
+    leaf_density: float = 500.0
     overlap_rate: float = 0.45
     max_cluster: int = 4
     ellipsoid: float = 0.08
@@ -94,8 +94,14 @@ class SceneConfig:
         if not 10.0 <= lo <= hi <= 200.0:
             raise ConfigError(f"synthetic scene knob diameter_mm must be 10 <= lo <= hi <= 200, got {self.diameter_mm}")
         lo, hi = self.row_distance
-        if not 0.3 <= lo <= hi <= 3.0:
-            raise ConfigError(f"synthetic scene knob row_distance must lie in [0.3, 3.0] m, got {self.row_distance}")
+        if not 0.3 <= lo <= hi <= 1.1:
+            raise ConfigError(f"synthetic scene knob row_distance must lie in [0.3, 1.1] m, got {self.row_distance}")
+        if self.next_row_distance is not None:
+            lo, hi = self.next_row_distance
+            # The renderer culls next-row objects hidden behind the near row assuming they lie beyond 1.5 m.
+            if not 2.0 <= lo <= hi <= 10.0:
+                raise ConfigError(f"synthetic scene knob next_row_distance must lie in [2, 10] m, got "
+                                  f"{self.next_row_distance}")
         for name, n in (("lighting_weights", 3), ("variety_weights", 4)):
             weights = np.asarray(getattr(self, name), float)
             if weights.shape != (n,) or (weights < 0).any() or weights.sum() <= 0:
@@ -363,8 +369,8 @@ def _sample_trees(
         trunk_z = plane_z + rng.uniform(0.05, 0.12)
         bottom = np.array([x, -cam_h, trunk_z])
         top_h = rng.uniform(2.6, 3.3)
-        # Trunk in 3 segments so culling rectangles stay tight.
-        pts = [bottom + np.array([lean[0] * f * top_h, f * top_h, lean[1] * f * top_h]) for f in (0, 0.33, 0.66, 1.0)]
+        # Trunk in 8 segments so culling rectangles stay tight.
+        pts = [bottom + np.array([lean[0] * f * top_h, f * top_h, lean[1] * f * top_h]) for f in np.linspace(0, 1, 9)]
         for a, b in zip(pts[:-1], pts[1:]):
             _add_capsule(row, a, b, trunk_r, BRANCH, bark)
         # Lateral branches trained along the wall.
@@ -391,10 +397,11 @@ def _sample_apples(
 ) -> Tuple[np.ndarray, np.ndarray]:
     """Apple centres and radii (world frame): clusters hanging from spurs, some free in the wall."""
     lo, hi = np.asarray(config.diameter_mm) / 2000.0
-    centres: List[np.ndarray] = []
-    radii: List[float] = []
+    centres = np.zeros((count, 3))
+    radii = np.zeros(count)
+    n = 0
     for _attempt in range(4 * count + 10):  # rejections may leave a dense scene a little short
-        if len(centres) >= count:
+        if n >= count:
             break
         r = rng.uniform(lo, hi)
         if len(spurs) and rng.random() < 0.8:
@@ -413,15 +420,16 @@ def _sample_apples(
             direction = _unit(np.array([rng.normal(0, 1.0), rng.normal(-0.3, 0.6), rng.normal(0.5, 0.7)]))
             cluster.append((base + direction * (base_r + r2) * rng.uniform(0.98, 1.03), r2))
         for c, rad in cluster:
-            if len(centres) >= count:
+            if n >= count:
                 break
-            if centres:
-                gap = np.linalg.norm(np.asarray(centres) - c, axis=1) - np.asarray(radii) - rad
+            if n:
+                offset = centres[:n] - c
+                gap = np.sqrt((offset * offset).sum(1)) - radii[:n] - rad
                 if gap.min() < -0.004:  # no fruit inside another
                     continue
-            centres.append(c)
-            radii.append(rad)
-    return np.asarray(centres, float).reshape(-1, 3), np.asarray(radii, float)
+            centres[n], radii[n] = c, rad
+            n += 1
+    return centres[:n], radii[:n]
 
 
 def _sample_leaves(
@@ -429,7 +437,7 @@ def _sample_leaves(
     size: float = 1.0,
 ) -> Dict[str, np.ndarray]:
     """Leaf centres and orientations (world frame): half around spurs, half spread through the wall."""
-    near_spur = rng.random(count) < (0.5 if len(spurs) else 0.0)
+    near_spur = rng.random(count) < (0.6 if len(spurs) else 0.0)
     centres = np.stack([rng.uniform(*x_range, count), rng.uniform(*y_range, count), rng.uniform(*z_range, count)], 1)
     if len(spurs):
         picked = spurs[rng.integers(len(spurs), size=count)] + rng.normal(0, [0.09, 0.07, 0.06], (count, 3))

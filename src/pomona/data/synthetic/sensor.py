@@ -31,6 +31,9 @@ class SensorModel:
         edge_dropout: probability of no depth at a depth discontinuity (per pixel on either side).
         edge_jump: relative depth step that counts as a discontinuity.
         random_dropout: probability of an isolated hole anywhere.
+        sunlight_dropout: for active time-of-flight and lidar cameras in sunshine, the probability of
+            no depth on the brightest pixels (ambient infrared swamps the signal; the Azure Kinect
+            orchard frame in ``shared/data`` keeps only ~25 % of its pixels). Stereo gains from sun.
         side_border: ``None`` = the camera preset's value; else the fraction of the width without
             depth on each side.
         misregistration_px: largest shift (pixels, each axis) of depth relative to colour; the
@@ -47,12 +50,13 @@ class SensorModel:
     edge_dropout: float = 0.35
     edge_jump: float = 0.04
     random_dropout: float = 0.003
+    sunlight_dropout: float = 0.8
     side_border: float | None = None
     misregistration_px: int = 0
     range_limits: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("dark_dropout", "specular_dropout", "edge_dropout", "random_dropout"):
+        for name in ("dark_dropout", "specular_dropout", "edge_dropout", "random_dropout", "sunlight_dropout"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ConfigError(f"sensor option {name} must be a probability in [0, 1], got {value!r}")
@@ -65,7 +69,8 @@ class SensorModel:
     def ideal(cls) -> "SensorModel":
         """Exact depth: no noise, no quantisation, no dropouts, no borders (range limits only)."""
         return cls(noise=False, quantize_m=0.0, dark_dropout=0.0, specular_dropout=0.0, edge_dropout=0.0,
-                   random_dropout=0.0, side_border=0.0, misregistration_px=0, range_limits=False)
+                   random_dropout=0.0, sunlight_dropout=0.0, side_border=0.0, misregistration_px=0,
+                   range_limits=False)
 
     def to_dict(self) -> Dict[str, Any]:
         return dataclasses.asdict(self)
@@ -86,7 +91,7 @@ def _discontinuities(z: np.ndarray, jump: float) -> np.ndarray:
 
 def apply_sensor(
     exact_depth: np.ndarray, luminance: np.ndarray, specular: np.ndarray, camera: CameraPreset,
-    model: SensorModel, rng: np.random.Generator,
+    model: SensorModel, rng: np.random.Generator, lighting: str = "overcast",
 ) -> np.ndarray:
     """Exact z -> the depth a device would report.
 
@@ -97,6 +102,7 @@ def apply_sensor(
         camera: range and noise figures.
         model: which effects to apply.
         rng: the scene's sensor generator.
+        lighting: the scene's lighting kind (``sun`` enables the sunlight dropout of ToF / lidar).
 
     Returns:
         ``float32[H, W]`` metres, 0 = no depth.
@@ -113,6 +119,11 @@ def apply_sensor(
         valid &= ~((specular > model.specular_level) & (uniform < model.specular_dropout))
     if model.edge_dropout > 0:
         valid &= ~(_discontinuities(z, model.edge_jump) & (uniform < model.edge_dropout))
+    if model.sunlight_dropout > 0 and lighting == "sun" and camera.kind in ("tof", "lidar"):
+        # An independent draw: bright sunlit surfaces lose depth in blotches, not salt and pepper.
+        blotch = _blotches(rng, h, w)
+        chance = np.clip((luminance - 0.25) * 2.5, 0, 1) * model.sunlight_dropout
+        valid &= ~(blotch < chance)
     if model.random_dropout > 0:
         valid &= uniform < 1.0 - model.random_dropout
     z = np.where(valid, z, 0.0).astype(np.float32)
@@ -132,6 +143,16 @@ def apply_sensor(
         dx, dy = (int(v) for v in rng.integers(-m, m + 1, 2))
         z = _shift(z, dx, dy)
     return z
+
+
+def _blotches(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """``float32[H, W]`` spatially correlated uniform-ish noise in 0..1 (blurred white noise, ranked)."""
+    import cv2
+
+    small = rng.random((max(h // 8, 2), max(w // 8, 2)), dtype=np.float32)
+    field = cv2.resize(cv2.GaussianBlur(small, (0, 0), 1.0), (w, h), interpolation=cv2.INTER_LINEAR)
+    lo, hi = float(field.min()), float(field.max())
+    return (field - lo) / max(hi - lo, 1e-6)
 
 
 def _shift(image: np.ndarray, dx: int, dy: int) -> np.ndarray:

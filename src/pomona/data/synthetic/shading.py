@@ -95,7 +95,7 @@ def hedge_visible(scene: Scene, rays: RayTable):
         x, height, _ = _world_coords(scene, points)
         ou, ov = hedge.texture_offset
         top = hedge.top_height + 0.9 * (sample_texture("coarse", x * 25 + ou, ov) - 0.5) \
-            + 0.25 * (sample_texture("fine", x * 60 + ou, ov + 7) - 0.5)
+            + 0.35 * (sample_texture("coarse", x * 90 + ou, ov + 7) - 0.5)
         gaps = sample_texture("coarse", x * 60 + ou, height * 60 + ov) > hedge.gap_threshold
         return (height < top) & (height > 0) & ~gaps
 
@@ -153,7 +153,7 @@ def _apple_material(scene: Scene, obj: np.ndarray, points: np.ndarray):
     cavity = (_smoothstep(0.9, 0.99, lat) + _smoothstep(-0.93, -0.99, lat))[:, None]
     albedo = albedo * (1 - 0.7 * cavity) + _rgb([0.08, 0.07, 0.02]) * 0.7 * cavity
     spec = np.full(len(obj), 0.35, np.float32)
-    return albedo.astype(np.float32), normal.astype(np.float32), spec, 45.0
+    return albedo.astype(np.float32), normal.astype(np.float32), spec, 32
 
 
 def _leaf_material(scene: Scene, obj: np.ndarray, local_sw: np.ndarray, view: np.ndarray):
@@ -172,7 +172,7 @@ def _leaf_material(scene: Scene, obj: np.ndarray, local_sw: np.ndarray, view: np
     # The underside of apple leaves is paler and greyer (hairy).
     albedo[back] = albedo[back] * 0.6 + _rgb([0.06, 0.09, 0.05]) * 0.8
     spec = np.where(back, 0.03, 0.16).astype(np.float32)
-    return albedo.astype(np.float32), normal.astype(np.float32), spec, 18.0
+    return albedo.astype(np.float32), normal.astype(np.float32), spec, 16
 
 
 def _capsule_material(scene: Scene, obj: np.ndarray, points: np.ndarray):
@@ -188,7 +188,7 @@ def _capsule_material(scene: Scene, obj: np.ndarray, points: np.ndarray):
     albedo = cp.shade[obj] * (0.6 + 0.8 * bark)[:, None]
     is_wire = cp.kind[obj] != BRANCH
     spec = np.where(is_wire, 0.5, 0.04).astype(np.float32)
-    return albedo.astype(np.float32), normal.astype(np.float32), spec, 30.0
+    return albedo.astype(np.float32), normal.astype(np.float32), spec, 32
 
 
 def _ground_material(scene: Scene, points: np.ndarray):
@@ -202,18 +202,25 @@ def _ground_material(scene: Scene, points: np.ndarray):
                           0, 1)[:, None]
     albedo = (grass * (1 - soil_amount) + soil * soil_amount) * (0.6 + 0.8 * grain)[:, None]
     normal = np.broadcast_to(scene.up, points.shape).copy()
-    return albedo.astype(np.float32), normal, np.zeros(len(points), np.float32), 1.0
+    return albedo.astype(np.float32), normal, np.zeros(len(points), np.float32), 1
 
 
-def _hedge_material(scene: Scene, points: np.ndarray, hedge: Hedge):
-    x, height, _ = _world_coords(scene, points)
+def _hedge_radiance(scene: Scene, points: np.ndarray, hedge: Hedge) -> np.ndarray:
+    """A foliage wall metres away: textured albedo under a light without normals (cheaper, looks the same)."""
+    x, height, z = _world_coords(scene, points)
     ou, ov = hedge.texture_offset
     leaves = sample_texture("fine", x * 150 + ou, height * 150 + ov)
     clumps = sample_texture("coarse", x * 30 + ou, height * 30 + ov)
     albedo = _rgb(hedge.shade) * (0.35 + 1.3 * clumps * (0.5 + leaves))[:, None]
-    normal = _normalize(-np.broadcast_to(scene.forward, points.shape)
-                        + 0.6 * (np.stack([leaves, clumps, leaves * 0], 1) - 0.4))
-    return albedo.astype(np.float32), normal.astype(np.float32), np.full(len(points), 0.05, np.float32), 10.0
+    light = scene.lighting
+    if light.kind == "night-flash":
+        irradiance = light.intensity * 0.45 / np.maximum(_dot(points, points), 0.04) + 0.004
+    elif light.kind == "sun":
+        dapple = sample_texture("coarse", x * 18 + z * 9, height * 18 + 50)
+        irradiance = light.intensity * (0.35 + 1.1 * _smoothstep(0.4, 0.52, dapple)) * (0.6 + 0.8 * leaves)
+    else:
+        irradiance = light.intensity * 0.75 * (0.7 + 0.6 * leaves)
+    return (albedo * irradiance[:, None]).astype(np.float32)
 
 
 def _sky(scene: Scene, dirs: np.ndarray) -> np.ndarray:
@@ -250,22 +257,35 @@ def _light(scene: Scene, points: np.ndarray, normal: np.ndarray, view: np.ndarra
         direction = np.broadcast_to(light.sun_direction, points.shape)
         x, height, z = _world_coords(scene, points)
         dapple = sample_texture("coarse", x * 18 + z * 9, height * 18 + 50)
-        shadow = np.where(canopy, 0.12 + 0.88 * _smoothstep(0.42, 0.58, dapple), 1.0)
+        shadow = np.where(canopy, 0.2 + 0.8 * _smoothstep(0.4, 0.52, dapple), 1.0)
         depth_in = np.clip(points[:, 2] - scene.row_distance + 0.1, 0, None)
         inner = np.where(canopy & (points[:, 2] < scene.row_distance + 0.6), np.clip(1 - 1.6 * depth_in, 0.25, 1), 1)
-        direct = light.intensity * 1.1 * np.clip(_dot(normal, direction), 0, 1) * shadow * inner
-        diffuse = direct + (0.2 + 0.1 * n_up) * inner
+        direct = light.intensity * 1.5 * np.clip(_dot(normal, direction), 0, 1) * shadow * inner
+        diffuse = direct + (0.3 + 0.12 * n_up) * inner
         spec_strength = light.intensity * shadow * inner
     else:  # overcast: the whole sky is the light; soft, from above
         direction = np.broadcast_to(up, points.shape)
         depth_in = np.clip(points[:, 2] - scene.row_distance + 0.1, 0, None)
         inner = np.where(canopy & (points[:, 2] < scene.row_distance + 0.6), np.clip(1 - 1.3 * depth_in, 0.3, 1), 1)
-        diffuse = light.intensity * (0.55 + 0.3 * n_up) * inner
+        diffuse = light.intensity * (0.65 + 0.3 * n_up) * inner
         spec_strength = 0.35 * light.intensity * inner
+    radiance = albedo * diffuse[:, None]
+    if not np.any(spec):
+        return radiance.astype(np.float32), np.zeros(len(points), np.float32)
     half = _normalize(direction + view)
-    spec_term = np.clip(_dot(normal, half), 0, 1) ** shininess * spec * spec_strength
-    radiance = albedo * diffuse[:, None] + spec_term[:, None] * np.array([1.0, 0.98, 0.95], np.float32)
+    spec_term = _power_of_two(np.clip(_dot(normal, half), 0, 1), shininess) * spec * spec_strength
+    radiance += spec_term[:, None] * _rgb([1.0, 0.98, 0.95])
     return radiance.astype(np.float32), spec_term.astype(np.float32)
+
+
+def _power_of_two(x: np.ndarray, exponent: int) -> np.ndarray:
+    """``x ** exponent`` for a power-of-two exponent by repeated squaring (much cheaper than pow)."""
+    if exponent < 1 or exponent & (exponent - 1):
+        raise ValueError(f"shininess must be a power of two, got {exponent}")
+    while exponent > 1:
+        x = x * x
+        exponent //= 2
+    return x
 
 
 def shade_scene(scene: Scene, geometry: Geometry, rays: RayTable) -> Dict[str, np.ndarray]:
@@ -308,7 +328,8 @@ def shade_scene(scene: Scene, geometry: Geometry, rays: RayTable) -> Dict[str, n
             albedo, normal, spec, shininess = _ground_material(scene, points)
             canopy[:] = False
         else:
-            albedo, normal, spec, shininess = _hedge_material(scene, points, scene.hedges[int(name[5:])])
+            radiance[idx] = _hedge_radiance(scene, points, scene.hedges[int(name[5:])])
+            continue
         radiance[idx], specular[idx] = _light(scene, points, normal, view, albedo, spec, shininess, canopy)
     sky = np.flatnonzero(ids == SKY)
     if len(sky):

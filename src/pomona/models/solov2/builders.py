@@ -21,6 +21,7 @@ __all__ = [
     "solov2_effv2s_att_kernel",
     "solov2_r18_lite",
     "solov2_mbv3_att",
+    "solov2_tiny",
 ]
 
 # CPU variants: narrower heads, fewer stacked convs, a smaller input.
@@ -82,3 +83,11 @@ def solov2_mbv3_att(*, num_classes: int = 1, weights_path=None, **kwargs) -> SOL
     kwargs.setdefault("attention", "both")
     return _build("mobilenet_v3_large", num_classes=num_classes, weights_path=weights_path, defaults=_LITE,
                   **kwargs)
+
+
+@register_model("solov2_tiny")
+def solov2_tiny(*, num_classes: int = 1, weights_path=None, **kwargs) -> SOLOv2:
+    """For tests and smoke runs only: a ~0.2M-param SOLOv2 (tiny trunk, 32 channels, grids 12..4, 128 px)."""
+    defaults = dict(fpn_channels=32, mask_feat_channels=32, mask_out_channels=32, head_channels=32, head_convs=2,
+                    num_groups=8, num_grids=(12, 10, 8, 6, 4), mask_attention_kernel=15, min_size=128, max_size=128)
+    return _build("tiny_convnet", num_classes=num_classes, weights_path=weights_path, defaults=defaults, **kwargs)
