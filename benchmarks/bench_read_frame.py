@@ -48,19 +48,21 @@ def _write_pair(folder: Path) -> str:
     return origin
 
 
-def _median_seconds(fn, repeats: int) -> float:
-    fn()  # warm-up (page cache, lazy imports)
-    times = []
+def _alternating_medians(first, second, repeats: int):
+    """Median seconds of ``first`` and ``second``, timed alternately so machine load hits both alike."""
+    first(), second()  # warm-up (page cache, lazy imports)
+    times_first, times_second = [], []
     for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+        for fn, times in ((first, times_first), (second, times_second)):
+            start = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - start)
+    return statistics.median(times_first), statistics.median(times_second)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=15)
+    parser.add_argument("--repeats", type=int, default=31)
     args = parser.parse_args()
     cv2.setNumThreads(2)
     with tempfile.TemporaryDirectory() as tmp:
@@ -74,13 +76,8 @@ def main() -> None:
         def pomona():
             return load_frame(color, depth)
 
-        # interleave the two so drifting machine load affects both alike
-        t_plain, t_pomona = [], []
-        for _ in range(3):
-            t_plain.append(_median_seconds(plain, args.repeats))
-            t_pomona.append(_median_seconds(pomona, args.repeats))
-        plain_s, pomona_s = statistics.median(t_plain), statistics.median(t_pomona)
-    print(f"pair: 1920x1080 colour PNG + 16-bit depth PNG ({origin}), median of 3 x {args.repeats} repeats")
+        plain_s, pomona_s = _alternating_medians(plain, pomona, args.repeats)
+    print(f"pair: 1920x1080 colour PNG + 16-bit depth PNG ({origin}), median of {args.repeats} alternating repeats")
     print(f"cv2.imread x2          : {plain_s * 1000:8.1f} ms")
     print(f"load_frame -> RGBDFrame: {pomona_s * 1000:8.1f} ms")
     print(f"ratio load_frame / cv2.imread: {pomona_s / plain_s:.2f}")

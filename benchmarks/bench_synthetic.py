@@ -5,7 +5,9 @@ its 16-bit depth PNG (what a data loader does for a written data set). Reported:
 median CPU time of the process per frame (CPU time is steadier on a shared machine), fps, and the
 ratio generator / peer.
 
-    python benchmarks/bench_synthetic.py [--sizes 640x480 1920x1080] [--frames 6] [--camera realsense-d435]
+    python benchmarks/bench_synthetic.py [--cases realsense-d435:640x480 kinect-v2:1920x1080] [--frames 6]
+
+Each case is CAMERA:WxH (a preset at that size; 1920x1080 is the Kinect V2's native colour size).
 """
 
 from __future__ import annotations
@@ -71,9 +73,9 @@ def bench_size(camera: str, size: str, frames: int, tmp: Path) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sizes", nargs="+", default=["640x480", "1920x1080"])
+    parser.add_argument("--cases", nargs="+", default=["realsense-d435:640x480", "kinect-v2:1920x1080"],
+                        metavar="CAMERA:WxH")
     parser.add_argument("--frames", type=int, default=6)
-    parser.add_argument("--camera", default="realsense-d435")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
 
@@ -83,8 +85,9 @@ def main() -> None:
     cv2.setNumThreads(1)
     results = []
     with tempfile.TemporaryDirectory() as tmp:
-        for size in args.sizes:
-            results.append(bench_size(args.camera, size, args.frames, Path(tmp)))
+        for case in args.cases:
+            camera, _, size = case.rpartition(":")
+            results.append(bench_size(camera or "realsense-d435", size, args.frames, Path(tmp)))
     if args.json:
         print(json.dumps(results, indent=2))
         return

@@ -8,6 +8,7 @@ import types
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from pomona.camera import DISTORTION_MODELS, Intrinsics
 from pomona.errors import CameraError, PomonaError
@@ -120,6 +121,19 @@ def test_deproject_gives_nan_where_the_polynomial_cannot_be_inverted():
     assert np.isnan(xyz[1, 0])
 
 
+@settings(max_examples=50, deadline=None)
+@given(
+    model=st.sampled_from(["brown_conrady", "inverse_brown_conrady", "modified_brown_conrady"]),
+    coeffs=st.tuples(*[st.floats(-0.15, 0.15)] * 2, *[st.floats(-0.01, 0.01)] * 2, st.floats(-0.05, 0.05)),
+    u=st.floats(0, 639),
+    v=st.floats(0, 479),
+)
+def test_round_trip_property_for_moderate_lenses(model, coeffs, u, v):
+    cam = camera(model, coeffs)
+    xyz = cam.deproject(u, v, 1.7)
+    np.testing.assert_allclose(cam.project(xyz), [u, v], atol=1e-6)
+
+
 # ---------------------------------------------------------------- scaled
 def test_scaled_keeps_the_field_of_view_and_pixel_centres():
     cam = camera("brown_conrady")
@@ -204,6 +218,20 @@ def test_load_recognises_every_json_form(tmp_path):
     (tmp_path / "o3d.json").write_text(json.dumps({"width": 640, "height": 480,
                                                    "intrinsic_matrix": [600, 0, 0, 0, 601, 0, 320.5, 240.5, 1]}))
     assert Intrinsics.load(tmp_path / "o3d.json") == Intrinsics(640, 480, 600, 601, 320.5, 240.5)
+
+
+def test_load_ros_calibration_yaml(tmp_path):
+    (tmp_path / "ost.yaml").write_text(
+        "image_width: 640\nimage_height: 480\ncamera_name: head_camera\n"
+        "camera_matrix:\n  rows: 3\n  cols: 3\n  data: [600.0, 0.0, 320.5, 0.0, 601.0, 240.5, 0.0, 0.0, 1.0]\n"
+        "distortion_model: plumb_bob\n"
+        f"distortion_coefficients:\n  rows: 1\n  cols: 5\n  data: {list(COEFFS)}\n"
+    )
+    expected = Intrinsics(640, 480, 600, 601, 320.5, 240.5, "brown_conrady", COEFFS)
+    assert Intrinsics.load(tmp_path / "ost.yaml") == expected
+    (tmp_path / "bad.yaml").write_text("camera_matrix: [unclosed\n")
+    with pytest.raises(CameraError, match="bad.yaml: malformed YAML"):
+        Intrinsics.load(tmp_path / "bad.yaml")
 
 
 def test_save_load_round_trip(tmp_path):

@@ -16,7 +16,7 @@ from pomona.errors import CheckpointError, ModelError
 from pomona.models import efficientnet_lite as el
 from pomona.models.backbones import IMAGENET_MEAN, IMAGENET_STD, build_backbone, list_backbones
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)
 
 HAS_REFERENCE = importlib.util.find_spec("efficientnet_lite_pytorch") is not None
 NAMES = list(el.LITE_VARIANTS)

@@ -126,6 +126,20 @@ def test_float_tiff_and_exr_depth_in_metres(tmp_path):
     np.testing.assert_array_equal(out, metres)
     write_exr(tmp_path / "d.exr", metres)
     np.testing.assert_array_equal(read_depth(tmp_path / "d.exr"), metres)
+    openexr = pytest.importorskip("OpenEXR", reason="multi-channel EXR is written with the openexr package")
+    grey = np.repeat(metres[:, :, None], 3, axis=2)
+    grey[3, 3] = np.nan  # no reading, in every channel
+    header = {"compression": openexr.ZIP_COMPRESSION, "type": openexr.scanlineimage}
+    with openexr.File(header, {"RGB": grey}) as f:
+        f.write(str(tmp_path / "grey.exr"))
+    expected = metres.copy()
+    expected[3, 3] = 0
+    np.testing.assert_array_equal(read_depth(tmp_path / "grey.exr"), expected)
+    grey[..., 1] += 0.5
+    with openexr.File(header, {"RGB": grey}) as f:
+        f.write(str(tmp_path / "colour.exr"))
+    with pytest.raises(DepthError, match="colour.exr: depth must be a single-channel image"):
+        read_depth(tmp_path / "colour.exr")
 
 
 def write_exr(path, array):

@@ -279,14 +279,16 @@ class Intrinsics:
     def from_mapping(cls, data: Mapping[str, Any], source: Any = None) -> "Intrinsics":
         """Recognise which of the supported dict forms ``data`` is and build from it.
 
-        Our own (``fx, fy, cx, cy``), RealSense (``ppx, ppy``), ROS CameraInfo (``K``/``k``) and
-        Open3D (``intrinsic_matrix``). A dict with a single nested object under ``intrinsics``
-        is unwrapped.
+        Our own (``fx, fy, cx, cy``), RealSense (``ppx, ppy``), ROS CameraInfo (``K``/``k``), ROS
+        camera_calibration YAML (``camera_matrix``) and Open3D (``intrinsic_matrix``). A dict with a
+        single nested object under ``intrinsics`` is unwrapped.
         """
         if not isinstance(data, Mapping):
             raise CameraError("intrinsics must be a JSON object", source)
         if "intrinsic_matrix" in data:
             return cls.from_open3d(data, source)
+        if "camera_matrix" in data:  # ROS camera_calibration's YAML (ost.yaml)
+            return cls.from_camera_info(_calibration_yaml_to_camera_info(data, source), source)
         if ("K" in data or "k" in data) and "fx" not in data:
             return cls.from_camera_info(data, source)
         if "ppx" in data:
@@ -308,7 +310,10 @@ class Intrinsics:
 
     @classmethod
     def from_any_json(cls, path: "os.PathLike[str] | str") -> "Intrinsics":
-        """Read a JSON file in any form :meth:`from_mapping` recognises."""
+        """Read a JSON (or, by its ``.yaml``/``.yml`` suffix, YAML) file in any form :meth:`from_mapping`
+        recognises."""
+        if str(path).lower().endswith((".yaml", ".yml")):
+            return cls.from_mapping(_read_yaml(path), source=path)
         try:
             with open(path, "r", encoding="utf-8") as fh:
                 data = json.load(fh)
@@ -326,7 +331,8 @@ class Intrinsics:
 
     @classmethod
     def load(cls, path: "os.PathLike[str] | str") -> "Intrinsics":
-        """Read intrinsics JSON: pomona's own form, or a RealSense, ROS CameraInfo or Open3D dict."""
+        """Read intrinsics JSON: pomona's own form, or a RealSense, ROS CameraInfo or Open3D dict
+        (or a ROS camera_calibration ``.yaml``)."""
         return cls.from_any_json(path)
 
 
@@ -443,6 +449,40 @@ def _realsense_model_name(model: Any, source: Any) -> str:
     if ours is None:
         raise CameraError(f"the RealSense distortion model {key!r} (fisheye) is not supported", source)
     return ours
+
+
+def _read_yaml(path: Any) -> Any:
+    import yaml
+
+    try:
+        with open(path, "r", encoding="utf-8") as fh:
+            return yaml.safe_load(fh)
+    except FileNotFoundError:
+        raise CameraError("intrinsics file not found", path) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CameraError(f"cannot read intrinsics ({exc})", path) from None
+    except yaml.YAMLError as exc:
+        raise CameraError(f"malformed YAML ({str(exc).splitlines()[0]})", path) from None
+
+
+def _calibration_yaml_to_camera_info(data: Mapping[str, Any], source: Any) -> dict:
+    """ROS camera_calibration YAML (``image_width``, ``camera_matrix: {data}``, ...) -> CameraInfo dict."""
+
+    def matrix(key: str, required: bool = True) -> Any:
+        value = data.get(key)
+        if isinstance(value, Mapping):
+            value = value.get("data")
+        if value is None and required:
+            raise CameraError(f"calibration YAML lacks {key}.data", source)
+        return value
+
+    return {
+        "width": data.get("image_width", data.get("width")),
+        "height": data.get("image_height", data.get("height")),
+        "K": matrix("camera_matrix"),
+        "D": matrix("distortion_coefficients", required=False) or [],
+        "distortion_model": data.get("distortion_model", "plumb_bob"),
+    }
 
 
 def _field(obj: Any, *names: str, source: Any = None, required: bool = True) -> Any:

@@ -170,7 +170,8 @@ def foreground_dataset(
         # never write outside the output folder: absolute or '..' names keep only their base name
         file_name = _safe_relative(sample.file_name) or PurePath(str(sample.file_name)).name
         file_name = str(PurePath(file_name).with_suffix(".png"))
-        depth_file = _safe_relative(meta.get("depth_file")) or str(PurePath(file_name).with_suffix("")) + "_depth_mm.png"
+        depth_file = _safe_relative(meta.get("depth_file"))
+        depth_file = depth_file or str(PurePath(file_name).with_suffix("")) + "_depth_mm.png"
         if output_dir is not None:
             _refuse_overwrite(Path(output_dir), (file_name, depth_file), meta)
         for key in ("depth_path", "depth_scale", "depth_unit"):

@@ -1,4 +1,8 @@
-"""RGBDFrame: one registered colour + depth image with the intrinsics of the colour camera."""
+"""RGBDFrame: one registered colour + depth image with the intrinsics of the colour camera.
+
+The readers (``read_color``, ``read_depth``, ``load_frame``, ``read_frame_folder``) live in
+:mod:`pomona.data.io` and are re-exported here.
+"""
 
 from __future__ import annotations
 

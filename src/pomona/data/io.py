@@ -368,7 +368,8 @@ def read_depth(path: PathLike, *, scale: Optional[float] = None, unit: Optional[
     if raw.dtype.kind not in "uif":
         raise DepthError(f"unsupported depth dtype {raw.dtype}", path)
     metres_per_unit, declared = _metres_per_unit(scale, unit, raw.dtype.kind == "f", path)
-    depth = _to_metres(raw, metres_per_unit)
+    with np.errstate(over="ignore", invalid="ignore"):  # overflowing values become inf, then 0 below
+        depth = _to_metres(raw, metres_per_unit)
     if raw.dtype.kind in "if":
         # NaN / inf / negative mean "no reading" in every tool we know; 0 is ours.
         depth[~np.isfinite(depth) | (depth < 0)] = 0.0

@@ -25,34 +25,85 @@ different operation (channel-pooled 3x3 conv, no strips).
 
 from __future__ import annotations
 
+import torch
 import torch.nn as nn
 from torch import Tensor
 
 from pomona.errors import ModelError
 
-__all__ = ["StripSpatialAttention", "AttBlock", "ConvGNReLU", "conv_block"]
+__all__ = ["StripSpatialAttention", "StripConv", "AttBlock", "ConvGNReLU", "conv_block"]
+
+
+def _band_matrix(weight: Tensor, length: int) -> Tensor:
+    """Dense ``[O, L, C, L]`` matrix of a zero-padded 1-D conv with ``weight [O, C, K]`` on length L.
+
+    ``M[o, i, c, j] = weight[o, c, j - i + K // 2]`` where that tap exists, else 0. The index
+    pattern depends only on the (static) length, so a traced graph holds it as a constant.
+    """
+    out_ch, in_ch, k = weight.shape
+    offsets = torch.arange(length, device=weight.device)
+    taps = offsets[None, :] - offsets[:, None] + k // 2  # [L_out, L_in]
+    valid = (taps >= 0) & (taps < k)
+    band = weight[:, :, taps.clamp(0, k - 1)] * valid.to(weight.dtype)  # [O, C, L_out, L_in]
+    return band.permute(0, 2, 1, 3)
+
+
+class StripConv(nn.Module):
+    """A ``K x 1`` (``axis="vertical"``) or ``1 x K`` conv with zero padding ``K // 2``, as a matmul.
+
+    Equal to ``nn.Conv2d(C, O, (K, 1), padding=(K // 2, 0))`` (resp. ``1 x K``) but computed as one
+    dense band matrix per axis: an ``[O L, C L]`` matrix times the features, i.e. exactly the
+    paper's ``H^2 W`` (resp. ``H W^2``) cost per channel pair. It also avoids oneDNN's
+    convolution, which corrupts memory on this machine for single-channel maps with kernels
+    taller than the map (torch 2.14.1 CPU; reproduced with a bare ``nn.Conv2d``).
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, axis: str):
+        super().__init__()
+        if axis not in ("vertical", "horizontal"):
+            raise ModelError(f"strip conv axis must be 'vertical' or 'horizontal', got {axis!r}")
+        self.axis = axis
+        self.kernel_size = kernel_size
+        self.weight = nn.Parameter(torch.empty(out_channels, in_channels, kernel_size))
+        self.bias = nn.Parameter(torch.zeros(out_channels))
+        # Same default init as nn.Conv2d with this fan-in.
+        nn.init.kaiming_uniform_(self.weight, a=5**0.5)
+        bound = 1 / (in_channels * kernel_size) ** 0.5
+        nn.init.uniform_(self.bias, -bound, bound)
+
+    def forward(self, x: Tensor) -> Tensor:
+        batch, channels, height, width = x.shape
+        out_ch = self.weight.shape[0]
+        if self.axis == "vertical":
+            band = _band_matrix(self.weight, int(height)).reshape(out_ch * height, channels * height)
+            y = band @ x.reshape(batch, channels * height, width)  # [B, O H, W]
+            y = y.reshape(batch, out_ch, height, width)
+        else:
+            band = _band_matrix(self.weight, int(width)).reshape(out_ch * width, channels * width)
+            rows = x.permute(0, 2, 1, 3).reshape(batch, height, channels * width)
+            y = (rows @ band.t()).reshape(batch, height, out_ch, width).permute(0, 2, 1, 3)
+        return y + self.bias[None, :, None, None]
 
 
 class StripSpatialAttention(nn.Module):
-    """``x * sigmoid(conv_1xK(conv_Kx1(conv_1x1(x))))`` — the paper's lightweight spatial attention.
+    """``x * sigmoid(strip_1xK(strip_Kx1(conv_1x1(x))))`` — the paper's lightweight spatial attention.
 
     Args:
         channels: channels C of the features to gate.
         kernel_size: K of the ``K x 1`` and ``1 x K`` strip convs (odd; zero padding ``K // 2``).
-        mid_channels: channels of the squeezed map the strips run on (1 = the paper's stated cost).
+        mid_channels: channels m of the squeezed map the strips run on (1 = the paper's stated cost).
 
-    Shape: ``[B, C, H, W] -> [B, C, H, W]``. Cost: ``H W (C m + K m^2 + K m)`` multiply-adds.
+    Shape: ``[B, C, H, W] -> [B, C, H, W]``. Params: ``C m + m + K m^2 + m + K m + 1``.
     """
 
     def __init__(self, channels: int, kernel_size: int = 31, mid_channels: int = 1):
         super().__init__()
         if kernel_size < 1 or kernel_size % 2 == 0:
             raise ModelError(f"attention kernel_size must be a positive odd number, got {kernel_size}")
-        pad = kernel_size // 2
         self.kernel_size = kernel_size
         self.squeeze = nn.Conv2d(channels, mid_channels, 1)
-        self.vertical = nn.Conv2d(mid_channels, mid_channels, (kernel_size, 1), padding=(pad, 0))
-        self.horizontal = nn.Conv2d(mid_channels, 1, (1, kernel_size), padding=(0, pad))
+        self.vertical = StripConv(mid_channels, mid_channels, kernel_size, "vertical")
+        self.horizontal = StripConv(mid_channels, 1, kernel_size, "horizontal")
 
     def attention_map(self, x: Tensor) -> Tensor:
         """The spatial attention map ``[B, 1, H, W]`` in 0..1."""

@@ -378,13 +378,11 @@ def quad_fragments(quads: np.ndarray, rects: np.ndarray, valid: np.ndarray, widt
     counts = np.where(has, np.maximum(u1 - u0 + 1, 0), 0)
     pair_start = np.concatenate([[0], np.cumsum(counts)])
     total = int(pair_start[-1])
-    pair = np.repeat(np.arange(n_pairs, dtype=np.int32), counts)
     local = np.arange(total, dtype=np.int32) - np.repeat(pair_start[:-1].astype(np.int32), counts)
     pix = np.repeat((row * width + u0).astype(np.int32), counts) + local
     per_obj = np.bincount(pair_obj, weights=counts, minlength=len(rects)).astype(np.int64)
     start = np.concatenate([[0], np.cumsum(per_obj)])
     obj = np.repeat(np.arange(len(rects), dtype=np.int32), per_obj)
-    del pair
     return obj, pix, start
 
 

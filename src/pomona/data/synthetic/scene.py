@@ -531,7 +531,7 @@ def sample_scene(rng: np.random.Generator, intrinsics: Intrinsics, config: Scene
     leaves = _sample_leaves(rng, n_leaves, spurs, x_range, y_range, (row_z - 0.16, row_z + 0.32), toward_camera=0.5)
     leaf_base = np.array([0.035, 0.085, 0.02]) * rng.uniform(0.8, 1.2, 3)
     leaf_shade = _leaf_shades(rng, n_leaves, leaf_base)
-    n_near_apples, n_near_leaves, n_near_caps = len(a_centres), n_leaves, len(near.caps_start)
+    n_near_apples = len(a_centres)
 
     hedges: List[Hedge] = []
     far = _Row()
@@ -576,6 +576,7 @@ def sample_scene(rng: np.random.Generator, intrinsics: Intrinsics, config: Scene
         texture_offset=rng.uniform(0, 512, (len(shades), 2)).astype(np.float32),
         background_row=np.arange(len(shades)) >= int(keep.sum()),
     )
+    _add_stalks(rng, near, apples, len(a_centres), rot)
     capsules = _make_capsules(rng, near, far, rot)
     params = {
         "camera_height_m": round(float(cam_h), 4),
@@ -588,7 +589,6 @@ def sample_scene(rng: np.random.Generator, intrinsics: Intrinsics, config: Scene
         "num_leaves": int(keep.sum()) + n_far_leaves,
         "num_capsules": int(len(capsules)),
     }
-    del n_near_leaves, n_near_caps
     return Scene(apples, leaf_objs, capsules, hedges, rot.astype(np.float32), float(cam_h), lighting, float(row_z),
                  params)
 
@@ -628,6 +628,21 @@ def _make_apples(
         texture_offset=rng.uniform(0, 512, (n, 2)).astype(np.float32),
         background_row=np.arange(n) >= n_near,
     )
+
+
+def _add_stalks(rng: np.random.Generator, row: _Row, apples: Apples, count: int, rot: np.ndarray) -> None:
+    """A short stalk from the cavity of each of the first ``count`` apples (woody: counts as branch)."""
+    for i in range(count):
+        axis = apples.rotations[i][:, 2].astype(float)  # stalk-calyx axis, camera frame
+        centre = apples.centres[i].astype(float)
+        semi = float(apples.semi_axes[i, 2])
+        up = rot[:, 1]
+        bend = _unit(axis + 0.6 * up + rng.normal(0, 0.25, 3))
+        start = centre + axis * semi * 0.8  # starts inside the fruit: no gap at the cavity
+        end = centre + axis * semi + bend * rng.uniform(0.012, 0.028)
+        # Stored in the world frame like every other capsule of the row.
+        _add_capsule(row, start @ rot, end @ rot, rng.uniform(0.0012, 0.0018), BRANCH,
+                     (0.09, 0.075, 0.03) * rng.uniform(0.8, 1.2, 3))
 
 
 def _make_capsules(rng: np.random.Generator, near: _Row, far: _Row, rot: np.ndarray) -> Capsules:

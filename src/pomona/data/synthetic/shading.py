@@ -152,8 +152,8 @@ def _apple_material(scene: Scene, obj: np.ndarray, points: np.ndarray):
     # Stalk cavity and calyx are darker and browner.
     cavity = (_smoothstep(0.9, 0.99, lat) + _smoothstep(-0.93, -0.99, lat))[:, None]
     albedo = albedo * (1 - 0.7 * cavity) + _rgb([0.08, 0.07, 0.02]) * 0.7 * cavity
-    spec = np.full(len(obj), 0.35, np.float32)
-    return albedo.astype(np.float32), normal.astype(np.float32), spec, 32
+    spec = np.full(len(obj), 0.6, np.float32)  # waxy skin: a clear, small highlight
+    return albedo.astype(np.float32), normal.astype(np.float32), spec, 64
 
 
 def _leaf_material(scene: Scene, obj: np.ndarray, local_sw: np.ndarray, view: np.ndarray):
@@ -299,7 +299,7 @@ def shade_scene(scene: Scene, geometry: Geometry, rays: RayTable) -> Dict[str, n
     depth = geometry.depth.ravel()
     radiance = np.zeros((h * w, 3), np.float32)
     specular = np.zeros(h * w, np.float32)
-    n_apples, leaf_base, cap_base = len(scene.apples), geometry.leaf_base, geometry.capsule_base
+    leaf_base, cap_base = geometry.leaf_base, geometry.capsule_base
 
     groups = {
         "apple": np.flatnonzero((ids >= 0) & (ids < leaf_base)),
@@ -335,7 +335,6 @@ def shade_scene(scene: Scene, geometry: Geometry, rays: RayTable) -> Dict[str, n
     if len(sky):
         dirs = np.stack([rays.x[sky], rays.y[sky], np.ones(len(sky), np.float32)], 1)
         radiance[sky] = _sky(scene, dirs)
-    del n_apples
     return {"radiance": radiance.reshape(h, w, 3), "specular": specular.reshape(h, w)}
 
 
