@@ -23,6 +23,9 @@ from pomona.data.synthetic import (
 from pomona.errors import CameraError, ConfigError
 from pomona.ops.masks import rle_to_mask
 
+# pycocotools' annToMask trips numpy 2's copy-keyword deprecation; not ours to fix.
+pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
+
 SIZE = (320, 240)
 NUM = 8
 

@@ -16,6 +16,9 @@ of the attention convs, nor where exactly the gate sits):
   200 x 334 at 800 x 1333), whose size changes with the input; there a fixed, configurable K is
   used (default 31: ~124 input pixels at 1/4 scale, two to three apple diameters, and the whole
   column at 1/32). Both K are builder arguments, so whole-axis K can be chosen for a fixed size.
+* **Computation.** The strip convs are computed as dense band matrices (:class:`StripConv`), a
+  matmul per axis with exactly the ``H^2 W`` / ``H W^2`` cost; numerically equal to ``nn.Conv2d``
+  with a ``K x 1`` / ``1 x K`` kernel (tested), and safe where oneDNN's conv is not.
 * **Gate.** Att-Block = conv (regular or depthwise separable) -> GroupNorm -> ReLU -> attention;
   the gate multiplies the block's output, so the block replaces a plain conv one to one.
 

@@ -302,11 +302,14 @@ def mobilenet_v3_large(*, weights_path=None, norm_eval: bool = True) -> StagedBa
 
 @register_backbone("tiny_convnet")
 def tiny_convnet(*, weights_path=None, norm_eval: bool = False, widths: Sequence[int] = (16, 32, 48, 64, 96)) -> StagedBackbone:
-    """A five-conv stride-2 trunk (~0.1M params) for tests and smoke runs, not for accuracy."""
+    """Five stages of (stride-2 3x3 conv, 3x3 conv), ~0.3M params, for tests and smoke runs only."""
     layers: List[nn.Module] = []
     in_ch = 3
     for width in widths:
-        layers.append(nn.Sequential(nn.Conv2d(in_ch, width, 3, 2, 1, bias=False), nn.BatchNorm2d(width), nn.ReLU(inplace=True)))
+        layers.append(nn.Sequential(
+            nn.Conv2d(in_ch, width, 3, 2, 1, bias=False), nn.BatchNorm2d(width), nn.ReLU(inplace=True),
+            nn.Conv2d(width, width, 3, 1, 1, bias=False), nn.BatchNorm2d(width), nn.ReLU(inplace=True),
+        ))
         in_ch = width
     trunk = nn.Sequential(*layers)
     _load_into(trunk, weights_path, "tiny_convnet", ignore_prefixes=())

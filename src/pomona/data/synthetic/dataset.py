@@ -25,7 +25,6 @@ from pomona.data.synthetic.sensor import SensorModel, apply_sensor
 from pomona.data.synthetic.shading import hedge_visible, shade_scene, to_srgb8
 from pomona.data.synthetic.truth import apple_truths
 from pomona.errors import ConfigError, DataError
-from pomona.ops.masks import masks_to_boxes
 
 __all__ = ["SyntheticConfig", "SyntheticOrchard", "generate_scene", "SyntheticDataset", "write_synthetic",
            "CATEGORIES"]
@@ -108,8 +107,8 @@ class SyntheticOrchard:
         luminance = (image.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)) / 255.0
         depth = apply_sensor(geometry.depth, luminance, shaded["specular"], self.camera, self.config.sensor, sensor_rng,
                              scene.lighting.kind)
-        masks, attributes = apple_truths(scene, geometry, self.intrinsics)
-        instances = Instances(masks_to_boxes(masks), np.zeros(len(masks), np.int64), masks, attributes)
+        masks, boxes, attributes = apple_truths(scene, geometry, self.intrinsics)
+        instances = Instances(boxes, np.zeros(len(masks), np.int64), masks, attributes)
         name = f"{index:06d}"
         meta = {
             "synthetic": True,

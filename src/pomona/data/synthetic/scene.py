@@ -355,7 +355,7 @@ def _sample_trees(
         y = height - cam_h
         if not y_range[0] - 0.2 < y < y_range[1] + 0.2:
             continue
-        z = plane_z + rng.uniform(0.04, 0.12)
+        z = plane_z + rng.uniform(-0.06, 0.08)  # wires run through the fruit zone: some fruit hide behind
         sag = rng.uniform(0.0, 0.02)
         xs = np.arange(x_range[0] - 0.3, x_range[1] + 0.3, 0.4)
         for x0 in xs:

@@ -6,6 +6,7 @@ visible mask, independently of :mod:`pomona.localize` (which applies it to predi
 
 from __future__ import annotations
 
+import contextlib
 from typing import Any, Dict, List, Tuple
 
 import cv2
@@ -64,6 +65,25 @@ def paper_pickable(mask: np.ndarray, iou_threshold: float = 0.5, offset: Tuple[i
     }
 
 
+@contextlib.contextmanager
+def _sparse_allocation():
+    """Allocate without numpy's transparent-hugepage advice while inside.
+
+    The full-size masks are zero except in each apple's rectangle; with huge pages every touched
+    2 MiB page is zeroed in full (about 10x slower at 1920x1080). Uses a private numpy switch when
+    it exists and does nothing otherwise.
+    """
+    setter = getattr(getattr(np, "_core", np).multiarray, "_set_madvise_hugepage", None)
+    if setter is None:
+        yield
+        return
+    previous = setter(False)
+    try:
+        yield
+    finally:
+        setter(previous)
+
+
 def _occluder_name(scene: Scene, geometry: Geometry, object_id: np.ndarray) -> np.ndarray:
     """Object ids -> index into :data:`OCCLUDER_TYPES` (-1 for none of them)."""
     out = np.full(object_id.shape, -1, np.int64)
@@ -93,12 +113,16 @@ def _picking_point(scene: Scene, index: int, intrinsics: Intrinsics) -> Tuple[np
     return direction * float(t), intrinsics.project(centre)
 
 
-def apple_truths(scene: Scene, geometry: Geometry, intrinsics: Intrinsics) -> Tuple[np.ndarray, List[Dict[str, Any]]]:
+def apple_truths(scene: Scene, geometry: Geometry, intrinsics: Intrinsics
+                 ) -> Tuple[np.ndarray, np.ndarray, List[Dict[str, Any]]]:
     """Truth of every apple with at least one visible pixel.
 
     Returns:
-        ``bool[N, H, W]`` visible masks and one JSON-able attribute dict per apple (plus the
-        amodal mask as ``bool[H, W]`` under ``amodal_mask``).
+        ``bool[N, H, W]`` visible masks, ``float32[N, 4]`` their tight ``x1 y1 x2 y2`` boxes (pixel
+        edges, as :func:`pomona.ops.masks.masks_to_boxes`) and one JSON-able attribute dict per apple
+        (plus the amodal mask as ``bool[H, W]`` under ``amodal_mask``). Full-size masks are
+        allocated zeroed and written only inside each apple's rectangle, so their cost follows the
+        fruit, not the image size.
     """
     h, w = geometry.depth.shape
     ap = scene.apples
@@ -109,8 +133,10 @@ def apple_truths(scene: Scene, geometry: Geometry, intrinsics: Intrinsics) -> Tu
         u0, v0, u1, v1 = (int(x) for x in geometry.apple_rects[i])
         if (geometry.object_id[v0:v1 + 1, u0:u1 + 1] == i).any():
             shown.append(i)
-    visible_masks = np.zeros((len(shown), h, w), bool)
-    amodal_masks = np.zeros((len(shown), h, w), bool)
+    with _sparse_allocation():
+        visible_masks = np.zeros((len(shown), h, w), bool)
+        amodal_masks = np.zeros((len(shown), h, w), bool)
+    boxes = np.zeros((len(shown), 4), np.float32)
     records: List[Dict[str, Any]] = []
     for k, i in enumerate(shown):
         amodal = geometry.apple_amodal[i]
@@ -119,8 +145,10 @@ def apple_truths(scene: Scene, geometry: Geometry, intrinsics: Intrinsics) -> Tu
         visible = ids == i
         visible_masks[k, v0:v1 + 1, u0:u1 + 1] = visible
         amodal_masks[k, v0:v1 + 1, u0:u1 + 1] = amodal
+        rows, cols = np.flatnonzero(visible.any(1)), np.flatnonzero(visible.any(0))
+        boxes[k] = (u0 + cols[0], v0 + rows[0], u0 + cols[-1] + 1, v0 + rows[-1] + 1)
         records.append(_record(scene, geometry, intrinsics, i, visible, amodal, (u0, v0, u1, v1), amodal_masks[k]))
-    return visible_masks, records
+    return visible_masks, boxes, records
 
 
 def _record(scene: Scene, geometry: Geometry, intrinsics: Intrinsics, i: int, visible: np.ndarray,

@@ -1,0 +1,60 @@
+"""SOLOv2 learns: the loss falls and the masks reach IoU > 0.8 when overfitting two disc images."""
+
+from __future__ import annotations
+
+import torch
+
+from pomona.models import build_model
+
+
+def _disc_image(discs, size=128, seed=0):
+    """A dark noisy image with bright discs ``(cy, cx, r)`` and their targets (labels 1-based)."""
+    gen = torch.Generator().manual_seed(seed)
+    ys, xs = torch.meshgrid(torch.arange(size), torch.arange(size), indexing="ij")
+    image = torch.full((3, size, size), 0.2) + 0.1 * torch.rand(3, size, size, generator=gen)
+    masks, boxes = [], []
+    for cy, cx, r in discs:
+        mask = (ys - cy) ** 2 + (xs - cx) ** 2 <= r * r
+        image[0][mask], image[1][mask] = 0.9, 0.15
+        rows, cols = mask.nonzero(as_tuple=True)
+        boxes.append([cols.min(), rows.min(), cols.max() + 1, rows.max() + 1])
+        masks.append(mask.to(torch.uint8))
+    target = {"boxes": torch.tensor(boxes, dtype=torch.float32), "labels": torch.ones(len(discs), dtype=torch.int64),
+              "masks": torch.stack(masks)}
+    return image, target
+
+
+def _mask_iou(pred: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
+    """IoU matrix [P, T] of bool masks."""
+    inter = (pred[:, None] & truth[None]).flatten(2).sum(-1).float()
+    union = (pred[:, None] | truth[None]).flatten(2).sum(-1).float()
+    return inter / union.clamp(min=1)
+
+
+def test_overfitting_two_images_reaches_iou_above_0_8():
+    torch.manual_seed(0)
+    torch.set_num_threads(2)
+    model = build_model("solov2_tiny", attention="both")
+    images, targets = zip(_disc_image([(40, 40, 18), (85, 90, 22)], seed=1), _disc_image([(64, 64, 28)], seed=2))
+    optimizer = torch.optim.Adam(model.parameters(), lr=5e-3)
+    model.train()
+    history = []
+    for _ in range(60):
+        losses = model(list(images), list(targets))
+        total = sum(losses.values())
+        assert torch.isfinite(total)
+        optimizer.zero_grad()
+        total.backward()
+        optimizer.step()
+        history.append({k: v.item() for k, v in losses.items()})
+    assert history[-1]["loss_ins"] < 0.3 * history[0]["loss_ins"]
+    assert history[-1]["loss_cate"] < 0.3 * history[0]["loss_cate"]
+
+    model.eval()
+    with torch.no_grad():
+        outputs = model(list(images))
+    for out, target in zip(outputs, targets):
+        confident = out["scores"] > 0.3
+        assert confident.any()
+        iou = _mask_iou(out["masks"][confident, 0] > 0.5, target["masks"].bool())
+        assert (iou.max(0).values > 0.8).all(), iou  # every disc found by a confident mask
