@@ -280,7 +280,8 @@ def test_faster_rcnn_lite0_fpn_starts_from_the_installed_imagenet_weights():
     path = _weights_or_skip("efficientnet_lite0")
     model = build_model("faster_rcnn_lite0_fpn")
     state = torch.load(path, map_location="cpu", weights_only=True)
-    torch.testing.assert_close(model.backbone.body.body[3][1].block[1][0].weight, state["_blocks.4._depthwise_conv.weight"])
+    depthwise = model.backbone.body.body[3][1].block[1][0]  # stage 3, block 2 = _blocks.4
+    torch.testing.assert_close(depthwise.weight, state["_blocks.4._depthwise_conv.weight"])
 
 
 @pytest.mark.parametrize("name", ["solov2_lite0_att", "solov2_lite2_att"])

@@ -305,7 +305,7 @@ def test_cli_train_then_val(tmp_path, capsys):
 
     config = tmp_path / "tiny.yaml"
     config.write_text(dump_config(_tiny_config(tmp_path / "run")))
-    assert main(["train", str(config), "solver.epochs=1", "--out", str(tmp_path / "run"), "--json"]) == 0
+    assert main(["train", str(config), "--out", str(tmp_path / "run"), "solver.epochs=1", "--json"]) == 0
     trained = json.loads(capsys.readouterr().out)
     assert trained["iteration"] == 4 and trained["output_dir"] == str(tmp_path / "run")
     ckpt = tmp_path / "run" / "checkpoint_last.pt"
@@ -324,3 +324,35 @@ def test_cli_train_then_val(tmp_path, capsys):
     assert "unknown key 'solver.lrr'" in capsys.readouterr().err
     assert main(["val", str(tmp_path / "none.pt")]) == 2
     assert "none.pt: checkpoint file not found" in capsys.readouterr().err
+
+
+def test_ctrl_c_finishes_the_iteration_writes_a_checkpoint_and_resumes(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    run = tmp_path / "run"
+    config = tmp_path / "long.yaml"
+    config.write_text(dump_config(_tiny_config(run, "solver.epochs=500")))
+    tests_dir = str(Path(__file__).resolve().parent)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([tests_dir, os.environ.get("PYTHONPATH", "")]),
+               OMP_NUM_THREADS="1")
+    proc = subprocess.Popen([sys.executable, "-m", "pomona", "train", str(config), "--json"], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = run / "metrics.jsonl"
+    deadline = time.time() + 120
+    while time.time() < deadline and (not log.is_file() or len(log.read_text().splitlines()) < 2):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err[-2000:]
+    report = json.loads(out)
+    assert report["stopped_early"] and 2 <= report["iteration"] < 4000
+    state = torch.load(run / "checkpoint_last.pt", weights_only=True)
+    assert state["iteration"] == report["iteration"]
+    resumed = train(_tiny_config(run, "solver.epochs=500", f"train.stop_after_iters={report['iteration'] + 1}"),
+                    resume=True)
+    assert resumed["iteration"] == report["iteration"] + 1

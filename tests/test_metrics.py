@@ -144,6 +144,8 @@ def test_paper_metrics_against_a_hand_computation():
     paper = M.paper_metrics(matches)
     assert paper["score_threshold"] == pytest.approx(0.3) and paper["threshold_source"] == "max-f1"
     assert paper["f1"] == pytest.approx(4 / 7)
+    # Interpolated precision is 1 up to recall 1/3 and 0.5 up to 2/3: AP = 1/3 + 0.5/3 = 0.5.
+    assert M.average_precision(matches) == pytest.approx(0.5) and paper["ap"] == pytest.approx(0.5)
     top = M.paper_metrics(matches, score_threshold=0.85)
     assert (top["tp"], top["fp"], top["fn"], top["threshold_source"]) == (1, 0, 2, "given")
     assert top["precision"] == 1.0 and top["recall"] == pytest.approx(1 / 3)
@@ -219,7 +221,7 @@ def test_evaluate_with_an_oracle_model_and_its_files(tmp_path):
     assert result["segm"]["AP"] == pytest.approx(1.0) and result["bbox"]["AP"] == pytest.approx(1.0)
     paper = result["paper"]
     assert (paper["precision"], paper["recall"], paper["f1"], paper["miou_paper"]) == (1.0, 1.0, 1.0, 1.0)
-    assert paper["mean_matched_iou"] == pytest.approx(1.0) and result["params"] == 3
+    assert paper["mean_matched_iou"] == pytest.approx(1.0) and result["params"] == 3 and paper["ap"] == 1.0
     assert result["timing"]["images_timed"] == 3 and result["timing"]["fps_model"] > 0
     preds = json.loads((tmp_path / "predictions.json").read_text())
     assert len(preds) == 3 and {"image_id", "category_id", "bbox", "score", "segmentation"} <= set(preds[0])

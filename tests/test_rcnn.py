@@ -154,6 +154,15 @@ def test_zfnet_trunk_is_stride_16_with_256_channels():
     assert sum(isinstance(m, torch.nn.Conv2d) for m in trunk.modules()) == 5
 
 
+def test_roi_pool_accepts_bf16_features_under_autocast():
+    pool = SingleMapRoIPool("c4", output_size=6, spatial_scale=1 / 16)
+    features = torch.randn(1, 8, 10, 12).to(torch.bfloat16)
+    boxes = [torch.tensor([[0.0, 0.0, 100.0, 80.0], [40.0, 30.0, 180.0, 150.0]])]
+    got = pool({"c4": features}, boxes, [(160, 192)])
+    expected = torchvision.ops.roi_pool(features.float(), boxes, (6, 6), 1 / 16)
+    assert got.dtype == torch.float32 and torch.equal(got, expected)
+
+
 # ----------------------------------------------------------------------------- parameter counts
 
 

@@ -264,3 +264,38 @@ def test_every_solov2_builder_is_registered_and_takes_num_classes():
             "solov2_effv2s_att_kernel", "solov2_r18_lite", "solov2_mbv3_att"} <= set(names)
     model = build_model("solov2_mbv3_att", num_classes=3)
     assert model.num_classes == 3 and model.network.head.cate_out.out_channels == 3
+
+
+# ----------------------------------------------------------------------------- cost and CLI
+
+
+def test_strip_attention_costs_the_papers_h2w_plus_hw2():
+    from torch.utils.flop_counter import FlopCounterMode
+
+    channels, height, width = 16, 12, 20
+    att = StripSpatialAttention(channels, kernel_size=7, mid_channels=1)
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        att.attention_map(torch.zeros(1, channels, height, width))
+    # 1x1 squeeze C -> 1, then one dense [H, H] and one [W, W] band matrix: 2 FLOPs per multiply-add.
+    expected = 2 * (channels * height * width + height * height * width + height * width * width)
+    assert counter.get_total_flops() == expected
+    assert sum(p.numel() for p in att.parameters()) == (channels + 1) + (7 + 1) + (7 + 1)
+
+
+def test_model_info_cli_reports_params_and_flops(capsys):
+    import json
+
+    from pomona.cli import main
+    from pomona.cli.cmd_model import count_flops
+
+    assert main(["model", "info", "solov2_tiny", "--input", "160x128", "--no-latency", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    model = build_model("solov2_tiny")
+    assert info["params"]["total"] == _params(model)
+    assert info["params"]["head.kernel_branch"] + info["params"]["head.category_branch"] == _params(model.network.head)
+    assert info["flops"] == count_flops(model, (128, 160)) > 0
+    assert info["network_input"] == {"width": 160, "height": 128}
+    assert main(["model", "info", "solov2_tiny", "--input", "160by128"]) == 2
+    assert "WIDTHxHEIGHT" in capsys.readouterr().err
+    assert main(["model", "list", "--json"]) == 0
+    assert "solov2_effv2s_att" in json.loads(capsys.readouterr().out)

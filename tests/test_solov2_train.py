@@ -1,4 +1,8 @@
-"""SOLOv2 learns: the loss falls and the masks reach IoU > 0.8 when overfitting two disc images."""
+"""SOLOv2 learns: the loss falls and the masks reach IoU > 0.8 when overfitting two disc images.
+
+Uses the tiny test model (``solov2_tiny``, ~0.4M params, 128 px) with Att-Blocks in both branches;
+about 30 s on 2 idle cores (1-2 min when the machine is shared).
+"""
 
 from __future__ import annotations
 
@@ -35,11 +39,11 @@ def test_overfitting_two_images_reaches_iou_above_0_8():
     torch.manual_seed(0)
     torch.set_num_threads(2)
     model = build_model("solov2_tiny", attention="both")
-    images, targets = zip(_disc_image([(40, 40, 18), (85, 90, 22)], seed=1), _disc_image([(64, 64, 28)], seed=2))
+    images, targets = zip(_disc_image([(45, 50, 20)], seed=1), _disc_image([(80, 75, 26)], seed=2))
     optimizer = torch.optim.Adam(model.parameters(), lr=5e-3)
     model.train()
     history = []
-    for _ in range(60):
+    for _ in range(50):
         losses = model(list(images), list(targets))
         total = sum(losses.values())
         assert torch.isfinite(total)

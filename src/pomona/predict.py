@@ -188,6 +188,7 @@ def _config_dict(config: LocalizeConfig) -> Dict[str, Any]:
 # ---------------------------------------------------------------------------- overlay
 PICKABLE_BGR = (255, 0, 0)  # blue, as in the paper's Fig. 12
 NOT_PICKABLE_BGR = (0, 0, 255)  # red
+MIN_LABELLED_RADIUS_PX = 20.0  # at 1000 px image size; smaller non-pickable apples get no text
 
 
 def write_overlay(
@@ -217,7 +218,10 @@ def write_overlay(
         centre = (int(round(apple.centre_px[0])), int(round(apple.centre_px[1])))
         cv2.circle(image, centre, int(round(apple.radius_px)), colour, thickness, cv2.LINE_AA)
         cv2.circle(image, centre, thickness + 1, colour, -1, cv2.LINE_AA)
-        _label(image, _label_text(apple), centre, int(round(apple.radius_px)), colour, font_scale, thickness)
+        # Like the paper's Fig. 12, only pickable apples carry coordinates; reasons are written on
+        # apples large enough to hold a label, so dense scenes stay readable.
+        if apple.pickable or apple.radius_px >= MIN_LABELLED_RADIUS_PX * scale:
+            _label(image, _label_text(apple), centre, int(round(apple.radius_px)), colour, font_scale, thickness)
     ok, encoded = cv2.imencode(".png", image)
     if not ok:  # pragma: no cover - cv2 encodes any uint8 BGR image
         raise ImageReadError("cannot encode the overlay as PNG", path)

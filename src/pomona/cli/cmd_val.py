@@ -22,12 +22,17 @@ def register(subparsers) -> None:
                     "(its eval.checkpoint, else OUTPUT_DIR/checkpoint_last.pt is used).",
     )
     parser.add_argument("target", metavar="CONFIG_OR_CKPT", help="checkpoint file or YAML config")
-    parser.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides (eval.*, data.val.*)")
+    parser.add_argument("overrides", nargs=argparse.REMAINDER, metavar="key=value",
+                        help="config overrides (eval.*, data.val.*)")
+    _add_options(parser)
+    parser.set_defaults(func=run)
+
+
+def _add_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", metavar="PATH", help="dataset to evaluate on (any format pomona reads)")
     parser.add_argument("--out", metavar="DIR", help="where to write metrics.json, predictions.json, plots")
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: the config's train.device)")
     add_json_flag(parser)
-    parser.set_defaults(func=run)
 
 
 def _fmt(value: Any, pct: bool = True) -> str:
@@ -48,7 +53,7 @@ def summary_lines(m: Dict[str, Any]) -> List[str]:
                          f"{_fmt(s['AP_large'])}  AR100 {_fmt(s['AR100'])}")
     lines.append(
         f"paper ({m['iou_type']}, IoU>={paper['iou_threshold']}, score>={paper['score_threshold']:.3f} "
-        f"[{paper['threshold_source']}]): P {_fmt(paper['precision'])}  R {_fmt(paper['recall'])}  "
+        f"[{paper['threshold_source']}]): AP {_fmt(paper['ap'])}  P {_fmt(paper['precision'])}  R {_fmt(paper['recall'])}  "
         f"F1 {_fmt(paper['f1'])}  mIoU(TP/(TP+FP+FN)) {_fmt(paper['miou_paper'])}  "
         f"mean matched IoU {_fmt(paper['mean_matched_iou'])}  (TP {paper['tp']}, FP {paper['fp']}, FN {paper['fn']})")
     for size, c in paper["per_size"].items():
@@ -68,30 +73,33 @@ def summary_lines(m: Dict[str, Any]) -> List[str]:
 
 
 def _resolve(args: argparse.Namespace):
-    """-> (config, checkpoint path)."""
+    """-> (config, checkpoint path, checkpoint dict)."""
     from pomona.engine.checkpoint import load_checkpoint
     from pomona.engine.config import load_config
     from pomona.engine.train import LAST_CHECKPOINT
 
     target = Path(args.target)
     if target.suffix.lower() in _CHECKPOINT_SUFFIXES:
-        stored = load_checkpoint(target).get("config") or {}
-        config = load_config(None, args.overrides, base=stored)
-        return config, target
+        data = load_checkpoint(target)
+        config = load_config(None, args.overrides, base=data.get("config") or {})
+        return config, target, data
     config = load_config(target, args.overrides)
     ckpt = config["eval"]["checkpoint"] or str(Path(config["output_dir"]) / LAST_CHECKPOINT)
     if not Path(ckpt).is_file():
         raise CheckpointError("no checkpoint to evaluate (set eval.checkpoint=PATH or train first)", ckpt)
-    return config, Path(ckpt)
+    return config, Path(ckpt), load_checkpoint(ckpt)
 
 
 def run(args: argparse.Namespace) -> int:
-    from pomona.engine.checkpoint import load_checkpoint, load_model
-    from pomona.engine.data import build_dataset
+    from pomona.engine.checkpoint import model_from_checkpoint
+    from pomona.engine.data import build_dataset, take_first
     from pomona.engine.evaluate import evaluate
     from pomona.engine.train import import_config_modules
 
-    config, ckpt_path = _resolve(args)
+    from pomona.cli.cmd_train import split_overrides
+
+    split_overrides(args, _add_options)
+    config, ckpt_path, ckpt_data = _resolve(args)
     import_config_modules(config)
     if args.data:
         dataset = build_dataset({"source": "folder", "path": args.data, "kwargs": {}}, "--data")
@@ -99,14 +107,14 @@ def run(args: argparse.Namespace) -> int:
         dataset = build_dataset(config["data"]["val"], "data.val")
     if dataset is None:
         raise ConfigError("no evaluation data: pass --data PATH or set data.val.source", "data.val")
-    limit = config["eval"]["limit"]
-    if limit is not None:
-        dataset = dataset[:limit] if not hasattr(dataset, "subset") else dataset.subset(range(min(limit, len(dataset))))
-    device = args.device or ("cpu" if config["train"]["device"] == "auto" else config["train"]["device"])
-    if device == "auto" or device is None:
-        device = "cpu"
-    model = load_model(ckpt_path, device=device)
-    categories = load_checkpoint(ckpt_path).get("categories")
+    dataset = take_first(dataset, config["eval"]["limit"])
+    device = args.device or config["train"]["device"]
+    if device == "auto":
+        import torch
+
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    model = model_from_checkpoint(ckpt_data, ckpt_path, device=device)
+    categories = ckpt_data.get("categories")
     ev = config["eval"]
     out_dir = Path(args.out) if args.out else ckpt_path.parent / "eval"
     metrics = evaluate(model, dataset, device=device, categories=categories, iou_threshold=ev["iou_threshold"],

@@ -30,6 +30,7 @@ __all__ = [
     "save_checkpoint",
     "load_checkpoint",
     "load_model",
+    "model_from_checkpoint",
     "model_identity",
     "capture_rng_state",
     "restore_rng_state",
@@ -189,10 +190,15 @@ def load_model(path: PathLike, device: Any = "cpu", eval_mode: bool = True) -> n
     Raises:
         CheckpointError: missing / truncated / not pomona / no model name / wrong architecture.
     """
-    data = load_checkpoint(path)
+    return model_from_checkpoint(load_checkpoint(path), path, device, eval_mode)
+
+
+def model_from_checkpoint(data: Mapping[str, Any], source: Any = None, device: Any = "cpu",
+                          eval_mode: bool = True) -> nn.Module:
+    """:func:`load_model` on an already loaded checkpoint dict (``source`` names it in errors)."""
     name = data.get("model_name")
     if not name:
-        raise CheckpointError("the checkpoint does not name its model (model_name is empty)", path)
+        raise CheckpointError("the checkpoint does not name its model (model_name is empty)", source)
     kwargs = dict(data.get("model_kwargs") or {})
     _import_config_modules(data)
     from pomona.models import build_model
@@ -200,10 +206,10 @@ def load_model(path: PathLike, device: Any = "cpu", eval_mode: bool = True) -> n
     try:
         model = build_model(name, **kwargs)
     except PomonaError as exc:
-        raise CheckpointError(f"cannot rebuild model {name!r}: {exc}", path) from None
+        raise CheckpointError(f"cannot rebuild model {name!r}: {exc}", source) from None
     except TypeError as exc:
-        raise CheckpointError(f"cannot rebuild model {name!r} with {kwargs}: {exc}", path) from None
-    load_state_into(model, data["model"], path)
+        raise CheckpointError(f"cannot rebuild model {name!r} with {kwargs}: {exc}", source) from None
+    load_state_into(model, data["model"], source)
     attach_identity(model, name, kwargs)
     model.to(device)
     if eval_mode:

@@ -23,6 +23,7 @@ __all__ = [
     "AugmentedDataset",
     "ShardedBatchSampler",
     "dataset_categories",
+    "take_first",
 ]
 
 
@@ -185,6 +186,15 @@ def build_dataset(spec: Optional[Mapping[str, Any]], key: str = "data.train") ->
     else:  # validated earlier; kept for direct callers
         raise ConfigError(f"unknown data source {source!r}", f"{key}.source")
     return _limit(dataset, spec.get("limit"), spec.get("subset_seed"), key)
+
+
+def take_first(dataset: Sequence[Sample], count: Optional[int]) -> Sequence[Sample]:
+    """The first ``count`` samples (all when ``count`` is None), keeping the dataset type where possible."""
+    if count is None or count >= len(dataset):
+        return dataset
+    if hasattr(dataset, "subset"):
+        return dataset.subset(list(range(count)))
+    return _Subset(dataset, range(count))
 
 
 def _limit(dataset: Sequence[Sample], limit: Optional[int], subset_seed: Optional[int], key: str):

@@ -23,6 +23,7 @@ __all__ = [
     "is_main_process",
     "barrier",
     "all_reduce_mean",
+    "any_rank",
     "all_gather_object",
 ]
 
@@ -104,6 +105,15 @@ def all_reduce_mean(values: Dict[str, float], device: str = "cpu") -> Dict[str, 
     dist.all_reduce(tensor)
     tensor /= get_world_size()
     return {k: float(v) for k, v in zip(keys, tensor.tolist())}
+
+
+def any_rank(flag: bool, device: str = "cpu") -> bool:
+    """True on every process when ``flag`` is true on any (so that all stop at the same iteration)."""
+    if get_world_size() == 1:
+        return bool(flag)
+    tensor = torch.tensor([1 if flag else 0], dtype=torch.int32, device=device)
+    dist.all_reduce(tensor, op=dist.ReduceOp.MAX)
+    return bool(tensor.item())
 
 
 def all_gather_object(obj: Any) -> List[Any]:

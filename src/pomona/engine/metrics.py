@@ -37,6 +37,7 @@ __all__ = [
     "match_image",
     "concat_matches",
     "precision_recall_curve",
+    "average_precision",
     "best_f1_threshold",
     "counts_at_threshold",
     "paper_metrics",
@@ -172,6 +173,21 @@ def precision_recall_curve(matches: Mapping[str, np.ndarray]) -> Dict[str, np.nd
     return {"thresholds": sorted_scores[last], "precision": precision, "recall": recall, "f1": f1}
 
 
+def average_precision(matches: Mapping[str, np.ndarray]) -> float:
+    """Area under the P-R curve of the matching (all-point interpolation, as PASCAL VOC 2010+).
+
+    The paper's "AP = area under P-R" at the matching's IoU threshold; precision at recall r is the
+    best precision at any recall >= r.
+    """
+    curve = precision_recall_curve(matches)
+    if len(curve["thresholds"]) == 0 or len(matches["gt_match_score"]) == 0:
+        return 0.0
+    recall = np.r_[0.0, curve["recall"]]
+    precision = np.r_[0.0, curve["precision"]]
+    envelope = np.maximum.accumulate(precision[::-1])[::-1]
+    return float(np.sum((recall[1:] - recall[:-1]) * envelope[1:]))
+
+
 def best_f1_threshold(matches: Mapping[str, np.ndarray]) -> float:
     """The score threshold maximising F1 (the highest such threshold on ties; 0.0 without predictions)."""
     curve = precision_recall_curve(matches)
@@ -224,13 +240,15 @@ def paper_metrics(matches: Mapping[str, np.ndarray], score_threshold: Optional[f
 
     Returns:
         ``score_threshold``, ``threshold_source`` (``"max-f1"`` or ``"given"``), the counts and
-        rates of :func:`counts_at_threshold`, and ``per_size`` the same per COCO size bucket.
+        rates of :func:`counts_at_threshold`, ``ap`` (:func:`average_precision`, threshold-free) and
+        ``per_size`` the counts and rates per COCO size bucket.
     """
     source = "given"
     if score_threshold is None:
         score_threshold, source = best_f1_threshold(matches), "max-f1"
     out: Dict[str, Any] = {"score_threshold": float(score_threshold), "threshold_source": source}
     out.update(counts_at_threshold(matches, score_threshold))
+    out["ap"] = average_precision(matches)
     out["per_size"] = {name: counts_at_threshold(matches, score_threshold, name) for name in SIZE_RANGES}
     return out
 

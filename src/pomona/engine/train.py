@@ -31,7 +31,8 @@ from pomona.data.transforms import TrainAugmentation
 from pomona.engine import checkpoint as ckpt
 from pomona.engine import distributed as D
 from pomona.engine.config import dump_config
-from pomona.engine.data import AugmentedDataset, ShardedBatchSampler, build_dataset, collate, dataset_categories
+from pomona.engine.data import (AugmentedDataset, ShardedBatchSampler, build_dataset, collate, dataset_categories,
+                                take_first)
 from pomona.engine.logging import MetricLogger
 from pomona.errors import CheckpointError, ConfigError, EmptyDatasetError, ModelError
 from pomona.utils.io import atomic_write_text
@@ -273,7 +274,8 @@ def _run_epochs(trainer: _Trainer, logger: MetricLogger, stop: _StopFlag) -> Dic
                 for k, v in losses.items():
                     window.setdefault(k, []).append(v)
                 if trainer.iteration % cfg["log_every"] == 0 or trainer.epoch_iter == trainer.iters_per_epoch:
-                    last = D.all_reduce_mean({k: float(np.mean(v)) for k, v in window.items()}, "cpu")
+                    last = D.all_reduce_mean({k: float(np.mean(v)) for k, v in window.items()},
+                                        str(trainer.device))  # NCCL reduces CUDA tensors only
                     window = {}
                     logger.log({"iteration": trainer.iteration, "epoch": trainer.epoch, "lr": lr,
                                 "time_s": time.perf_counter() - t_start, **last})
@@ -284,7 +286,9 @@ def _run_epochs(trainer: _Trainer, logger: MetricLogger, stop: _StopFlag) -> Dic
                 every = cfg["checkpoint_every_iters"]
                 if every and trainer.iteration % every == 0 and trainer.epoch_iter < trainer.iters_per_epoch:
                     trainer.save()
-                if (stop_after is not None and trainer.iteration >= stop_after) or stop.requested:
+                # Ctrl-C may reach the processes at different iterations: agree before stopping.
+                if (stop_after is not None and trainer.iteration >= stop_after) or D.any_rank(
+                        stop.requested, str(trainer.device)):
                     stopped = True
                     break
             if trainer.epoch_iter >= trainer.iters_per_epoch:
@@ -362,6 +366,7 @@ def _final_evaluation(config: Dict[str, Any], trainer: _Trainer, val_dataset, ou
     val = val_dataset if val_dataset is not None else build_dataset(config["data"]["val"], "data.val")
     if val is None or not trainer.info.is_main:
         return None
+    val = take_first(val, config["eval"]["limit"])
     from pomona.engine.evaluate import evaluate
 
     ev = config["eval"]

@@ -357,7 +357,8 @@ def _efficientnet_pytorch_module_map(model: EfficientNetLite) -> Dict[str, str]:
             names = ["_depthwise_conv", "_bn1", "_project_conv", "_bn2"]
             if len(block.block) == 3:
                 names = ["_expand_conv", "_bn0"] + names
-            ours = [f"features.{stage_index}.{block_index}.block.{layer}.{part}" for layer in range(len(block.block)) for part in (0, 1)]
+            prefix = f"features.{stage_index}.{block_index}.block"
+            ours = [f"{prefix}.{layer}.{part}" for layer in range(len(block.block)) for part in (0, 1)]
             for theirs, our in zip(names, ours):
                 mapping[f"_blocks.{global_index}.{theirs}"] = our
             global_index += 1
@@ -383,7 +384,9 @@ def convert_efficientnet_pytorch_state_dict(state: Mapping[str, Tensor], model: 
     return converted
 
 
-def load_efficientnet_lite_weights(model: EfficientNetLite, path: os.PathLike | str, *, load_classifier: bool = True) -> None:
+def load_efficientnet_lite_weights(
+    model: EfficientNetLite, path: os.PathLike | str, *, load_classifier: bool = True
+) -> None:
     """Load a state dict file (``efficientnet_pytorch`` layout or ours) into ``model``, strictly.
 
     ``load_classifier=False`` skips the 1000-class ``classifier`` (for a different ``num_classes``).
@@ -589,19 +592,32 @@ def faster_rcnn_lite0_fpn(
 
 
 def _solov2_on_lite(
-    variant: str, *, num_classes: int, weights_path, pretrained: Optional[bool], backbone_kwargs: Optional[dict], **kwargs
+    variant: str,
+    *,
+    num_classes: int,
+    weights_path,
+    pretrained: Optional[bool],
+    backbone_kwargs: Optional[dict],
+    **kwargs,
 ) -> nn.Module:
     from pomona.models.solov2 import build_solov2
     from pomona.models.solov2.builders import _LITE as CPU_HEAD_DEFAULTS
 
     options = {**CPU_HEAD_DEFAULTS, "attention": "both", **kwargs}
-    backbone = efficientnet_lite_backbone(variant, weights_path=weights_path, pretrained=pretrained, **(backbone_kwargs or {}))
+    backbone = efficientnet_lite_backbone(
+        variant, weights_path=weights_path, pretrained=pretrained, **(backbone_kwargs or {})
+    )
     return build_solov2(backbone, num_classes=num_classes, **options)
 
 
 @register_model("solov2_lite0_att")
 def solov2_lite0_att(
-    *, num_classes: int = 1, weights_path=None, pretrained: Optional[bool] = None, backbone_kwargs: Optional[dict] = None, **kwargs
+    *,
+    num_classes: int = 1,
+    weights_path=None,
+    pretrained: Optional[bool] = None,
+    backbone_kwargs: Optional[dict] = None,
+    **kwargs,
 ) -> nn.Module:
     """Edge SOLOv2: EfficientNet-Lite0 (ImageNet weights when installed) + the paper's Att-Blocks in both branches.
 
@@ -618,7 +634,12 @@ def solov2_lite0_att(
 
 @register_model("solov2_lite2_att")
 def solov2_lite2_att(
-    *, num_classes: int = 1, weights_path=None, pretrained: Optional[bool] = None, backbone_kwargs: Optional[dict] = None, **kwargs
+    *,
+    num_classes: int = 1,
+    weights_path=None,
+    pretrained: Optional[bool] = None,
+    backbone_kwargs: Optional[dict] = None,
+    **kwargs,
 ) -> nn.Module:
     """As :func:`solov2_lite0_att` on EfficientNet-Lite2 (wider, deeper; 260 px ImageNet resolution)."""
     return _solov2_on_lite(

@@ -1,0 +1,180 @@
+"""`pomona model list` / `pomona model info NAME`: what a model is and what it costs.
+
+FLOPs are counted with ``torch.utils.flop_counter.FlopCounterMode`` for every model alike. It
+counts convolutions and matrix products as 2 x multiply-adds (FLOPs, not MACs) and ignores
+element-wise ops, norms and resampling; MACs = FLOPs / 2 are printed beside it (mmcv-style
+counters, which many papers use, report MACs under the name "FLOPs").
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from typing import Dict, List, Optional, Tuple
+
+import torch
+import torch.nn as nn
+from torch.utils.flop_counter import FlopCounterMode
+
+from pomona.cli._common import add_json_flag, emit
+from pomona.errors import ConfigError
+
+ORDER = 60
+
+__all__ = ["register", "run", "parse_size", "count_params", "count_flops", "measure_latency", "model_info"]
+
+
+def parse_size(text: str) -> Tuple[int, int]:
+    """``"WxH"`` -> ``(H, W)``."""
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ConfigError(f"input size must look like WIDTHxHEIGHT (e.g. 640x480), got {text!r}", "--input")
+    if width < 32 or height < 32:
+        raise ConfigError(f"input size must be at least 32x32, got {text!r}", "--input")
+    return height, width
+
+
+def count_params(model: nn.Module) -> Dict[str, int]:
+    """Total and trainable parameters, plus one entry per top-level part for SOLOv2."""
+    counts = {"total": sum(p.numel() for p in model.parameters()),
+              "trainable": sum(p.numel() for p in model.parameters() if p.requires_grad)}
+    network = getattr(model, "network", None)
+    if network is not None:
+        for name, part in network.named_children():
+            counts[name] = sum(p.numel() for p in part.parameters())
+        head = network.head
+        counts["head.kernel_branch"] = sum(p.numel() for m in (head.kernel_tower, head.kernel_out) for p in m.parameters())
+        counts["head.category_branch"] = sum(p.numel() for m in (head.cate_tower, head.cate_out) for p in m.parameters())
+    return counts
+
+
+def _padded(size: Tuple[int, int], divisor: int) -> Tuple[int, int]:
+    return tuple(-(-v // divisor) * divisor for v in size)  # type: ignore[return-value]
+
+
+def _forward_fn(model: nn.Module, size: Tuple[int, int]):
+    """A no-argument callable running the model's network once at ``size`` (H, W)."""
+    network = getattr(model, "network", None)
+    if network is not None:  # SOLOv2: the exportable network on the padded input, no post-processing
+        x = torch.zeros(1, 3, *_padded(size, network.backbone.size_divisibility))
+        return lambda: network(x)
+    # Other detectors (torchvision R-CNNs): the whole eval forward on one image of that size,
+    # with the transform's resize set so that the image keeps its size.
+    transform = getattr(model, "transform", None)
+    if transform is not None and hasattr(transform, "min_size"):
+        transform.min_size, transform.max_size = (min(size),), max(size)
+    image = [torch.rand(3, *size)]
+    return lambda: model(image)
+
+
+def count_flops(model: nn.Module, size: Tuple[int, int]) -> int:
+    """FLOPs (2 x MACs of convs/matmuls) of one forward at ``size`` (H, W)."""
+    model.eval()
+    fn = _forward_fn(model, size)
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        fn()
+    return int(counter.get_total_flops())
+
+
+def measure_latency(model: nn.Module, size: Tuple[int, int], *, repeats: int = 5, warmup: int = 2) -> List[float]:
+    """Seconds per forward (after ``warmup`` runs), one entry per repeat."""
+    model.eval()
+    fn = _forward_fn(model, size)
+    times = []
+    with torch.no_grad():
+        for index in range(warmup + repeats):
+            start = time.perf_counter()
+            fn()
+            if index >= warmup:
+                times.append(time.perf_counter() - start)
+    return times
+
+
+def model_info(name: str, size: Tuple[int, int], *, num_classes: int = 1, latency: bool = True,
+               repeats: int = 5, threads: int = 2) -> dict:
+    from pomona.models import build_model
+
+    torch.set_num_threads(threads)
+    model = build_model(name, num_classes=num_classes)
+    flops = count_flops(model, size)
+    info = {
+        "model": name,
+        "num_classes": num_classes,
+        "input": {"width": size[1], "height": size[0]},
+        "params": count_params(model),
+        "flops": flops,
+        "gflops": round(flops / 1e9, 2),
+        "gmacs": round(flops / 2e9, 2),
+        "flop_counter": "torch.utils.flop_counter.FlopCounterMode: FLOPs = 2 x multiply-adds of convs/matmuls",
+    }
+    network = getattr(model, "network", None)
+    if network is not None:
+        padded = _padded(size, network.backbone.size_divisibility)
+        info["network_input"] = {"width": padded[1], "height": padded[0]}
+        info["measured"] = "network forward (backbone, neck, heads), no pre/post-processing"
+    else:
+        info["measured"] = "full eval forward (transform, network, post-processing; random weights)"
+    if latency:
+        times = measure_latency(model, size, repeats=repeats)
+        info["latency_s"] = {"median": round(statistics.median(times), 4), "min": round(min(times), 4),
+                             "repeats": repeats, "warmup": 2, "threads": threads}
+    return info
+
+
+def _text(info: dict) -> str:
+    params = info["params"]
+    lines = [
+        f"{info['model']} ({info['num_classes']} class{'es' if info['num_classes'] != 1 else ''})",
+        f"  params     {params['total'] / 1e6:.3f}M ({params['trainable'] / 1e6:.3f}M trainable)",
+    ]
+    for key, value in params.items():
+        if key not in ("total", "trainable"):
+            lines.append(f"    {key:<22} {value / 1e6:.3f}M")
+    size = info.get("network_input", info["input"])
+    lines.append(f"  FLOPs      {info['gflops']:.2f} G ({info['gmacs']:.2f} GMACs) at {size['width']}x{size['height']}"
+                 f" [{info['measured']}]")
+    if "latency_s" in info:
+        lat = info["latency_s"]
+        lines.append(f"  latency    {lat['median'] * 1000:.1f} ms median of {lat['repeats']} "
+                     f"(after {lat['warmup']} warm-up, {lat['threads']} threads)")
+    return "\n".join(lines)
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser("model", help="list models or show a model's parameters, FLOPs and latency")
+    sub = parser.add_subparsers(dest="model_command", metavar="COMMAND")
+    lister = sub.add_parser("list", help="list the models that can be built by name")
+    add_json_flag(lister)
+    lister.set_defaults(func=run)
+    info = sub.add_parser("info", help="parameters, FLOPs and forward latency of a model")
+    info.add_argument("name", help="model name (see `pomona model list`)")
+    info.add_argument("--input", default="640x480", help="input size WIDTHxHEIGHT (default 640x480)")
+    info.add_argument("--num-classes", type=int, default=1, help="foreground classes (default 1)")
+    info.add_argument("--repeats", type=int, default=5, help="timed forwards after 2 warm-up runs (default 5)")
+    info.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    info.add_argument("--no-latency", action="store_true", help="skip the timing")
+    add_json_flag(info)
+    info.set_defaults(func=run)
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pomona.models import list_models
+
+    command = getattr(args, "model_command", None)
+    if command == "list":
+        emit(args, list_models(), lambda names: "\n".join(names))
+        return 0
+    if command != "info":
+        print("usage: pomona model {list,info} ...")
+        return 1
+    if args.num_classes < 1:
+        raise ConfigError(f"--num-classes must be at least 1, got {args.num_classes}", "--num-classes")
+    if args.repeats < 1:
+        raise ConfigError(f"--repeats must be at least 1, got {args.repeats}", "--repeats")
+    info = model_info(args.name, parse_size(args.input), num_classes=args.num_classes,
+                      latency=not args.no_latency, repeats=args.repeats, threads=args.threads)
+    emit(args, info, _text)
+    return 0

@@ -1,0 +1,189 @@
+"""ONNX export of SOLOv2 at a fixed input size, and a runner that finishes the job after the graph.
+
+The graph holds only the network: a normalised, padded image ``[1, 3, H, W]`` in, and per level
+category logits ``cate_logits_i [1, C, S_i, S_i]`` and kernels ``kernels_i [1, E, S_i, S_i]``
+plus ``mask_feats [1, E, H/4, W/4]`` out. Resize, normalisation and padding before the graph and
+score filtering, maskness, Matrix NMS and pasting back after it run in :class:`SOLOv2Runner`,
+identically for onnxruntime and for PyTorch (so parity can be checked end to end).
+
+The export settings the runner needs (input size, mean/std, grids, strides, thresholds) travel
+inside the ONNX file as metadata (key ``pomona``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import os
+from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torch import Tensor
+
+from pomona.errors import CheckpointError, ModelError
+from pomona.models.solov2.postprocess import PostprocessConfig, predict_batch
+from pomona.utils.io import atomic_write_bytes
+
+__all__ = ["export_onnx", "SOLOv2Runner", "load_onnx_runner", "METADATA_KEY"]
+
+PathLike = Union[str, "os.PathLike[str]"]
+METADATA_KEY = "pomona"
+
+
+class _NetworkOutputs(nn.Module):
+    """Flattens the network's (list, list, tensor) outputs into a tuple of tensors for export."""
+
+    def __init__(self, network: nn.Module):
+        super().__init__()
+        self.network = network
+
+    def forward(self, images: Tensor) -> Tuple[Tensor, ...]:
+        cate_logits, kernels, mask_feats = self.network(images)
+        return (*cate_logits, *kernels, mask_feats)
+
+
+def _output_names(num_levels: int) -> List[str]:
+    return ([f"cate_logits_{i}" for i in range(num_levels)] + [f"kernels_{i}" for i in range(num_levels)]
+            + ["mask_feats"])
+
+
+def _require(module: str, path: Optional[PathLike] = None):
+    try:
+        return __import__(module)
+    except ImportError as exc:
+        raise ModelError(f"{module} is not installed; install pomona[deploy] (pip install onnx onnxruntime)",
+                         path) from exc
+
+
+def _metadata(model: nn.Module, input_size: Tuple[int, int]) -> dict:
+    transform = model.transform
+    return {
+        "input_size": list(input_size),
+        "image_mean": [float(v) for v in transform.image_mean],
+        "image_std": [float(v) for v in transform.image_std],
+        "num_grids": list(model.network.head.num_grids),
+        "strides": list(model.strides),
+        "num_classes": int(model.num_classes),
+        "test_cfg": dataclasses.asdict(model.test_cfg),
+    }
+
+
+def export_onnx(model: nn.Module, path: PathLike, input_size: Tuple[int, int] = (480, 640), *,
+                opset_version: int = 17) -> dict:
+    """Export ``model.network`` (a :class:`~pomona.models.solov2.SOLOv2`) to ONNX at ``input_size``.
+
+    Args:
+        model: a SOLOv2 model.
+        path: the ``.onnx`` file to write (atomically).
+        input_size: (H, W) of the network input; both must be multiples of the backbone's
+            size divisibility (32). Images are resized to fit inside it and padded.
+        opset_version: ONNX opset.
+
+    Returns:
+        The metadata stored in the file.
+    """
+    onnx = _require("onnx", path)
+    height, width = (int(v) for v in input_size)
+    divisor = model.network.backbone.size_divisibility
+    if height % divisor or width % divisor:
+        raise ModelError(f"export input size {height}x{width} must be a multiple of {divisor}", path)
+    meta = _metadata(model, (height, width))
+    wrapper = _NetworkOutputs(model.network).eval()
+    num_levels = len(model.network.head.num_grids)
+    buffer = io.BytesIO()
+    with torch.no_grad():
+        # The TorchScript-based exporter: a plain trace at a fixed size, no dynamic shapes needed.
+        torch.onnx.export(wrapper, (torch.zeros(1, 3, height, width),), buffer, input_names=["images"],
+                          output_names=_output_names(num_levels), opset_version=opset_version, dynamo=False)
+    proto = onnx.load_from_string(buffer.getvalue())
+    entry = proto.metadata_props.add()
+    entry.key, entry.value = METADATA_KEY, json.dumps(meta)
+    atomic_write_bytes(path, proto.SerializeToString())
+    return meta
+
+
+class SOLOv2Runner:
+    """Pre-process, run a network function, post-process: the deployable SOLOv2 pipeline.
+
+    Args:
+        network_fn: ``float32[1, 3, H, W]`` normalised padded image -> list of output arrays/tensors
+            in :func:`export_onnx`'s order.
+        meta: the export metadata (input size, mean/std, grids, strides, thresholds).
+
+    ``runner(images: list of Tensor[3, h, w] in 0..1) -> list of dicts`` (the model contract).
+    ``runner.last_network_outputs`` keeps the raw outputs of the last image for inspection.
+    """
+
+    def __init__(self, network_fn: Callable[[np.ndarray], Sequence], meta: dict):
+        self.network_fn = network_fn
+        self.meta = meta
+        self.input_size = tuple(meta["input_size"])
+        self.test_cfg = PostprocessConfig(**meta["test_cfg"])
+        self.num_levels = len(meta["num_grids"])
+        self.last_network_outputs: List[Tensor] = []
+
+    @classmethod
+    def from_model(cls, model: nn.Module, input_size: Tuple[int, int]) -> "SOLOv2Runner":
+        """The same pipeline with the PyTorch network (the reference for parity)."""
+        network = _NetworkOutputs(model.network).eval()
+
+        def run(x: np.ndarray):
+            with torch.no_grad():
+                return [t.numpy() for t in network(torch.from_numpy(x))]
+
+        return cls(run, _metadata(model, input_size))
+
+    def preprocess(self, image: Tensor) -> Tuple[np.ndarray, Tuple[int, int]]:
+        """Normalise, resize to fit ``input_size`` keeping the aspect ratio, pad with zeros at the
+        bottom/right: ``[3, h, w] -> (float32[1, 3, H, W], (resized h, resized w))``."""
+        height, width = self.input_size
+        mean = torch.tensor(self.meta["image_mean"], dtype=torch.float32)[:, None, None]
+        std = torch.tensor(self.meta["image_std"], dtype=torch.float32)[:, None, None]
+        image = (image.float() - mean) / std
+        scale = min(height / image.shape[-2], width / image.shape[-1])
+        size = (min(height, int(round(image.shape[-2] * scale))), min(width, int(round(image.shape[-1] * scale))))
+        resized = F.interpolate(image[None], size=size, mode="bilinear", align_corners=False)
+        padded = torch.zeros(1, 3, height, width)
+        padded[:, :, : size[0], : size[1]] = resized
+        return padded.numpy(), size
+
+    def __call__(self, images: Sequence[Tensor]) -> List[Dict[str, Tensor]]:
+        results = []
+        for image in images:
+            if not isinstance(image, Tensor) or image.dim() != 3 or image.shape[0] != 3:
+                raise ModelError(f"expected image tensors [3, H, W], got {getattr(image, 'shape', type(image))}")
+            x, resized = self.preprocess(image)
+            outs = [torch.as_tensor(np.asarray(o)) for o in self.network_fn(x)]
+            self.last_network_outputs = outs
+            n = self.num_levels
+            results += predict_batch(
+                outs[:n], outs[n : 2 * n], outs[2 * n], strides=self.meta["strides"], input_size=self.input_size,
+                image_sizes=[resized], original_sizes=[tuple(image.shape[-2:])], cfg=self.test_cfg,
+            )
+        return results
+
+
+def load_onnx_runner(path: PathLike, providers: Optional[Sequence[str]] = None) -> SOLOv2Runner:
+    """An onnxruntime :class:`SOLOv2Runner` for a file written by :func:`export_onnx`."""
+    ort = _require("onnxruntime", path)
+    onnx = _require("onnx", path)
+    if not os.path.isfile(path):
+        raise CheckpointError("ONNX file does not exist", path)
+    try:
+        proto = onnx.load(os.fspath(path), load_external_data=False)
+        meta = json.loads({p.key: p.value for p in proto.metadata_props}[METADATA_KEY])
+    except KeyError as exc:
+        raise CheckpointError("ONNX file has no pomona metadata (not written by export_onnx)", path) from exc
+    except Exception as exc:
+        raise CheckpointError(f"cannot read ONNX file ({type(exc).__name__}: {exc})", path) from exc
+    session = ort.InferenceSession(os.fspath(path), providers=list(providers or ["CPUExecutionProvider"]))
+    output_names = _output_names(len(meta["num_grids"]))
+
+    def run(x: np.ndarray):
+        return session.run(output_names, {"images": x})
+
+    return SOLOv2Runner(run, meta)
