@@ -264,23 +264,24 @@ def test_resume_without_checkpoint_and_with_another_model_fail_clearly(tmp_path)
         train(_tiny_config(tmp_path, "model.kwargs={width: 4}"), resume=True)
 
 
-@pytest.mark.parametrize("model, kwargs", [
-    ("solov2_r18_lite", "{min_size: 64, max_size: 96}"),
-    ("test_tiny_maskrcnn", "{min_size: 64, max_size: 96}"),
+@pytest.mark.parametrize("model, kwargs, flops", [
+    ("solov2_r18_lite", "{min_size: 64, max_size: 96}", True),
+    ("test_tiny_maskrcnn", "{min_size: 64, max_size: 96}", False),  # FLOPs of R-CNNs: slow to count, not needed
 ])
-def test_real_models_train_on_streamed_synthetic_scenes_and_evaluate(tmp_path, model, kwargs):
+def test_real_models_train_on_streamed_synthetic_scenes_and_evaluate(tmp_path, model, kwargs, flops):
     pytest.importorskip("pomona.data.synthetic")
     cfg = load_config(None, [
         f"model.name={model}", f"model.kwargs={kwargs}", "imports=[test_engine_tiny_model]", f"output_dir={tmp_path}",
         "data.train.source=synthetic", "data.train.kwargs={num: 2, seed: 0, size: [96, 72]}",
         "data.val.source=synthetic", "data.val.kwargs={num: 1, seed: 50, size: [96, 72]}",
         "solver.batch_size=2", "solver.epochs=1", "solver.warmup_iters=1", "solver.clip_grad_norm=10",
-        "train.progress=false", "eval.max_overlays=1",
+        "train.progress=false", "eval.max_overlays=1", f"eval.flops={str(flops).lower()}",
     ])
     result = train(cfg)
     assert result["iteration"] == 1 and np.isfinite(result["last_losses"]["loss"])
     metrics = result["metrics"]
-    assert metrics["segm"] is not None and metrics["num_gt"] > 0 and metrics["flops"]["gflops"] > 0
+    assert metrics["segm"] is not None and metrics["num_gt"] > 0
+    assert metrics["flops"]["gflops"] > 0 if flops else metrics["flops"] is None
     assert metrics["timing"]["postprocess_ms_per_image"] is None or metrics["timing"]["postprocess_ms_per_image"] > 0
     assert (tmp_path / "eval" / "overlays").is_dir()
 
@@ -320,6 +321,15 @@ def test_cli_train_then_val(tmp_path, capsys):
                  "data.val.kwargs={num_images: 1}", "eval.flops=false", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["checkpoint"] == str(ckpt)
     assert (tmp_path / "run" / "eval" / "metrics.json").is_file()
+    # --data: any dataset a reader understands (here COCO written from the tiny circles).
+    write_coco = pytest.importorskip("pomona.data.formats.coco").write_coco
+    circles = tiny_circles(3, seed=11)
+    write_coco(circles, tmp_path / "coco" / "val.json", categories=["apple"], image_dir=tmp_path / "coco" / "images",
+               write_images=True)
+    assert main(["val", str(ckpt), "--data", str(tmp_path / "coco" / "val.json"), "--out", str(tmp_path / "v2"),
+                 "--json"]) == 0
+    on_coco = json.loads(capsys.readouterr().out)
+    assert on_coco["num_images"] == 3 and on_coco["num_gt"] == sum(len(circles[i].instances) for i in range(3))
     assert main(["train", str(config), "solver.lrr=1"]) == 2
     assert "unknown key 'solver.lrr'" in capsys.readouterr().err
     assert main(["val", str(tmp_path / "none.pt")]) == 2

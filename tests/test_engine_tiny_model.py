@@ -78,7 +78,9 @@ if "test_tiny_maskrcnn" not in _BUILDERS:
         backbone = resnet_fpn_backbone(backbone_name="resnet18", weights=None, norm_layer=FrozenBatchNorm2d,
                                        trainable_layers=5)
         return MaskRCNN(backbone, num_classes=num_classes + 1, min_size=min_size, max_size=max_size,
-                        rpn_batch_size_per_image=64, box_batch_size_per_image=32)
+                        rpn_batch_size_per_image=64, box_batch_size_per_image=32,
+                        rpn_pre_nms_top_n_train=200, rpn_post_nms_top_n_train=100,
+                        rpn_pre_nms_top_n_test=100, rpn_post_nms_top_n_test=50, box_detections_per_img=20)
 
 
 def tiny_circles(num_images: int = 8, height: int = 48, width: int = 64, seed: int = 0,

@@ -230,49 +230,68 @@ def evaluate(
     cats = list(categories) if categories else dataset_categories(samples)
     model = model.to(device)
     timing: Dict[str, float] = {}
-    images, gt_anns, per_image, results_bbox, results_segm, kept = [], [], [], [], [], []
-    iou_type: Optional[str] = None
-    seen_ids: set = set()
-    first: Optional[Sample] = None
+    acc = _Accumulator(iou_threshold, max_overlays if out_dir is not None else 0)
     for index, sample, pred in iter_predictions(model, samples, timing, device, mask_threshold, batch_size,
                                                 fps_warmup):
-        first = first or sample
-        has_masks = sample.instances.masks is not None and pred["rles"] is not None
-        iou_type = iou_type or ("segm" if has_masks else "bbox")
-        if iou_type == "segm" and not has_masks:
-            raise DataError("some images have masks (ground truth and prediction) and this one has not",
-                            sample.file_name or f"image {index}")
-        image_id = _image_id(sample, index, seen_ids)
-        images.append({"id": image_id, "width": sample.width, "height": sample.height, "file_name": sample.file_name})
-        anns = ground_truth_of(sample)
-        gt_anns.append(anns)
-        results_bbox += M.coco_results(image_id, pred["boxes"], pred["scores"], pred["labels"])
-        if iou_type == "segm":
-            results_segm += M.coco_results(image_id, pred["boxes"], pred["scores"], pred["labels"], pred["rles"])
-        per_image.append(_match_one(anns, pred, iou_type, iou_threshold))
-        if len(kept) < max_overlays and out_dir is not None:
-            kept.append((sample, pred))
-    gt = M.coco_ground_truth(images, gt_anns, cats)
-    matches = M.concat_matches(per_image)
+        acc.add(index, sample, pred)
+    gt = M.coco_ground_truth(acc.images, acc.gt_anns, cats)
+    matches = M.concat_matches(acc.per_image)
     paper = M.paper_metrics(matches, score_threshold)
     paper["iou_threshold"] = iou_threshold
+    segm = acc.iou_type == "segm"
     result: Dict[str, Any] = {
-        "num_images": len(images),
-        "num_gt": sum(len(a) for a in gt_anns),
-        "num_predictions": len(results_bbox),
+        "num_images": len(acc.images),
+        "num_gt": sum(len(a) for a in acc.gt_anns),
+        "num_predictions": len(acc.results_bbox),
         "categories": cats,
-        "iou_type": iou_type,
-        "segm": M.coco_evaluate(gt, results_segm, "segm") if iou_type == "segm" else None,
-        "bbox": M.coco_evaluate(gt, results_bbox, "bbox"),
+        "iou_type": acc.iou_type,
+        "segm": M.coco_evaluate(gt, acc.results_segm, "segm") if segm else None,
+        "bbox": M.coco_evaluate(gt, acc.results_bbox, "bbox"),
         "paper": paper,
         "params": count_parameters(model),
         "timing": _timing_summary(timing),
-        "flops": _flops_summary(model, first, device) if flops and first is not None else None,
+        "flops": _flops_summary(model, acc.first, device) if flops and acc.first is not None else None,
     }
     if out_dir is not None:
-        result["files"] = _write_outputs(Path(out_dir), result, results_segm if iou_type == "segm" else results_bbox,
-                                         matches, kept)
+        result["files"] = _write_outputs(Path(out_dir), result, acc.results_segm if segm else acc.results_bbox,
+                                         matches, acc.kept)
     return result
+
+
+class _Accumulator:
+    """Per-image ground truth, COCO results and matches, collected while predictions stream by."""
+
+    def __init__(self, iou_threshold: float, max_kept: int):
+        self.iou_threshold, self.max_kept = iou_threshold, max_kept
+        self.images: List[Dict[str, Any]] = []
+        self.gt_anns: List[List[Dict[str, Any]]] = []
+        self.per_image: List[Dict[str, np.ndarray]] = []
+        self.results_bbox: List[Dict[str, Any]] = []
+        self.results_segm: List[Dict[str, Any]] = []
+        self.kept: List[Tuple[Sample, Dict[str, Any]]] = []  # a few images for overlays
+        self.iou_type: Optional[str] = None  # "segm" when data and model have masks, else "bbox"
+        self.first: Optional[Sample] = None
+        self._ids: set = set()
+
+    def add(self, index: int, sample: Sample, pred: Dict[str, Any]) -> None:
+        self.first = self.first or sample
+        has_masks = sample.instances.masks is not None and pred["rles"] is not None
+        self.iou_type = self.iou_type or ("segm" if has_masks else "bbox")
+        if self.iou_type == "segm" and not has_masks:
+            raise DataError("some images have masks (ground truth and prediction) and this one has not",
+                            sample.file_name or f"image {index}")
+        image_id = _image_id(sample, index, self._ids)
+        self.images.append({"id": image_id, "width": sample.width, "height": sample.height,
+                            "file_name": sample.file_name})
+        anns = ground_truth_of(sample)
+        self.gt_anns.append(anns)
+        self.results_bbox += M.coco_results(image_id, pred["boxes"], pred["scores"], pred["labels"])
+        if self.iou_type == "segm":
+            self.results_segm += M.coco_results(image_id, pred["boxes"], pred["scores"], pred["labels"],
+                                                pred["rles"])
+        self.per_image.append(_match_one(anns, pred, self.iou_type, self.iou_threshold))
+        if len(self.kept) < self.max_kept:
+            self.kept.append((sample, pred))
 
 
 def _timing_summary(timing: Mapping[str, float]) -> Dict[str, Any]:

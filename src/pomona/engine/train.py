@@ -253,13 +253,41 @@ def _progress(trainer: _Trainer):
                 desc="train", leave=True)
 
 
+class _Reporter:
+    """Loss averaging over ``log_every`` iterations, JSONL/CSV records and the progress bar."""
+
+    def __init__(self, trainer: _Trainer, logger: MetricLogger):
+        self.trainer, self.logger = trainer, logger
+        self.bar = _progress(trainer)
+        self.window: Dict[str, List[float]] = {}
+        self.last: Dict[str, float] = {}
+        self.t_start = time.perf_counter()
+
+    def after_step(self, losses: Mapping[str, float], lr: float) -> None:
+        tr = self.trainer
+        for k, v in losses.items():
+            self.window.setdefault(k, []).append(v)
+        if tr.iteration % tr.run_cfg["log_every"] == 0 or tr.epoch_iter == tr.iters_per_epoch:
+            means = {k: float(np.mean(v)) for k, v in self.window.items()}
+            self.last = D.all_reduce_mean(means, str(tr.device))  # on the device: NCCL reduces CUDA tensors only
+            self.window = {}
+            self.logger.log({"iteration": tr.iteration, "epoch": tr.epoch, "lr": lr,
+                             "time_s": time.perf_counter() - self.t_start, **self.last})
+            if self.bar is not None:
+                self.bar.set_postfix({**{k: f"{v:.3f}" for k, v in self.last.items()}, "lr": f"{lr:.2e}"})
+        if self.bar is not None:
+            self.bar.update(1)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
 def _run_epochs(trainer: _Trainer, logger: MetricLogger, stop: _StopFlag) -> Dict[str, Any]:
     cfg = trainer.run_cfg
-    stop_after = cfg["stop_after_iters"]
-    bar = _progress(trainer)
-    window: Dict[str, List[float]] = {}
-    images_seen, t_start, stopped = 0, time.perf_counter(), False
-    last: Dict[str, float] = {}
+    stop_after, every = cfg["stop_after_iters"], cfg["checkpoint_every_iters"]
+    reporter = _Reporter(trainer, logger)
+    images_seen, stopped = 0, False
     try:
         while trainer.epoch < trainer.solver["epochs"] and not stopped:
             trainer.sampler.set_epoch(trainer.epoch, trainer.epoch_iter)
@@ -271,19 +299,7 @@ def _run_epochs(trainer: _Trainer, logger: MetricLogger, stop: _StopFlag) -> Dic
                 trainer.iteration += 1
                 trainer.epoch_iter += 1
                 images_seen += len(images) * trainer.info.world_size
-                for k, v in losses.items():
-                    window.setdefault(k, []).append(v)
-                if trainer.iteration % cfg["log_every"] == 0 or trainer.epoch_iter == trainer.iters_per_epoch:
-                    last = D.all_reduce_mean({k: float(np.mean(v)) for k, v in window.items()},
-                                        str(trainer.device))  # NCCL reduces CUDA tensors only
-                    window = {}
-                    logger.log({"iteration": trainer.iteration, "epoch": trainer.epoch, "lr": lr,
-                                "time_s": time.perf_counter() - t_start, **last})
-                    if bar is not None:
-                        bar.set_postfix({**{k: f"{v:.3f}" for k, v in last.items()}, "lr": f"{lr:.2e}"})
-                if bar is not None:
-                    bar.update(1)
-                every = cfg["checkpoint_every_iters"]
+                reporter.after_step(losses, lr)
                 if every and trainer.iteration % every == 0 and trainer.epoch_iter < trainer.iters_per_epoch:
                     trainer.save()
                 # Ctrl-C may reach the processes at different iterations: agree before stopping.
@@ -301,11 +317,10 @@ def _run_epochs(trainer: _Trainer, logger: MetricLogger, stop: _StopFlag) -> Dic
                 trainer.save()  # mid-epoch: iteration-level resume point
             D.barrier()
     finally:
-        if bar is not None:
-            bar.close()
-    elapsed = time.perf_counter() - t_start
+        reporter.close()
+    elapsed = time.perf_counter() - reporter.t_start
     return {"stopped_early": stopped, "train_time_s": elapsed,
-            "images_per_s": images_seen / elapsed if elapsed > 0 else None, "last_losses": last}
+            "images_per_s": images_seen / elapsed if elapsed > 0 else None, "last_losses": reporter.last}
 
 
 def train(

@@ -17,13 +17,16 @@ of the attention convs, nor where exactly the gate sits):
   used (default 31: ~124 input pixels at 1/4 scale, two to three apple diameters, and the whole
   column at 1/32). Both K are builder arguments, so whole-axis K can be chosen for a fixed size.
 * **Computation.** The strip convs are computed as dense band matrices (:class:`StripConv`), a
-  matmul per axis with exactly the ``H^2 W`` / ``H W^2`` cost; numerically equal to ``nn.Conv2d``
-  with a ``K x 1`` / ``1 x K`` kernel (tested), and safe where oneDNN's conv is not.
+  matmul per axis with exactly the ``H^2 W`` / ``H W^2`` cost whatever K is (K only sets how far
+  the band reaches); numerically equal to ``nn.Conv2d`` with a ``K x 1`` / ``1 x K`` kernel
+  (tested), and safe where oneDNN's conv is not. Measured for the paper's model at 1333 x 800:
+  7 mask-branch modules, 1351 params, 134 MFLOPs; 4 kernel-branch modules, 2692 params,
+  18 MFLOPs (``benchmarks/bench_model.py``) — under 0.05 % of the model's FLOPs.
 * **Gate.** Att-Block = conv (regular or depthwise separable) -> GroupNorm -> ReLU -> attention;
   the gate multiplies the block's output, so the block replaces a plain conv one to one.
 
 The class is called :class:`StripSpatialAttention` because timm's ``LightSpatialAttn`` is a
-different operation (channel-pooled 3x3 conv, no strips).
+different operation (channel mean + max pooled to one map, then one square 7x7 conv; no strips).
 """
 
 from __future__ import annotations

@@ -20,6 +20,10 @@ Known differences from Caffe (torchvision's parts): the RPN scores each anchor w
 logit, not a 2-way softmax (9 instead of 18 outputs); RoIs with IoU < 0.5 are all background
 (py-faster-rcnn: [0.1, 0.5)); no minimum proposal size of 16 px; PyTorch pooling rounds down.
 
+The default anchors are py-faster-rcnn's (PASCAL objects at 600 px); apples of 40-65 px in a
+1920x1080 frame are 20-35 px at 600 px, so for real work pass ``anchor_sizes`` that bracket the
+training boxes (e.g. ``(16, 32, 64)``: still k = 9), or run the ``_r50_fpn`` models (32..512 on P2..P6).
+
 Weights: nothing is downloaded. ``backbone_weights_path`` is a local state dict of the ImageNet
 classification model (torchvision ``vgg16`` / ``resnet50`` layout; ``ZFNetFeatures`` layout for ZF);
 for VGG16 its fc6/fc7 also initialise the box head, as py-faster-rcnn does. ``weights_path`` is
@@ -59,6 +63,7 @@ __all__ = [
     "SingleMapBackbone",
     "SingleMapRoIPool",
     "FCBoxHead",
+    "load_detector_weights",
     "faster_rcnn_zf",
     "faster_rcnn_vgg16",
     "faster_rcnn_r50_fpn",
@@ -404,7 +409,8 @@ def mask_rcnn_r50_fpn(
 ) -> MaskRCNN:
     """torchvision ``maskrcnn_resnet50_fpn`` (v1) with ``num_classes + 1`` classes, nothing downloaded.
 
-    With 1 class and no weights it has 43.976M parameters (the segmentation paper's Table 2: 43.97M).
+    With 1 class and no weights it has 43.976M parameters (the segmentation paper's Table 2: 43.97M);
+    with ``backbone_weights_path`` BatchNorm is frozen (affine terms become buffers): 43.922M.
     ``backbone_weights_path``: torchvision ``resnet50`` state dict. ``**kwargs`` go to ``MaskRCNN``.
     """
     _check_num_classes(num_classes)
