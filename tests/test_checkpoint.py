@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from pomona.engine.checkpoint import (
-    attach_identity, capture_rng_state, load_checkpoint, load_model, restore_rng_state, save_checkpoint,
+    attach_identity, capture_rng_state, export_weights, load_checkpoint, load_model, restore_rng_state, save_checkpoint,
 )
 from pomona.errors import CheckpointError
 from pomona.models import build_model
@@ -110,3 +110,21 @@ def test_only_tensors_and_primitives_are_stored(tmp_path):
     with pytest.raises(CheckpointError, match="cannot store checkpoint.extra"):
         save_checkpoint(tmp_path / "x.pt", _model(), extra=object())
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_exported_weights_are_smaller_and_load_the_same_model(tmp_path):
+    model = _model(width=8)
+    opt = torch.optim.SGD(model.parameters(), lr=0.1, momentum=0.9)
+    model.train()
+    model([torch.rand(3, 16, 16)], [{"masks": torch.ones(1, 16, 16, dtype=torch.uint8)}])["loss_mask"].backward()
+    opt.step()
+    full = save_checkpoint(tmp_path / "full.pt", model, opt, config={"seed": 0}, categories=["apple"])
+    slim = export_weights(full, tmp_path / "slim.pt", metrics={"f1": 0.5})
+    half = export_weights(full, tmp_path / "half.pt", half=True)
+    assert half.stat().st_size < slim.stat().st_size < full.stat().st_size
+    data = load_checkpoint(slim)
+    assert "optimizer" not in data and data["categories"] == ["apple"] and data["metrics"] == {"f1": 0.5}
+    x = torch.rand(1, 3, 12, 12)
+    model.eval()
+    assert torch.equal(load_model(slim).body(x), model.body(x))
+    torch.testing.assert_close(load_model(half).body(x), model.body(x), atol=1e-2, rtol=1e-2)

@@ -171,6 +171,7 @@ def test_per_size_breakdown_counts_objects_and_predictions_by_area():
     assert (sizes["small"]["tp"], sizes["small"]["fn"], sizes["small"]["fp"]) == (1, 0, 0)
     assert (sizes["medium"]["tp"], sizes["medium"]["fn"], sizes["medium"]["recall"]) == (0, 1, 0.0)
     assert (sizes["large"]["fp"], sizes["large"]["precision"], sizes["large"]["num_gt"]) == (1, 0.0, 0)
+    assert sizes["large"]["recall"] is None and sizes["medium"]["precision"] is None  # undefined, not 0
 
 
 def test_box_and_mask_iou_agree_with_independent_computations():

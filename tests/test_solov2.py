@@ -198,6 +198,22 @@ def test_strip_attention_sees_the_whole_column_then_row():
     assert (x.grad.abs().sum(1)[0] > 0).sum() == 4  # 2 x 2 reach at the corner
 
 
+@pytest.mark.parametrize("axis", ["vertical", "horizontal"])
+@pytest.mark.parametrize("in_ch,out_ch,k,h,w", [(1, 1, 23, 12, 9), (3, 2, 5, 7, 11), (2, 1, 79, 10, 13)])
+def test_strip_conv_equals_a_zero_padded_k_by_1_conv(axis, in_ch, out_ch, k, h, w):
+    import torch.nn.functional as F
+
+    from pomona.models.attention import StripConv
+
+    strip = StripConv(in_ch, out_ch, k, axis)
+    x = torch.rand(2, in_ch, h, w)
+    weight = strip.weight[:, :, :, None] if axis == "vertical" else strip.weight[:, :, None, :]
+    padding = (k // 2, 0) if axis == "vertical" else (0, k // 2)
+    with torch.no_grad(), torch.backends.mkldnn.flags(enabled=False):  # the reference conv, not oneDNN's
+        expected = F.conv2d(x, weight, strip.bias, padding=padding)
+        torch.testing.assert_close(strip(x), expected, atol=1e-5, rtol=1e-5)
+
+
 def test_att_block_gates_by_a_map_in_zero_one():
     block = AttBlock(8, 16, separable=True, kernel_size=5, num_groups=4)
     x = torch.rand(2, 8, 10, 10)

@@ -32,6 +32,7 @@ __all__ = [
     "load_model",
     "model_from_checkpoint",
     "model_identity",
+    "export_weights",
     "capture_rng_state",
     "restore_rng_state",
 ]
@@ -215,6 +216,26 @@ def model_from_checkpoint(data: Mapping[str, Any], source: Any = None, device: A
     if eval_mode:
         model.eval()
     return model
+
+
+def export_weights(src: PathLike, dst: PathLike, half: bool = False, **extra: Any) -> Path:
+    """Write a deployable copy of a training checkpoint: model weights, model identity, config and
+    categories only (no optimizer, scheduler or RNG state: about half the size with SGD momentum).
+
+    Args:
+        half: store floating-point weights as float16 (half again); :func:`load_model` casts them back.
+        **extra: more entries to store (e.g. ``metrics=...`` for a model card).
+    """
+    data = load_checkpoint(src)
+    model = {k: (v.half() if half and v.is_floating_point() else v) for k, v in data["model"].items()}
+    payload: Dict[str, Any] = {k: data[k] for k in ("format", "version", "model_name", "model_kwargs", "config",
+                                                    "categories", "epoch", "iteration") if k in data}
+    payload.update(model=model, exported_from=str(src), half=bool(half), **extra)
+    _check_primitive({k: v for k, v in payload.items() if k != "model"}, "checkpoint")
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    atomic_write_bytes(dst, buffer.getvalue())
+    return Path(dst)
 
 
 def _import_config_modules(data: Mapping[str, Any]) -> None:

@@ -218,8 +218,11 @@ def counts_at_threshold(matches: Mapping[str, np.ndarray], score_threshold: floa
     fn = int(gt_in.sum()) - tp
     out = {"tp": tp, "fp": fp, "fn": fn, "num_gt": int(gt_in.sum()), "num_predictions": int(keep.sum())}
     out.update(_prf(tp, fp, fn) if size is None else _prf_sized(tp_pred, fp, tp, fn))
-    if size is not None and out["num_gt"] == 0 and out["num_predictions"] == 0:
-        out.update(precision=None, recall=None, f1=None)  # nothing of this size: undefined, not 0
+    if size is not None:  # a bucket without objects has no recall, one without predictions no precision
+        if out["num_gt"] == 0:
+            out.update(recall=None, f1=None)
+        if out["num_predictions"] == 0:
+            out.update(precision=None, f1=None)
     out["miou_paper"] = tp / (tp + fp + fn) if tp + fp + fn else 0.0
     ious = np.asarray(matches["iou"])[matched]
     out["mean_matched_iou"] = float(ious.mean()) if len(ious) else 0.0

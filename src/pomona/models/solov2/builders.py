@@ -27,6 +27,7 @@ __all__ = [
 # CPU variants: narrower heads, fewer stacked convs, a smaller input.
 _LITE = dict(fpn_channels=128, mask_feat_channels=64, mask_out_channels=128, head_channels=128, head_convs=2,
              min_size=480, max_size=640)
+CPU_HEAD_DEFAULTS = _LITE  # public name for other families' CPU variants (e.g. EfficientNet-Lite)
 
 
 def _build(backbone_name: str, *, num_classes: int, weights_path, backbone_kwargs: Optional[dict] = None,

@@ -5,9 +5,9 @@ from __future__ import annotations
 import math
 from typing import List, Sequence, Tuple
 
+import torch
 import torch.nn as nn
 import torch.nn.functional as F
-import torch
 from torch import Tensor
 
 from pomona.errors import ModelError

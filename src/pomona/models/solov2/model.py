@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from typing import Dict, List, Optional, Sequence, Tuple
 
-import torch
 import torch.nn as nn
 from torch import Tensor
 from torchvision.models.detection.transform import GeneralizedRCNNTransform

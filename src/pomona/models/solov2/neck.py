@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from typing import Dict, List, Mapping, Sequence
+from typing import List, Mapping, Sequence
 
 import torch
 import torch.nn as nn
