@@ -50,6 +50,7 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--batch-size", type=int, default=2)
     p.add_argument("--size", type=int, default=320, help="input side (the 640x640 crops are resized to it)")
     p.add_argument("--lr", type=float, default=0.01)
+    p.add_argument("--seed", type=int, default=0, help="config seed: initialisation, data order, augmentation")
     p.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a crowded machine)")
     p.add_argument("--val-limit", type=int, default=None, help="smoke runs only: the first N val images")
     p.add_argument("--out", default="/tmp/bench_pretrained")
@@ -73,6 +74,7 @@ def build_config(args: argparse.Namespace, arm: str):
         "rpn_post_nms_top_n_test": 300,
     }
     overrides = [
+        f"seed={args.seed}",
         f"model.name={MODEL}",
         f"model.kwargs={json.dumps(kwargs)}",
         f"data.train.path={root / 'train.json'}",
@@ -114,7 +116,7 @@ def run_arm(args: argparse.Namespace, arm: str) -> dict:
                        out_dir=Path(args.out) / arm / "eval", flops=False, max_overlays=2)
     box = metrics["bbox"]
     summary = {
-        "arm": arm, "model": MODEL, "input_size": args.size, "iterations": result["iteration"],
+        "arm": arm, "seed": args.seed, "model": MODEL, "input_size": args.size, "iterations": result["iteration"],
         "batch_size": args.batch_size, "images_seen": result["iteration"] * args.batch_size,
         "train_minutes": train_s / 60.0, "eval_minutes": (time.perf_counter() - t1) / 60.0,
         "val_images": metrics["num_images"], "val_boxes": metrics["num_gt"],

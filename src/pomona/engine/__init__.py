@@ -5,7 +5,8 @@ Plain functions for runners and tests:
 * :func:`pomona.engine.config.load_config` — YAML + ``_base_`` + ``key=value`` overrides -> config dict.
 * :func:`pomona.engine.train.train` — ``config -> result dict`` (checkpoints, logs, final evaluation).
 * :func:`pomona.engine.evaluate.evaluate` — ``model, samples -> metrics dict``.
-* :mod:`pomona.engine.checkpoint` — ``save_checkpoint``, ``load_checkpoint``, ``load_model``.
+* :mod:`pomona.engine.checkpoint` — ``save_checkpoint``, ``load_checkpoint``, ``load_model``,
+  ``export_weights`` (weights-only copy for shipping a model).
 
 Submodules are imported lazily so that ``import pomona.engine`` stays light.
 """
@@ -15,7 +16,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-__all__ = ["load_config", "train", "evaluate", "save_checkpoint", "load_checkpoint", "load_model"]
+__all__ = ["load_config", "train", "evaluate", "save_checkpoint", "load_checkpoint", "load_model", "export_weights"]
 
 _LAZY = {
     "load_config": "pomona.engine.config",
@@ -24,6 +25,7 @@ _LAZY = {
     "save_checkpoint": "pomona.engine.checkpoint",
     "load_checkpoint": "pomona.engine.checkpoint",
     "load_model": "pomona.engine.checkpoint",
+    "export_weights": "pomona.engine.checkpoint",
 }
 
 
