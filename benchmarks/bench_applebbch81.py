@@ -9,7 +9,7 @@ first and only evaluation.
 
 Run (writes OUT/summary.json, OUT/checkpoint_last.pt, OUT/eval/metrics.json)::
 
-    python benchmarks/bench_applebbch81.py --model faster_rcnn_zf --minutes 18 --out /tmp/bench_applebbch81
+    python benchmarks/bench_applebbch81.py --model faster_rcnn_zf --minutes 20 --out /tmp/bench_applebbch81
 
 The data is read from ``../shared/data/applebbch81`` beside the checkout (or $POMONA_SHARED_DATA).
 """
@@ -42,7 +42,7 @@ def parse_args() -> argparse.Namespace:
                    help="single-map models only: 3 sizes x 3 ratios = 9 anchors; the default brackets the "
                         "training boxes (sqrt(w*h) 5-95th percentile 31-86 px at 640, i.e. 16-43 px at 320)")
     p.add_argument("--iters", type=int, default=10_000, help="stop after this many iterations")
-    p.add_argument("--minutes", type=float, default=18.0, help="stop training after this many minutes")
+    p.add_argument("--minutes", type=float, default=20.0, help="stop training after this many minutes")
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--lr", type=float, default=0.005)
     p.add_argument("--threads", type=int, default=2)

@@ -7,14 +7,14 @@ output_dir: runs/demo
 seed: 0
 model:
   name: solov2_lite0_att
-  kwargs: {min_size: 384, max_size: 512}
+  kwargs: {min_size: 240, max_size: 320}
 data:
-  train: {source: synthetic, kwargs: {num: 400, seed: 0, size: [640, 480]}}
-  val: {source: synthetic, kwargs: {num: 16, seed: 1000, size: [640, 480]}}
+  train: {source: synthetic, kwargs: {num: 350, seed: 0, size: [320, 240]}}
+  val: {source: synthetic, kwargs: {num: 16, seed: 1000, size: [320, 240]}}
   num_workers: 1
 augment:
   hflip_prob: 0.5
-  scale_range: [0.9, 1.1]
+  scale_range: [0.8, 1.25]
   brightness: 0.15
   contrast: 0.15
   saturation: 0.15
