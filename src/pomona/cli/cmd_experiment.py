@@ -83,3 +83,101 @@ def _localization_text(result, out) -> str:
     return markdown_report(result) + f"\nwritten to {out}/localization.{{md,json}}" + (
         " and localization_errors.png" if "synthetic" in result else ""
     )
+
+
+# ------------------------------------------------------------------ the papers' tables (pomona.experiments.tables)
+def _add_table_arguments(p: argparse.ArgumentParser, kind: str, example: str) -> None:
+    p.add_argument("experiment_file", metavar="EXPERIMENT.yaml",
+                   help=f"experiment definition (e.g. {example}): base training config, rows, budgets")
+    p.add_argument("overrides", nargs="*", metavar="key=value",
+                   help="overrides of the base training config (e.g. data.train.path=... solver.epochs=2)")
+    p.add_argument("--out", default=None, help="output folder (default: the file's output_dir)")
+    p.add_argument("--checkpoints", nargs="+", default=[], metavar="ROW=CKPT",
+                   help="evaluate these checkpoints instead of training the named rows"
+                        + (" (rows are named MODEL@nSIZE#rREPEAT)" if kind == "learning-curve" else
+                           " (rows are named MODEL@original / MODEL@foreground)" if kind == "foreground" else ""))
+    p.add_argument("--rows", default=None, help="comma-separated row names to run (default: all)")
+    p.add_argument("--force", action="store_true", help="redo rows that already have a result")
+    p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: the config's train.device)")
+    if kind == "learning-curve":
+        p.add_argument("--sizes", default=None, help="comma-separated training-set sizes "
+                                                     "(default: the file's, else 10,20,50,100,200,300,400,560)")
+        p.add_argument("--repeats", type=int, default=None, help="random subsets per size (default: the file's, else 5)")
+    if kind == "foreground":
+        p.add_argument("--max-depth", type=float, default=None, help="metres (default: the file's, else 1.2)")
+    add_json_flag(p)
+
+
+def _parse_checkpoints(items) -> Dict[str, str]:
+    from pomona.errors import ConfigError
+
+    out: Dict[str, str] = {}
+    for item in items:
+        name, sep, path = item.rpartition("=")
+        if not sep or not name or not path:
+            raise ConfigError(f"--checkpoints entry {item!r} is not ROW=CHECKPOINT", "--checkpoints")
+        out[name] = path
+    return out
+
+
+def _table_run(kind: str):
+    def run(args: argparse.Namespace) -> int:
+        import sys
+
+        from pomona.errors import ConfigError
+        from pomona.experiments import tables
+
+        overrides = list(args.overrides) + ([f"train.device={args.device}"] if args.device else [])
+        spec = tables.load_experiment(args.experiment_file, overrides, kind=kind)
+        if args.rows:
+            wanted = [n.strip() for n in args.rows.split(",") if n.strip()]
+            missing = set(wanted) - {r.name for r in spec["rows"]}
+            if missing:
+                raise ConfigError(f"--rows: no rows named {sorted(missing)} (rows: {[r.name for r in spec['rows']]})",
+                                  args.experiment_file)
+            spec["rows"] = [r for r in spec["rows"] if r.name in wanted]
+        if getattr(args, "sizes", None):
+            try:
+                spec["sizes"] = [int(v) for v in args.sizes.split(",") if v.strip()]
+            except ValueError:
+                raise ConfigError(f"--sizes must be comma-separated integers, got {args.sizes!r}", "--sizes") from None
+        if getattr(args, "repeats", None) is not None:
+            if args.repeats < 1:
+                raise ConfigError(f"--repeats must be >= 1, got {args.repeats}", "--repeats")
+            spec["repeats"] = args.repeats
+        if getattr(args, "max_depth", None) is not None:
+            spec["max_depth"] = args.max_depth
+        out = args.out or spec.get("output_dir") or f"runs/experiments/{kind}"
+        runner = {"ablation": tables.run_ablation, "compare": tables.run_compare,
+                  "learning-curve": tables.run_learning_curve, "foreground": tables.run_foreground}[kind]
+        log = None if args.json else (lambda line: print(line, file=sys.stderr, flush=True))
+        result = runner(spec, out, checkpoints=_parse_checkpoints(args.checkpoints), force=args.force, log=log)
+        emit(args, result, lambda r: Path(r["files"]["markdown"]).read_text(encoding="utf-8")
+             + f"\nwritten: {r['files']['markdown']}, {r['files']['json']}, {r['files']['plot']}")
+        return 0
+
+    return run
+
+
+@experiment("ablation", "the segmentation paper's Table 3 rows (baseline, +EfficientNetV2, +Att ...): F1, mAP")
+def _ablation(p: argparse.ArgumentParser):
+    _add_table_arguments(p, "ablation", "configs/experiments/ablation_cpu.yaml")
+    return _table_run("ablation")
+
+
+@experiment("compare", "the segmentation paper's Table 2: models x F1 / mAP / mIoU / FLOPs / Params / FPS")
+def _compare(p: argparse.ArgumentParser):
+    _add_table_arguments(p, "compare", "configs/experiments/compare_cpu.yaml")
+    return _table_run("compare")
+
+
+@experiment("learning-curve", "the detection paper's Fig. 5: AP vs training-set size, repeated random subsets")
+def _learning_curve(p: argparse.ArgumentParser):
+    _add_table_arguments(p, "learning-curve", "configs/experiments/learning_curve_cpu.yaml")
+    return _table_run("learning-curve")
+
+
+@experiment("foreground", "the detection paper's Original-RGB vs Foreground-RGB (depth > 1.2 m removed)")
+def _foreground(p: argparse.ArgumentParser):
+    _add_table_arguments(p, "foreground", "configs/experiments/foreground_cpu.yaml")
+    return _table_run("foreground")

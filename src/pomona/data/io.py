@@ -201,7 +201,7 @@ def _load_exr(path: Path) -> np.ndarray:
         import OpenEXR
     except ImportError:
         if not cv2.haveImageReader(os.fspath(path)):
-            raise DepthError("this OpenCV cannot read OpenEXR; pip install openexr to read .exr depth", path) from None
+            raise DepthError("this OpenCV cannot read OpenEXR; pip install 'pomona[formats]' to read .exr depth", path) from None
         return _single_channel(_decode(data, path, DepthError), path)
     if not data.startswith(b"\x76\x2f\x31\x01"):
         raise DepthError("not an OpenEXR file (bad magic number)", path)
@@ -226,7 +226,7 @@ def _load_mat(path: Path) -> np.ndarray:
     try:
         import scipy.io
     except ImportError:
-        raise DepthError("reading .mat depth needs scipy (pip install scipy)", path) from None
+        raise DepthError("reading .mat depth needs scipy (pip install 'pomona[formats]')", path) from None
     _check_mat5_structure(_read_bytes(path, DepthError), path)
     try:
         variables = scipy.io.loadmat(str(path))

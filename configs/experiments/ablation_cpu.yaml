@@ -1,0 +1,19 @@
+# The Table 3 rows on CPU-sized models and the synthetic orchard (streamed on the fly): 1 epoch of 48 small
+# scenes per row, about 10-20 minutes in all on 2 cores. The EfficientNetV2 step is played by EfficientNet-Lite0
+# (same family, CPU-sized; random init like the baseline so the rows stay comparable), the baseline by ResNet-18:
+#   pomona experiment ablation configs/experiments/ablation_cpu.yaml --out runs/experiments/ablation_cpu
+# Numbers from 1 epoch on synthetic data show that the pipeline works, not which variant is better.
+experiment: ablation
+base_config: ../cpu_synthetic.yaml
+overrides: [solver.epochs=1, "solver.milestones=[]", eval.max_overlays=2]
+output_dir: runs/experiments/ablation_cpu
+rows:
+  - {name: baseline, model: solov2_r18_lite, kwargs: {attention: none}, paper: {f1: 86.1, map: 86.5}}
+  - {name: +EfficientNetV2, model: solov2_lite0_att, kwargs: {attention: none, pretrained: false},
+     paper: {f1: 86.6, map: 86.7}}
+  - {name: +Att mask-feature, model: solov2_lite0_att, kwargs: {attention: mask_feature, pretrained: false},
+     paper: {f1: 86.6, map: 87.7}}
+  - {name: +Att kernel, model: solov2_lite0_att, kwargs: {attention: kernel, pretrained: false},
+     paper: {f1: 87.8, map: 89.0}}
+  - {name: both, model: solov2_lite0_att, kwargs: {attention: both, pretrained: false},
+     paper: {f1: 88.5, map: 90.1}}

@@ -1,0 +1,14 @@
+# Table 2's columns for CPU-sized models on the synthetic orchard (1 epoch of 48 scenes each, ~10 min on 2 cores):
+#   pomona experiment compare configs/experiments/compare_cpu.yaml --out runs/experiments/compare_cpu
+# The paper's numbers (its real data, full-size models, RTX 3090) are shown for the rows they correspond to.
+experiment: compare
+base_config: ../cpu_synthetic.yaml
+overrides: [solver.epochs=1, "solver.milestones=[]", eval.max_overlays=2]
+output_dir: runs/experiments/compare_cpu
+rows:
+  - {name: SOLOv2 R18-lite, model: solov2_r18_lite}
+  - {name: SOLOv2 MobileNetV3 + Att, model: solov2_mbv3_att}
+  - {name: SOLOv2 Lite0 + Att, model: solov2_lite0_att}
+  - name: Faster R-CNN Lite0-FPN (boxes)
+    model: faster_rcnn_lite0_fpn
+    overrides: [solver.base_lr=0.005]

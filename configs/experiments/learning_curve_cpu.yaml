@@ -1,0 +1,12 @@
+# A small learning curve on the synthetic orchard: sizes 4, 8, 16, 32 of 32 scenes, 3 repeats, the R18-lite
+# SOLOv2 for 2 epochs each (12 trainings, roughly 15 minutes on 2 cores):
+#   pomona experiment learning-curve configs/experiments/learning_curve_cpu.yaml --out runs/experiments/lc_cpu
+experiment: learning-curve
+base_config: ../cpu_synthetic.yaml
+overrides: [data.train.kwargs.num=32, solver.epochs=2, "solver.milestones=[]", eval.max_overlays=0]
+output_dir: runs/experiments/learning_curve_cpu
+sizes: [4, 8, 16, 32]
+repeats: 3
+subset_seed: 0
+rows:
+  - {name: SOLOv2 R18-lite, model: solov2_r18_lite}
