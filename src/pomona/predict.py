@@ -51,6 +51,8 @@ __all__ = [
     "InputFrame",
     "iter_input_frames",
     "ExternalMasks",
+    "JsonLinesWriter",
+    "stream_predict",
 ]
 
 SCHEMA = "pomona.picking/1"
@@ -432,3 +434,108 @@ def _strip_colour_suffix(stem: str) -> str:
         if stem.endswith(suffix) and len(stem) > len(suffix):
             return stem[: -len(suffix)]
     return stem
+
+
+# ---------------------------------------------------------------------------- streaming (cameras, recordings)
+class JsonLinesWriter:
+    """One JSON record per line, flushed as written: a crash or Ctrl-C keeps every record before it.
+
+    Unlike the per-frame files this is not written atomically (a stream has no end to wait for);
+    a reader should ignore a last line without its newline.
+    """
+
+    def __init__(self, path: PathLike):
+        self.path = os.fspath(path)
+        parent = os.path.dirname(os.path.abspath(self.path))
+        os.makedirs(parent, exist_ok=True)
+        self._file = open(self.path, "w", encoding="utf-8")
+        self.count = 0
+
+    def write(self, record: Dict[str, Any]) -> None:
+        import json
+
+        self._file.write(json.dumps(record, separators=(",", ":")) + "\n")
+        self._file.flush()
+        self.count += 1
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._file.close()
+
+    def __enter__(self) -> "JsonLinesWriter":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def stream_predict(
+    source: Any,
+    writer: JsonLinesWriter,
+    predictor: Optional[Predictor] = None,
+    external: Optional[ExternalMasks] = None,
+    config: Optional[LocalizeConfig] = None,
+    overlay_dir: Optional[PathLike] = None,
+    progress: Optional[bool] = None,
+) -> Dict[str, Any]:
+    """Predict on every frame of a :class:`~pomona.sources.FrameSource`, one JSON line per frame.
+
+    Each record is the :func:`picking_result` of the frame (schema :data:`SCHEMA`, with the
+    frame's ``timestamp``); overlays go to ``overlay_dir/<frame_id>.png``. ``progress``: a tqdm bar
+    (``None``: only on a terminal; with a total when the source knows its length).
+
+    Returns throughput: ``frames``, ``wall_s``, ``fps`` and the time in seconds spent in the model
+    (forward + post-processing), in localization and in I/O (reading frames, writing records and
+    overlays), plus the source's skip counts.
+    """
+    from tqdm import tqdm
+
+    if (predictor is None) == (external is None):
+        raise ConfigError("stream_predict needs exactly one of a predictor or external masks")
+    config = predictor.localize_config if predictor is not None else (config or LocalizeConfig())
+    spent = {"model": 0.0, "localize": 0.0, "io": 0.0}
+    start = time.perf_counter()
+    frames = iter(source)
+    bar = tqdm(total=getattr(source, "length", None), unit="frame", disable=None if progress is None else not progress)
+    try:
+        while True:
+            tick = time.perf_counter()
+            frame = next(frames, None)
+            spent["io"] += time.perf_counter() - tick
+            if frame is None:
+                break
+            result, apples, masks = _predict_one(frame, predictor, external, config, source)
+            spent["model"] += (result["timings_ms"]["model"] + result["timings_ms"]["postprocess"]) / 1e3
+            spent["localize"] += result["timings_ms"]["localize"] / 1e3
+            tick = time.perf_counter()
+            writer.write(result)
+            if overlay_dir is not None:
+                from pomona.localize import resize_masks
+
+                tinted = resize_masks(masks, frame.height, frame.width) if len(masks) else None
+                write_overlay(frame, apples, os.path.join(os.fspath(overlay_dir), f"{frame.frame_id}.png"), tinted)
+            spent["io"] += time.perf_counter() - tick
+            bar.update(1)
+    finally:
+        bar.close()
+    wall = time.perf_counter() - start
+    count = writer.count
+    stats = getattr(source, "stats", None)
+    return {
+        "frames": count, "wall_s": wall, "fps": count / wall if wall > 0 else 0.0,
+        "time_s": spent, "per_frame_ms": {k: 1e3 * v / max(count, 1) for k, v in spent.items()},
+        "skipped": dict(stats.skipped) if stats is not None else {},
+        "chosen": dict(stats.chosen) if stats is not None else {},
+    }
+
+
+def _predict_one(frame: RGBDFrame, predictor, external, config, source):
+    if predictor is not None:
+        return predictor.predict_frame(frame)
+    item = InputFrame(frame, os.fspath(getattr(source, "spec", "")), file_name=frame.frame_id)
+    masks, scores, description = external.masks_for(item)
+    tick = time.perf_counter()
+    apples = localize(masks, frame, scores, config)
+    result = picking_result(frame, apples, external.name, config, {"localize": (time.perf_counter() - tick) * 1e3})
+    result["mask_source"] = description
+    return result, apples, masks

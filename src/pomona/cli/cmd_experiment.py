@@ -93,7 +93,8 @@ def _add_table_arguments(p: argparse.ArgumentParser, kind: str, example: str) ->
                    help="overrides of the base training config (e.g. data.train.path=... solver.epochs=2)")
     p.add_argument("--out", default=None, help="output folder (default: the file's output_dir)")
     p.add_argument("--checkpoints", nargs="+", default=[], metavar="ROW=CKPT",
-                   help="evaluate these checkpoints instead of training the named rows"
+                   help="evaluate these checkpoints instead of training the named rows (give it after "
+                        "EXPERIMENT.yaml and the overrides)"
                         + (" (rows are named MODEL@nSIZE#rREPEAT)" if kind == "learning-curve" else
                            " (rows are named MODEL@original / MODEL@foreground)" if kind == "foreground" else ""))
     p.add_argument("--rows", default=None, help="comma-separated row names to run (default: all)")

@@ -6,6 +6,7 @@ import argparse
 import json
 import os
 import re
+import sys
 import time
 from pathlib import Path
 from typing import Any, Dict, List
@@ -35,8 +36,27 @@ def register(subparsers) -> None:
         help="masks instead of a model: 'gt' (the input dataset's own), a COCO json (or any dataset) "
         "matched by file name, or a label PNG (one id per instance) for a single frame",
     )
-    p.add_argument("inputs", nargs="+", metavar="INPUT", help="colour image(s), frame folder(s) or dataset(s)")
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("inputs", nargs="*", metavar="INPUT", help="colour image(s), frame folder(s) or dataset(s)")
+    p.add_argument("--out", metavar="DIR", help="output folder (per-frame JSON + overlay; not with --source)")
+    stream = p.add_argument_group(
+        "streaming", "frames from a camera or a recording, one JSON line per frame (--source ... --jsonl FILE)"
+    )
+    stream.add_argument(
+        "--source", metavar="SRC",
+        help="'realsense' (live camera), a RealSense recording (.db3/.bag), a ROS 1 .bag or ROS 2 bag "
+        "(folder, .db3, .mcap) or a frame folder",
+    )
+    stream.add_argument("--jsonl", metavar="FILE", help="JSON Lines output, one pomona.picking/1 record per frame")
+    stream.add_argument("--overlay-dir", metavar="DIR", help="also write an overlay PNG per frame there")
+    stream.add_argument("--color-topic", metavar="T", help="bag topic of the colour images (default: discovered)")
+    stream.add_argument("--depth-topic", metavar="T", help="bag topic of the depth images (default: discovered)")
+    stream.add_argument("--info-topic", metavar="T", help="bag topic of the colour CameraInfo (default: discovered)")
+    stream.add_argument(
+        "--sync-tolerance", type=float, default=None, metavar="MS",
+        help="largest colour-depth stamp difference of a pair in a bag, milliseconds (default 20)",
+    )
+    stream.add_argument("--max-frames", type=int, default=None, help="stop a live camera after N frames")
+    stream.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--depth", action="append", metavar="D", help="depth image for an image INPUT (one per image)")
     p.add_argument("--depth-unit", default=None, help="unit of integer depth files (default mm)")
     p.add_argument("--intrinsics", metavar="J", help="intrinsics JSON of the colour camera")
@@ -73,6 +93,10 @@ def run(args: argparse.Namespace) -> int:
     )
     if not 0.0 <= args.score_threshold <= 1.0:
         raise ConfigError(f"--score-threshold must lie in [0, 1], got {args.score_threshold}")
+    if getattr(args, "source", None) is not None:
+        return _run_stream(args, config)
+    if not args.inputs or not args.out:
+        raise ConfigError("give INPUT(s) and --out DIR, or --source SRC and --jsonl FILE")
     predictor = external = None
     if args.model:
         predictor = load_predictor(
@@ -118,6 +142,60 @@ def run(args: argparse.Namespace) -> int:
         summary.append(entry)
     emit(args, {"out": os.fspath(out), "frames": summary}, _text)
     return 0
+
+
+def _run_stream(args: argparse.Namespace, config: Any) -> int:
+    """``--source``: frames from a camera, recording, bag or folder -> one JSON line each."""
+    from pomona.predict import ExternalMasks, JsonLinesWriter, load_predictor, stream_predict
+    from pomona.sources import open_source
+
+    if args.inputs or args.out:
+        raise ConfigError("--source replaces INPUT(s) and --out (write with --jsonl FILE and --overlay-dir DIR)")
+    if not args.jsonl:
+        raise ConfigError("--source needs --jsonl FILE for its records")
+    if args.masks == "gt":
+        raise ConfigError("--masks gt needs an annotated dataset as INPUT, not a --source")
+    options = {
+        "color_topic": args.color_topic, "depth_topic": args.depth_topic, "info_topic": args.info_topic,
+        "sync_tolerance": None if args.sync_tolerance is None else args.sync_tolerance / 1e3,
+        "intrinsics": args.intrinsics, "max_frames": args.max_frames,
+    }
+    if args.depth_unit is not None:
+        options["depth_unit"] = args.depth_unit
+    predictor = external = None
+    if args.model:
+        predictor = load_predictor(
+            args.model, device=args.device, score_threshold=args.score_threshold, localize_config=config
+        )
+    else:
+        external = ExternalMasks(args.masks)
+    if args.overlay_dir:
+        Path(args.overlay_dir).mkdir(parents=True, exist_ok=True)
+    with open_source(args.source, **options) as source, JsonLinesWriter(args.jsonl) as writer:
+        report = stream_predict(
+            source, writer, predictor, external, config, overlay_dir=args.overlay_dir,
+            progress=False if args.no_progress or args.json else None,
+        )
+        report.update({"source": source.name, "spec": os.fspath(args.source), "jsonl": os.fspath(args.jsonl)})
+        for warning in source.stats.warnings[:5]:
+            print(f"warning: {warning}", file=sys.stderr)
+    emit(args, report, _stream_text)
+    return 0
+
+
+def _stream_text(data: Dict[str, Any]) -> str:
+    t, per = data["time_s"], data["per_frame_ms"]
+    lines = [f"{data['frames']} frame(s) from {data['source']} {data['spec']} -> {data['jsonl']}"]
+    if data["chosen"]:
+        lines.append("using " + ", ".join(f"{k} {v}" for k, v in data["chosen"].items()))
+    if data["skipped"]:
+        lines.append("skipped " + ", ".join(f"{v} {k}" for k, v in sorted(data["skipped"].items())))
+    lines.append(
+        f"throughput {data['fps']:.2f} frames/s over {data['wall_s']:.2f} s: model {t['model']:.2f} s "
+        f"({per['model']:.1f} ms/frame), localization {t['localize']:.2f} s ({per['localize']:.1f} ms/frame), "
+        f"I/O {t['io']:.2f} s ({per['io']:.1f} ms/frame)"
+    )
+    return "\n".join(lines)
 
 
 def _unique_stem(name: str, used: Dict[str, int]) -> str:

@@ -137,7 +137,11 @@ def row_slug(name: str) -> str:
 
 
 def row_config(base: Mapping[str, Any], row: Row, source: Any = None) -> Dict[str, Any]:
-    """The complete training config of one row: the base, the row's model and kwargs, its overrides."""
+    """The complete training config of one row: the base, the row's model and kwargs, its overrides.
+
+    A row naming another model than the base config's keeps only the input size (``min_size``,
+    ``max_size``) of the base ``model.kwargs``: the other options belong to the base model's builder.
+    """
     config = copy.deepcopy(dict(base))
     if row.model:
         if row.model != config["model"]["name"]:
@@ -289,6 +293,7 @@ def run_row(row: Row, config: Dict[str, Any], out_dir: Path, *, train_dataset: O
     result = {
         "name": row.name, "model": config["model"]["name"], "kwargs": config["model"]["kwargs"],
         "checkpoint": checkpoint, "checkpoint_given": row.checkpoint, "trained": training is not None,
+        "result_file": str(result_path),
         "training": training, "config": stored_config, "paper": row.paper,
         "threshold": {"score_threshold": metrics["paper"]["score_threshold"],
                       "source": metrics["paper"]["threshold_source"], "how": _threshold_note(config)},
@@ -368,14 +373,18 @@ def compare_markdown(results: Sequence[Mapping[str, Any]], title: str = "Model c
               "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in results:
         s = r["summary"]
-        lines.append(f"| {r['name']} (`{r['model']}`) | {_pct(s['f1'])} | {_pct(s['map'])} | {_pct(s['coco_ap'])} | "
+        box_only = " (box)" if s["map_metric"] == "box AP50" else ""
+        lines.append(f"| {r['name']} (`{r['model']}`) | {_pct(s['f1'])} | {_pct(s['map'])}{box_only} | "
+                     f"{_pct(s['coco_ap'])} | "
                      f"{_pct(s['miou'])} | {_num(s['gflops'], '{:.1f}')} | {_num(s['params_m'])} | "
                      f"{_num(s['fps'], '{:.2f}')} | {_paper(r, 'f1')} | {_paper(r, 'map')} | {_paper(r, 'miou')} | "
                      f"{_paper(r, 'gflops', '{:.0f}')} | {_paper(r, 'params_m', '{:.2f}')} | "
                      f"{_paper(r, 'fps')} |")
     hw = results[0]["summary"].get("flops_input_hw")
     lines += ["", f"GFLOPs by torch's counter (2 FLOPs per multiply-add) at input {hw}; FPS = 1 / (model + "
-                  "post-processing time) per image on this machine, batch 1, I/O excluded.", "", _PAPER_NOTE]
+                  "post-processing time) per image on this machine, batch 1, I/O excluded, the first eval.fps_warmup images not "
+                  "timed (- when none was left). (box): a box-only model, its mAP and mIoU are on boxes.", "",
+              _PAPER_NOTE]
     return "\n".join(lines) + "\n"
 
 
@@ -442,9 +451,7 @@ def _write_outputs(out_dir: Path, name: str, markdown: str, payload: Mapping[str
 
 def _slim(result: Mapping[str, Any]) -> Dict[str, Any]:
     """A row for the experiment JSON: everything but the per-row evaluation details (in its result.json)."""
-    out = {k: v for k, v in result.items() if k != "metrics"}
-    out["result_file"] = str(Path(result["checkpoint"]).parent / RESULT_FILE) if result["trained"] else None
-    return out
+    return {k: v for k, v in result.items() if k != "metrics"}
 
 
 def _payload(kind: str, spec: Mapping[str, Any], results: Sequence[Mapping[str, Any]], **more: Any) -> Dict[str, Any]:
@@ -607,8 +614,8 @@ def learning_curve_markdown(curve: Sequence[Mapping[str, Any]], results: Sequenc
     for p in curve:
         cells = [f"{_pct(p[k]['mean'])} +- {_pct(p[k]['std'])}" for k in ("map", "coco_ap", "ap_iou", "f1")]
         lines.append(f"| {p['model']} | {p['size']} | {p['repeats']} | " + " | ".join(cells) + " |")
-    lines += ["", "The detection paper's Fig. 5 (its own Kinect V2 data, Faster R-CNN) is a plot only; its final "
-                  "APs with all 560 training images are 0.787 (ZF) / 0.871 (VGG16) on Original-RGB at IoU 0.7."]
+    lines += ["", "The detection paper's Fig. 5 (its own Kinect V2 data, Faster R-CNN) is a plot only; its reported "
+                  "APs (full training set) are 0.787 (ZF) / 0.871 (VGG16) on Original-RGB at IoU 0.7."]
     return "\n".join(lines) + "\n"
 
 
@@ -686,8 +693,7 @@ def run_foreground(spec: Mapping[str, Any], out_dir: Any, *, train_dataset: Opti
     for model_row in models:
         for arm in ("original", "foreground"):
             row = dataclasses.replace(model_row, name=f"{model_row.name}@{arm}",
-                                      checkpoint=checkpoints.pop(f"{model_row.name}@{arm}", model_row.checkpoint
-                                                                 if arm == "original" else None))
+                                      checkpoint=checkpoints.pop(f"{model_row.name}@{arm}", None))
             wrap = lambda d: ForegroundSamples(d, foreground=arm == "foreground", **options)  # noqa: E731
             paper = PAPER_FOREGROUND.get(model_row.model or base["model"]["name"], {})
             result = run_row(row, row_config(base, row), Path(out_dir) / "rows" / row_slug(row.name),

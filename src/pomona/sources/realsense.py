@@ -96,7 +96,8 @@ class _RealSensePipeline(FrameSource):
         elif fmt != rs.format.rgb8:
             raise SourceError(f"unsupported RealSense colour format {fmt} (use rgb8 or bgr8)", self.spec)
         metres = np.asanyarray(depth.get_data()).astype(np.float32) * np.float32(self.depth_scale)
-        return RGBDFrame(np.ascontiguousarray(image), metres, self.intrinsics,
+        # copy: the arrays view librealsense's frame buffers, which are recycled once released
+        return RGBDFrame(np.array(image, order="C"), metres, self.intrinsics,
                          frame_id=f"{colour.get_frame_number():06d}", timestamp=colour.get_timestamp() / 1e3)
 
     def close(self) -> None:

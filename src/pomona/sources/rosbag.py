@@ -257,7 +257,7 @@ def decode_color(msg: Any, source: Any = None) -> np.ndarray:
     channels, conversion = COLOR_ENCODINGS[encoding]
     pixels = _pixels(msg, np.dtype(np.uint8), channels, source)
     if conversion is None:
-        return np.ascontiguousarray(pixels)
+        return np.array(pixels)  # a writable copy, not a view of the message buffer
     return cv2.cvtColor(np.ascontiguousarray(pixels), conversion)
 
 
