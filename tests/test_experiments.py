@@ -81,6 +81,9 @@ def test_rows_are_skipped_on_rerun_redone_with_force_and_a_changed_config_is_ref
     before = result_file.stat().st_mtime_ns
     again = tables.run_compare(spec, tmp_path, train_dataset=train_data, val_dataset=val_data)
     assert [r["skipped"] for r in again["rows"]] == [True, True]
+    quieter = {"base": _base("train.log_every=5", "train.device=cpu"), "rows": spec["rows"]}  # run-only settings
+    assert all(r["skipped"] for r in tables.run_compare(quieter, tmp_path, train_dataset=train_data,
+                                                        val_dataset=val_data)["rows"])
     assert result_file.stat().st_mtime_ns == before
     assert [r["summary"] for r in again["rows"]] == [r["summary"] for r in first["rows"]]
     # an interrupted experiment: one row's result lost -> only that row runs again
@@ -246,3 +249,68 @@ def test_cli_compare_from_a_file_then_evaluate_given_checkpoints(tmp_path, capsy
     assert not (tmp_path / "eval_only" / "rows" / "a" / "checkpoint_last.pt").exists()
     assert main(["experiment", "ablation", str(exp), *data, "--out", str(tmp_path / "x")]) == 2  # wrong runner
     assert "not 'ablation'" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------ experiment files
+def test_every_experiment_file_in_the_repo_loads_and_names_registered_models():
+    from pathlib import Path
+
+    from pomona.models import list_models
+
+    files = sorted((Path(__file__).resolve().parents[1] / "configs" / "experiments").glob("*.yaml"))
+    kinds = set()
+    for path in files:
+        data_paths = [] if "cpu" in path.name else ["data.train.path=train.json", "data.val.path=val.json"]
+        spec = tables.load_experiment(path, data_paths)
+        assert spec["experiment"] in tables.EXPERIMENT_KINDS, path.name
+        assert "pomona experiment " + spec["experiment"] in path.read_text(), f"{path.name}: document the command"
+        kinds.add(spec["experiment"])
+        for row in spec["rows"]:
+            assert tables.row_config(spec["base"], row)["model"]["name"] in set(list_models()), (path.name, row.name)
+    assert kinds == set(tables.EXPERIMENT_KINDS)
+    paper_ablation = tables.load_experiment(files[0].parent / "ablation_paper.yaml", ["data.train.path=a",
+                                                                                     "data.val.path=b"])
+    assert [r.name for r in paper_ablation["rows"]] == list(tables.PAPER_TABLE3)
+    assert [r.paper for r in paper_ablation["rows"]] == list(tables.PAPER_TABLE3.values())
+
+
+def test_bad_experiment_files_are_reported_with_their_name(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("experiment: compare\nrowz: []\n")
+    with pytest.raises(ConfigError, match="bad.yaml.*unknown keys.*rowz"):
+        tables.load_experiment(bad)
+    bad.write_text("experiment: compare\nrows: [{name: a, modle: x}]\n")
+    with pytest.raises(ConfigError, match="row 'a': unknown keys"):
+        tables.load_experiment(bad, ["model.name=test_tiny_segmenter"])
+    bad.write_text("experiment: compare\nrows: [{name: a}, {name: a}]\n")
+    with pytest.raises(ConfigError, match="distinct"):
+        tables.load_experiment(bad, ["model.name=test_tiny_segmenter"])
+    with pytest.raises(ConfigError, match="not found"):
+        tables.load_experiment(tmp_path / "missing.yaml")
+
+
+def test_an_interrupted_row_resumes_its_training_on_rerun(tmp_path):
+    from pomona.engine.train import train
+
+    train_data, val_data = tiny_circles(4, seed=0), tiny_circles(2, seed=7)
+    base = _base("solver.epochs=2")
+    row = Row("a")
+    row_dir = tmp_path / "rows" / "a"
+    partial = tables.merge_config(tables.row_config(base, row), {"train": {"stop_after_iters": 1, "evaluate": False}})
+    assert train(partial, train_dataset=train_data, out_dir=row_dir)["iteration"] == 1  # as if stopped by Ctrl-C
+    result = tables.run_compare({"base": base, "rows": [row]}, tmp_path, train_dataset=train_data,
+                                val_dataset=val_data)
+    training = result["rows"][0]["training"]
+    assert training["resumed"] is True and training["iteration"] == training["total_iterations"] == 4
+
+
+def test_learning_curve_with_equal_iterations_stretches_the_schedule(tmp_path):
+    spec = {"base": _base("solver.milestones=[1]"), "rows": [], "sizes": [2, 4, 8], "repeats": 1,
+            "equal_iterations": True}
+    result = tables.run_learning_curve(spec, tmp_path, train_dataset=tiny_circles(8, seed=0),
+                                       val_dataset=tiny_circles(2, seed=9))
+    # the full set: 8 images / batch 2 = 4 iterations in 1 epoch; a subset of n images trains 8/n epochs
+    assert [r["training"]["iteration"] for r in result["rows"]] == [4, 4, 4]
+    assert [r["config"]["solver"]["epochs"] for r in result["rows"]] == [4, 2, 1]
+    assert [r["config"]["solver"]["milestones"] for r in result["rows"]] == [[4], [2], [1]]
+    assert "stretched" in open(result["files"]["markdown"]).read()

@@ -140,3 +140,17 @@ def test_cli_predict_streams_a_ros_bag_and_reports_errors(tiny_checkpoint, tmp_p
     assert main(["predict", "--model", str(tiny_checkpoint), "--source", str(tmp_path / "b.bag"),
                  "--color-topic", "/none", "--jsonl", str(out)]) == 2
     assert "/none" in capsys.readouterr().err
+
+
+def test_truncated_recording_is_a_one_line_source_error(recording, tmp_path):
+    from pomona.errors import SourceError
+
+    path, _ = recording
+    data = path.read_bytes()
+    cut = tmp_path / "cut.db3"
+    cut.write_bytes(data[: len(data) // 3])
+    with pytest.raises(SourceError) as e:
+        with open_source(cut) as source:
+            list(source)
+    assert str(cut) in str(e.value) and "\n" not in str(e.value)
+

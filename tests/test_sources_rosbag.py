@@ -31,7 +31,7 @@ def scenes(n):
 class BagWriter:
     """Messages into a ROS 1 bag or a ROS 2 bag folder, serialised with the rosbags typestore."""
 
-    def __init__(self, path, ros):
+    def __init__(self, path, ros, storage="sqlite3"):
         self.ros = ros
         self.store = get_typestore(Stores.ROS1_NOETIC if ros == 1 else Stores.ROS2_HUMBLE)
         if ros == 1:
@@ -39,9 +39,10 @@ class BagWriter:
 
             self.writer = Writer(path)
         else:
-            from rosbags.rosbag2 import Writer
+            from rosbags.rosbag2 import StoragePlugin, Writer
 
-            self.writer = Writer(path, version=9)
+            plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+            self.writer = Writer(path, version=9, storage_plugin=plugin)
         self.writer.open()
         self.conns = {}
         self.T = self.store.types
@@ -92,9 +93,9 @@ class BagWriter:
 
 
 def write_bag(path, ros, frames, colour="rgb8", depth="16UC1", stamps=None, depth_stamps=None, info=True,
-              depth_size=None):
+              depth_size=None, storage="sqlite3"):
     """Bag of ``frames`` (synthetic Samples); returns the expected (rgb, depth metres, stamp) per frame."""
-    bag = BagWriter(path, ros)
+    bag = BagWriter(path, ros, storage)
     stamps = [100.0 + i / 30 for i in range(len(frames))] if stamps is None else stamps
     depth_stamps = stamps if depth_stamps is None else depth_stamps
     expected = []
@@ -108,7 +109,9 @@ def write_bag(path, ros, frames, colour="rgb8", depth="16UC1", stamps=None, dept
             bag.compressed(COLOR, t, cv2.imencode(".png", rgb[..., ::-1])[1].tobytes(), "rgb8; png compressed bgr8")
         else:
             bag.image(COLOR, t, rgb, colour)
-        d = sample.depth if depth_size is None else cv2.resize(sample.depth, depth_size, interpolation=cv2.INTER_NEAREST)
+        d = sample.depth
+        if depth_size is not None:
+            d = cv2.resize(d, depth_size, interpolation=cv2.INTER_NEAREST)
         if depth == "16UC1":
             units = np.round(d * 1000).astype(np.uint16)
             bag.image(DEPTH, td, units, "16UC1")
@@ -155,6 +158,17 @@ def test_ros2_bare_db3_and_named_topics(tmp_path):
         got = list(source)
         assert source.stats.chosen["color_topic"] == f"{COLOR} (given)"
     np.testing.assert_array_equal(got[1].rgb, expected[1][0])
+
+
+def test_ros2_mcap_file(tmp_path):
+    frames = scenes(2)
+    expected = write_bag(tmp_path / "m2", 2, frames, colour="png", depth="32FC1", storage="mcap")
+    with open_source(tmp_path / "m2" / "m2.mcap") as source:
+        got = list(source)
+    for frame, (rgb, want, stamp) in zip(got, expected):
+        np.testing.assert_array_equal(frame.rgb, rgb)
+        np.testing.assert_array_equal(frame.depth, want)
+        assert frame.timestamp == pytest.approx(stamp, abs=1e-9)
 
 
 def test_jittered_stamps_pair_nearest_and_count_the_rest(tmp_path):
@@ -245,7 +259,8 @@ def test_compressed_depth_png_and_bad_depth_encoding():
     payload = np.zeros(12, np.uint8).tobytes() + cv2.imencode(".png", units)[1].tobytes()
     compressed = types.SimpleNamespace(format="16UC1; compressedDepth png", data=np.frombuffer(payload, np.uint8))
     np.testing.assert_array_equal(decode_depth(compressed), units.astype(np.float32) * np.float32(0.001))
-    np.testing.assert_array_equal(decode_depth(msg(units, "16UC1"), 0.0005), units.astype(np.float32) * np.float32(5e-4))
+    scaled = decode_depth(msg(units, "16UC1"), 0.0005)
+    np.testing.assert_array_equal(scaled, units.astype(np.float32) * np.float32(5e-4))
     with pytest.raises(Exception, match="depth encoding '8UC1'"):
         decode_depth(msg(units.astype(np.uint8), "8UC1"))
 
@@ -269,3 +284,20 @@ def test_open_source_dispatch_and_bad_specs(tmp_path):
         open_source(tmp_path / "x.txt")
     with pytest.raises(Exception, match="takes no option"):
         open_source(tmp_path / "f", color_topic="/c")
+
+
+def test_a_corrupt_frame_is_warned_about_skipped_and_counted(tmp_path):
+    frames = scenes(3)
+    bag = BagWriter(tmp_path / "c.bag", 1)
+    bag.info(INFO, 0.0, frames[0].intrinsics)
+    for i, sample in enumerate(frames):
+        t = 1.0 + i / 30
+        png = cv2.imencode(".png", sample.image[..., ::-1])[1].tobytes()
+        bag.compressed(COLOR, t, png if i != 1 else png[: len(png) // 3], "rgb8; png compressed bgr8")
+        bag.image(DEPTH, t, np.round(sample.depth * 1000).astype(np.uint16), "16UC1")
+    bag.close()
+    with open_source(tmp_path / "c.bag") as source, pytest.warns(UserWarning, match="frame 1 .*cannot decode"):
+        got = list(source)
+    assert [f.timestamp for f in got] == pytest.approx([1.0, 1.0 + 2 / 30])
+    np.testing.assert_array_equal(got[1].rgb, frames[2].image)
+    assert source.stats.skipped == {"bad_message": 1}

@@ -1,11 +1,14 @@
-# The Table 3 rows on CPU-sized models and the synthetic orchard (streamed on the fly): 1 epoch of 48 small
-# scenes per row, about 10-20 minutes in all on 2 cores. The EfficientNetV2 step is played by EfficientNet-Lite0
+# The Table 3 rows on CPU-sized models and the synthetic orchard (streamed on the fly): cpu_synthetic.yaml's
+# 4 epochs of 48 scenes (256x192) per row; one epoch of the R18-lite row took 25 s here (1 thread), so the five
+# rows take roughly 10-15 minutes on 2 cores. The EfficientNetV2 step is played by EfficientNet-Lite0
 # (same family, CPU-sized; random init like the baseline so the rows stay comparable), the baseline by ResNet-18:
 #   pomona experiment ablation configs/experiments/ablation_cpu.yaml --out runs/experiments/ablation_cpu
-# Numbers from 1 epoch on synthetic data show that the pipeline works, not which variant is better.
+# Measured here (2 busy cores, 1 thread): 10 minutes for the five rows; after 4 epochs from random init every row
+# is still near 0 AP (baseline F1 0.4 %), so this shows that the pipeline works, not which variant is better:
+# for numbers that separate the rows add e.g. solver.epochs=24 "solver.milestones=[18]" (about 1 hour).
 experiment: ablation
 base_config: ../cpu_synthetic.yaml
-overrides: [solver.epochs=1, "solver.milestones=[]", eval.max_overlays=2]
+overrides: [eval.max_overlays=2]
 output_dir: runs/experiments/ablation_cpu
 rows:
   - {name: baseline, model: solov2_r18_lite, kwargs: {attention: none}, paper: {f1: 86.1, map: 86.5}}

@@ -1,9 +1,10 @@
-# Table 2's columns for CPU-sized models on the synthetic orchard (1 epoch of 48 scenes each, ~10 min on 2 cores):
+# Table 2's columns for CPU-sized models on the synthetic orchard (cpu_synthetic.yaml's 4 epochs of 48 scenes
+# each; roughly 2-4 minutes per row on 2 cores):
 #   pomona experiment compare configs/experiments/compare_cpu.yaml --out runs/experiments/compare_cpu
 # The paper's numbers (its real data, full-size models, RTX 3090) are shown for the rows they correspond to.
 experiment: compare
 base_config: ../cpu_synthetic.yaml
-overrides: [solver.epochs=1, "solver.milestones=[]", eval.max_overlays=2]
+overrides: [eval.max_overlays=2]
 output_dir: runs/experiments/compare_cpu
 rows:
   - {name: SOLOv2 R18-lite, model: solov2_r18_lite}

@@ -12,6 +12,10 @@ output_dir: runs/experiments/learning_curve_detection
 sizes: [10, 20, 50, 100, 200, 300, 400, 560]
 repeats: 5
 subset_seed: 0
+# The paper does not say how long each subset trained. true: every size trains about as many iterations as the
+# full set (epochs and lr milestones stretched), so small sets are not also under-trained (with 10 images and
+# batch 4 a fixed 40 epochs would be 80 iterations, inside the 500-iteration warmup); false: the same epochs.
+equal_iterations: true
 rows:
   - {name: ZF, model: faster_rcnn_zf, overrides: [solver.base_lr=0.001]}
   - {name: VGG16, model: faster_rcnn_vgg16, overrides: [solver.base_lr=0.001]}

@@ -92,7 +92,7 @@ PAPER_FOREGROUND: Dict[str, Dict[str, float]] = {
 DETECTION_PAPER_SIZES = (10, 20, 50, 100, 200, 300, 400, 560)
 
 _EXPERIMENT_KEYS = {"experiment", "base_config", "overrides", "output_dir", "rows", "sizes", "repeats",
-                    "subset_seed", "max_depth", "keep_missing", "min_visible", "description"}
+                    "subset_seed", "equal_iterations", "max_depth", "keep_missing", "min_visible", "description"}
 _ROW_KEYS = {"name", "model", "kwargs", "overrides", "paper", "checkpoint"}
 RESULT_FILE = "result.json"
 
@@ -257,6 +257,21 @@ def _threshold_note(config: Mapping[str, Any]) -> str:
     return f"score threshold fixed by eval.score_threshold = {config['eval']['score_threshold']}"
 
 
+#: Settings that do not change a row's numbers: a rerun may differ in them and still reuse the result.
+_RUN_ONLY = {"train": ("progress", "log_every", "tensorboard", "device"), "data": ("num_workers",),
+             "eval": ("max_overlays",)}
+
+
+def _comparable(config: Optional[Mapping[str, Any]]) -> Optional[Dict[str, Any]]:
+    if config is None:
+        return None
+    out = copy.deepcopy(dict(config))
+    for section, keys in _RUN_ONLY.items():
+        for key in keys:
+            (out.get(section) or {}).pop(key, None)
+    return out
+
+
 def run_row(row: Row, config: Dict[str, Any], out_dir: Path, *, train_dataset: Optional[Sequence[Sample]] = None,
             val_dataset: Optional[Sequence[Sample]] = None, force: bool = False,
             extra: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
@@ -273,7 +288,8 @@ def run_row(row: Row, config: Dict[str, Any], out_dir: Path, *, train_dataset: O
     stored_config = _jsonable(config)
     if result_path.is_file() and not force:
         done = json.loads(result_path.read_text(encoding="utf-8"))
-        if done.get("config") != stored_config or done.get("checkpoint_given") != row.checkpoint:
+        if _comparable(done.get("config")) != _comparable(stored_config) or \
+                done.get("checkpoint_given") != row.checkpoint:
             raise ConfigError(f"row {row.name!r} was run with a different config or checkpoint; pass --force to "
                               f"redo it or choose another output folder", result_path)
         return dict(done, skipped=True)
@@ -282,6 +298,11 @@ def run_row(row: Row, config: Dict[str, Any], out_dir: Path, *, train_dataset: O
     if checkpoint is None:
         resume = not force and (out_dir / LAST_CHECKPOINT).is_file()  # an interrupted row continues
         training = train(config, train_dataset=train_dataset, resume=resume, out_dir=out_dir)
+        budget = config["train"]["stop_after_iters"]
+        if training["stopped_early"] and not (budget is not None and training["iteration"] >= budget):
+            # interrupted (Ctrl-C): the checkpoint is saved; no result, so a rerun resumes this row
+            raise KeyboardInterrupt(f"row {row.name!r} interrupted at iteration {training['iteration']}; "
+                                    f"rerun the experiment to resume it from {out_dir / LAST_CHECKPOINT}")
         training = {k: training[k] for k in ("epoch", "iteration", "total_iterations", "stopped_early",
                                              "train_time_s", "images_per_s", "last_losses")}
         training["resumed"] = resume
@@ -431,7 +452,12 @@ def bar_chart(results: Sequence[Mapping[str, Any]], title: str) -> bytes:
     fig, ax = plt.subplots(figsize=(max(5.0, 1.3 * len(results) + 2), 4), dpi=100)
     for i, (key, label) in enumerate(keys):
         values = [100 * (r["summary"][key] or 0.0) for r in results]
-        ax.bar(x + (i - (len(keys) - 1) / 2) * width, values, width, label=label)
+        offset = x + (i - (len(keys) - 1) / 2) * width
+        ax.bar(offset, values, width, label=label, color=f"C{i}")
+        paper = [(r.get("paper") or {}).get(key) for r in results]
+        if any(v is not None for v in paper):  # the paper's numbers on its own data, for orientation
+            ax.plot(offset, [np.nan if v is None else v for v in paper], "_", ms=12, mew=2, color=f"C{i}",
+                    label=f"paper {label} (its data)")
     ax.set_xticks(x, [r["name"] for r in results], rotation=20, ha="right", fontsize=8)
     ax.set(ylabel="%", ylim=(0, 100), title=title)
     ax.legend(fontsize=8)
@@ -533,7 +559,9 @@ def run_learning_curve(spec: Mapping[str, Any], out_dir: Any, *, train_dataset: 
 
     ``spec`` keys: ``base``, ``rows`` (models; default the base config's), ``sizes`` (default
     :data:`DETECTION_PAPER_SIZES`, capped to the training-set size), ``repeats`` (default 5),
-    ``subset_seed`` (default 0). Writes ``learning_curve.{md,json,png}``.
+    ``subset_seed`` (default 0), ``equal_iterations`` (default False: every size trains the base
+    config's epochs; True: epochs and milestones stretched so that every size trains about as many
+    iterations as the full set, see :func:`scale_schedule`). Writes ``learning_curve.{md,json,png}``.
     """
     from pomona.engine.data import build_dataset
 
@@ -554,7 +582,10 @@ def run_learning_curve(spec: Mapping[str, Any], out_dir: Any, *, train_dataset: 
             row = dataclasses.replace(row, checkpoint=checkpoints.pop(row.name))
         config = row_config(base, row)
         # a subset smaller than a batch still trains: the batch shrinks to the subset (recorded in the config)
+        full_iters_per_epoch = len(full) // config["solver"]["batch_size"]
         config["solver"]["batch_size"] = min(config["solver"]["batch_size"], run["size"])
+        if spec.get("equal_iterations"):
+            scale_schedule(config["solver"], run["size"], full_iters_per_epoch)
         subset = training_subset(full, run["size"], run["subset_seed"])
         extra = {k: run[k] for k in ("model_row", "size", "repeat", "subset_seed")}
         extra["subset_image_ids"] = [int(subset[i].image_id) for i in range(len(subset))] if len(subset) <= 2000 \
@@ -569,11 +600,21 @@ def run_learning_curve(spec: Mapping[str, Any], out_dir: Any, *, train_dataset: 
         raise ConfigError(f"--checkpoints names runs that do not exist: {sorted(checkpoints)}", "--checkpoints")
     curve = aggregate_curve(results)
     out = Path(out_dir)
-    files = _write_outputs(out, "learning_curve", learning_curve_markdown(curve, results, len(full)),
+    files = _write_outputs(out, "learning_curve", learning_curve_markdown(curve, results, len(full),
+                                                                   bool(spec.get("equal_iterations"))),
                            _payload("learning-curve", spec, results, sizes=sizes, repeats=repeats,
-                                    train_set_size=len(full), curve=curve),
+                                    train_set_size=len(full), equal_iterations=bool(spec.get("equal_iterations")),
+                                    curve=curve),
                            learning_curve_plot(curve))
     return {"experiment": "learning-curve", "curve": curve, "rows": [_slim(r) for r in results], "files": files}
+
+
+def scale_schedule(solver: Dict[str, Any], size: int, full_iters_per_epoch: int) -> None:
+    """Stretch ``epochs`` and ``milestones`` (in place) so that training on ``size`` images takes about as
+    many iterations as the schedule on the full training set (``full_iters_per_epoch`` x ``epochs``)."""
+    factor = max(1, full_iters_per_epoch) / max(1, size // solver["batch_size"])
+    solver["epochs"] = max(1, int(round(solver["epochs"] * factor)))
+    solver["milestones"] = [int(round(m * factor)) for m in solver["milestones"]]
 
 
 def _capped_sizes(sizes: Sequence[int], available: int) -> List[int]:
@@ -604,11 +645,13 @@ def aggregate_curve(results: Sequence[Mapping[str, Any]]) -> List[Dict[str, Any]
 
 
 def learning_curve_markdown(curve: Sequence[Mapping[str, Any]], results: Sequence[Mapping[str, Any]],
-                            train_set_size: int) -> str:
+                            train_set_size: int, equal_iterations: bool = False) -> str:
     lines = _header("Learning curve (detection paper, Fig. 5)", results)
     iou = results[0]["summary"]["iou_threshold"]
     lines += [f"Training subsets drawn at random from {train_set_size} images (seeded; repeat r uses the same "
-              f"permutation for every size). Mean +- std (ddof 1) over repeats.", "",
+              f"permutation for every size). Mean +- std (ddof 1) over repeats. Schedule: "
+              + ("epochs stretched so every size trains as many iterations as the full set." if equal_iterations
+                 else "the same number of epochs for every size (fewer iterations for smaller sets)."), "",
               f"| Model | Train images | Repeats | mAP (AP50) | COCO AP | AP at IoU {iou} | F1 |",
               "|---|---:|---:|---:|---:|---:|---:|"]
     for p in curve:

@@ -22,13 +22,15 @@ __all__ = ["RealSenseSource", "RealSensePlayback"]
 #: how long to wait for a frameset before a live camera counts as stalled / a recording as ended.
 LIVE_TIMEOUT_MS = 5000
 PLAYBACK_TIMEOUT_MS = 2000
+POLL_MS = 20
+END_DRAIN_MS = 500  # after the playback stopped, wait this long for frames still in the pipeline
 
 
 def _rs():
     try:
         import pyrealsense2 as rs
     except ImportError:  # pragma: no cover - depends on the install
-        raise SourceError("RealSense input needs pyrealsense2 (pip install 'pomona[realsense]')", "realsense") from None
+        raise SourceError("RealSense input needs pyrealsense2 (pip install 'pomona[camera]')", "realsense") from None
     return rs
 
 
@@ -58,7 +60,11 @@ class _RealSensePipeline(FrameSource):
             raise SourceError(f"the device has no depth sensor with a depth scale ({exc})", self.spec) from None
         from pomona.camera import Intrinsics
 
-        colour = self.profile.get_stream(rs.stream.color).as_video_stream_profile()
+        try:
+            colour = self.profile.get_stream(rs.stream.color).as_video_stream_profile()
+        except RuntimeError:
+            self.close()
+            raise SourceError("no colour stream (pomona needs colour and depth)", self.spec) from None
         self.intrinsics = Intrinsics.from_realsense(colour.get_intrinsics(), source=self.spec)
         self.align = rs.align(rs.stream.color)
         self.stats.chosen = {"depth_scale": self.depth_scale, "color": str(colour)}
@@ -78,7 +84,10 @@ class _RealSensePipeline(FrameSource):
             # the pipeline repeats the latest frame of a stream while the other one updates: yield
             # each colour frame once, with a depth frame not used before
             numbers = (colour.get_frame_number(), depth.get_frame_number())
-            if numbers[0] == last[0] or numbers[1] == last[1]:
+            if numbers[0] == last[0]:
+                continue
+            if numbers[1] == last[1]:  # a new colour frame without a new depth frame
+                self.stats.skip("unmatched_color")
                 continue
             if abs(colour.get_timestamp() - depth.get_timestamp()) > self.sync_tolerance_ms:
                 self.stats.skip("unmatched_color")
@@ -159,7 +168,8 @@ class RealSensePlayback(_RealSensePipeline):
         try:
             config.enable_device_from_file(self.spec, repeat_playback=False)
         except RuntimeError as exc:
-            raise SourceError(f"cannot open the RealSense recording ({exc})", self.spec) from None
+            raise SourceError(f"pyrealsense2 {getattr(rs, '__version__', '')} cannot open the RealSense recording "
+                              f"({exc})", self.spec) from None
         self._start(config, playback=True)
         self.playback = self.profile.get_device().as_playback()
         self._length = self._count_colour_frames()
@@ -182,11 +192,24 @@ class RealSensePlayback(_RealSensePipeline):
 
     def _framesets(self) -> Iterator[Any]:
         rs = _rs()
+        waited_ms, colours = 0, set()
         while True:
-            ok, frameset = self.pipeline.try_wait_for_frames(PLAYBACK_TIMEOUT_MS)
-            if not ok:
-                if self.playback.current_status() != rs.playback_status.stopped:
-                    raise SourceError(f"the recording stalled after {self.stats.frames} frames; it may be "
-                                      "truncated", self.spec)
+            ok, frameset = self.pipeline.try_wait_for_frames(POLL_MS)
+            if ok:
+                waited_ms = 0
+                colour = frameset.get_color_frame()
+                if colour:
+                    colours.add(colour.get_frame_number())
+                yield frameset
+                continue
+            waited_ms += POLL_MS
+            # the end of a recording is its playback stopping; frames may still be on their way
+            # through the pipeline then, so wait for as many colour frames as the file holds
+            # (polling, rather than waiting out one long timeout at every end of file)
+            stopped = self.playback.current_status() == rs.playback_status.stopped
+            expected = self._length if self._length is not None else len(colours)
+            if stopped and (len(colours) >= expected or waited_ms >= END_DRAIN_MS):
                 return
-            yield frameset
+            if waited_ms >= PLAYBACK_TIMEOUT_MS:
+                raise SourceError(f"the recording stalled after {self.stats.frames} frames; it may be "
+                                  "truncated", self.spec)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import os
 import time
-from typing import Any, Iterable, Optional
+from typing import Any, Iterable
 
 import numpy as np
 
@@ -36,9 +36,10 @@ def write_realsense_recording(path: "os.PathLike[str] | str", frames: Iterable[R
 
     The colour stream is rgb8, the depth stream z16 in ``depth_scale`` metres per unit (stored as
     the depth sensor's ``depth_units`` option), both with the frame's intrinsics and an identity
-    extrinsic, so that aligning depth to colour is the identity. Frame ``i`` gets frame number
-    ``i`` and the frame's timestamp (or ``i / fps``). ``pace_s`` spaces the frames so that the
-    recorder's queue keeps up. Returns the number of frames written.
+    extrinsic (aligning depth to colour then moves pixels only by librealsense's rasterisation and
+    lens-model round trip). Frame ``i`` gets frame number ``i`` and the frame's timestamp (or
+    ``i / fps``). ``pace_s`` spaces the frames so that the recorder's queue keeps up; the file is
+    read back to check that every frame was kept. Returns the number of frames written.
     """
     import pyrealsense2 as rs
 
@@ -94,7 +95,21 @@ def write_realsense_recording(path: "os.PathLike[str] | str", frames: Iterable[R
         del recorder  # the recorder writes and closes the file when released
     if not os.path.isfile(path):  # pragma: no cover - librealsense failure
         raise SourceError("pyrealsense2's recorder wrote no file", path)
+    recorded = _recorded_colour_frames(path)
+    if recorded != count:  # the recorder drops frames when its queue overflows
+        raise SourceError(f"the recorder kept {recorded} of {count} frames; write with a larger pace_s", path)
     return count
+
+
+def _recorded_colour_frames(path: str) -> int:
+    from pomona.sources.rosbag import open_reader
+
+    reader = open_reader(path)
+    try:
+        return sum(c.msgcount for c in reader.connections
+                   if "/Color_" in c.topic and c.topic.endswith(("/image/data", "/image/data/compressed")))
+    finally:
+        reader.close()
 
 
 def _chain(first: RGBDFrame, rest: Iterable[RGBDFrame]):

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from pomona.data.frame import RGBDFrame
-from pomona.errors import CameraError, ConfigError, DepthError, ImageReadError, SizeMismatchError, SourceError
+from pomona.errors import ConfigError, DepthError, ImageReadError, SizeMismatchError, SourceError
 from pomona.sources.base import FrameSource
 
 __all__ = ["RosbagSource", "open_reader", "decode_color", "decode_depth"]
@@ -36,7 +36,8 @@ DEFAULT_SYNC_TOLERANCE_S = 0.020
 
 
 def open_reader(path: "os.PathLike[str] | str"):
-    """An open ``rosbags.highlevel.AnyReader`` (close it) over one bag (ROS 1 file, ROS 2 folder or a bare ``.db3``/``.mcap``).
+    """An open ``rosbags.highlevel.AnyReader`` (close it) over one bag: a ROS 1 file, a ROS 2
+    folder or a bare ``.db3`` / ``.mcap``.
 
     Bags without embedded type definitions (ROS 2 sqlite3, librealsense's) use the ROS 2 Humble
     standard types. Errors opening the bag become :class:`SourceError`.
@@ -132,10 +133,7 @@ class RosbagSource(FrameSource):
         conn = [c for c in self.reader.connections if c.topic == self.info_topic]
         for connection, _, raw in self._messages(conn):
             msg = self.reader.deserialize(raw, connection.msgtype)
-            try:
-                return Intrinsics.from_camera_info(msg, source=f"{self.spec} {self.info_topic}")
-            except CameraError:
-                raise
+            return Intrinsics.from_camera_info(msg, source=f"{self.spec} {self.info_topic}")
         raise SourceError(f"CameraInfo topic {self.info_topic} holds no message (give --intrinsics JSON)", self.spec)
 
     @property
@@ -222,7 +220,7 @@ class RosbagSource(FrameSource):
             rgb = decode_color(colour_msg, source=f"{self.spec} {self.color_topic}")
             depth = decode_depth(depth_msg, self.depth_scale, source=f"{self.spec} {self.depth_topic}")
         except (ImageReadError, DepthError) as exc:
-            if "encoding" in exc.problem or "format" in exc.problem:
+            if exc.problem.startswith("unsupported"):
                 raise  # every later frame would fail the same way: one clear error
             self._warn("bad_message", f"{where}: {exc.problem}; skipped")
             return None
