@@ -174,13 +174,13 @@ def run_demo(
         use_truth_masks: localize the generator's ground-truth masks instead of running a model.
         method: ``"paper"`` (single centre pixel) or ``"robust"`` localization.
         score_threshold: detections below it are dropped (default: the checkpoint's stored
-            threshold when it has one, else 0.5).
+            ``score_threshold``, chosen on validation data, else 0.5).
 
     Returns:
         The summary dict that is also written to ``summary.json``.
     """
     from pomona.data.synthetic import generate_scene
-    from pomona.predict import Predictor, load_predictor, picking_result, write_overlay
+    from pomona.predict import Predictor, picking_result, write_overlay
 
     out = Path(out_dir)
     (out / "frames").mkdir(parents=True, exist_ok=True)
@@ -189,9 +189,15 @@ def run_demo(
     if use_truth_masks:
         model_name = "masks:ground-truth"
     else:
+        from pomona.engine.checkpoint import load_checkpoint, model_from_checkpoint
+
         ckpt = Path(checkpoint) if checkpoint is not None else demo_checkpoint_path()
-        predictor = load_predictor(ckpt, localize_config=config,
-                                   score_threshold=0.5 if score_threshold is None else score_threshold)
+        data = load_checkpoint(ckpt)
+        if score_threshold is None:  # the threshold chosen on validation data, stored with the weights
+            score_threshold = float(data.get("score_threshold", 0.5))
+        model = model_from_checkpoint(data, ckpt)
+        predictor = Predictor(model, localize_config=config, score_threshold=score_threshold,
+                              model_name=getattr(model, "pomona_name", None))
         model_name = predictor.model_name
     frames: List[Dict[str, Any]] = []
     indices = range(int(num))
@@ -218,7 +224,7 @@ def run_demo(
         frames.append(record)
     summary = _aggregate(frames)
     settings = {"model": model_name, "method": method, "seed": seed, "camera": camera, "size": list(size),
-                "num": int(num)}
+                "num": int(num), "score_threshold": score_threshold}
     summary["settings"] = settings
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     atomic_write_text(out / "report.md", _report(summary, settings))
