@@ -87,12 +87,15 @@ def _truth_section(apples: Sequence[Apple], pred_masks: np.ndarray, scores: Opti
             err = np.abs(np.asarray(apple.picking_point) - np.asarray(truth["picking_point_m"])) * 1000.0
             entry["picking_point_error_mm"] = [round(float(e), 2) for e in err]
         matches.append(entry)
-    return {"num_truth": int(len(gt_masks)), "num_pred": int(len(pred_masks)), "matches": matches}
+    near = sum(1 for a in gt_attrs if not a.get("background_row"))
+    return {"num_truth": int(len(gt_masks)), "num_truth_near_row": near, "num_pred": int(len(pred_masks)),
+            "matches": matches}
 
 
 def _aggregate(frames: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
     num_truth = sum(f["truth"]["num_truth"] for f in frames)
     num_pred = sum(f["truth"]["num_pred"] for f in frames)
+    near = sum(f["truth"]["num_truth_near_row"] for f in frames)
     matches = [m for f in frames for m in f["truth"]["matches"]]
     tp = len(matches)
     both = [m for m in matches if m["pred_pickable"] and m["truth_pickable"]]
@@ -106,6 +109,7 @@ def _aggregate(frames: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
         "matched_iou50": tp,
         "precision": tp / num_pred if num_pred else 0.0,
         "recall": tp / num_truth if num_truth else 0.0,
+        "recall_near_row": (sum(not m["background_row"] for m in matches) / near if near else 0.0),
         "mean_mask_iou_matched": float(np.mean([m["mask_iou"] for m in matches])) if matches else 0.0,
         "pickable_agreement": {
             "pred_and_truth": len(both), "pred_pickable": pred_pick, "truth_pickable": truth_pick,
@@ -136,6 +140,7 @@ def _report(summary: Dict[str, Any], settings: Dict[str, Any]) -> str:
              f"| apples predicted | {summary['predicted_apples']} |",
              f"| matched at mask IoU >= 0.5 | {summary['matched_iou50']} |",
              f"| precision / recall | {summary['precision']:.3f} / {summary['recall']:.3f} |",
+             f"| recall of the near row (within reach, not the next row) | {summary['recall_near_row']:.3f} |",
              f"| mean mask IoU of matches | {summary['mean_mask_iou_matched']:.3f} |"]
     pick = summary["pickable_agreement"]
     lines.append(f"| pickable: predicted / truth / both | {pick['pred_pickable']} / {pick['truth_pickable']} / "
