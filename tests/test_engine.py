@@ -366,3 +366,18 @@ def test_ctrl_c_finishes_the_iteration_writes_a_checkpoint_and_resumes(tmp_path)
     resumed = train(_tiny_config(run, "solver.epochs=500", f"train.stop_after_iters={report['iteration'] + 1}"),
                     resume=True)
     assert resumed["iteration"] == report["iteration"] + 1
+
+
+def test_augmentations_keep_images_without_apples_working():
+    """Orchard frames without a reachable apple are common: every augmentation must take them."""
+    from pomona.data.sample import Instances, Sample
+    from pomona.ops.masks import mask_area
+
+    image = np.full((30, 40, 3), 90, np.uint8)
+    empty = Sample(image, Instances.empty(30, 40, with_masks=True))
+    for out in (rescale(empty, 0.5), rescale(empty, 1.7), hflip(empty)):
+        assert len(out.instances) == 0 and out.instances.masks.shape[0] == 0
+        assert out.instances.masks.shape[1:] == out.image.shape[:2]
+    assert mask_area(np.zeros((0, 30, 40), bool)).shape == (0,)
+    rng = np.random.default_rng(0)
+    assert TrainAugmentation(hflip_prob=1.0, scale_range=(0.5, 1.5))(empty, rng).instances.masks.shape[0] == 0

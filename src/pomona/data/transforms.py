@@ -63,7 +63,7 @@ def rescale(sample: Sample, scale: float) -> Sample:
             masks[i] = cv2.resize(mask.astype(np.uint8), (new_w, new_h), interpolation=cv2.INTER_NEAREST) > 0
         from pomona.ops.masks import masks_to_boxes
 
-        keep = np.flatnonzero(masks.reshape(len(masks), -1).any(axis=1))
+        keep = np.flatnonzero(masks.any(axis=(1, 2)))  # (not reshape(n, -1): it fails for n == 0)
         boxes = masks_to_boxes(masks)
     intrinsics = None if sample.intrinsics is None else sample.intrinsics.scaled(new_w, new_h)
     instances = Instances(boxes, inst.labels, masks, list(inst.attributes)).select(keep)

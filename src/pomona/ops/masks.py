@@ -64,7 +64,7 @@ def masks_to_boxes(masks: np.ndarray) -> np.ndarray:
 
 def mask_area(masks: np.ndarray) -> np.ndarray:
     """``bool[N, H, W]`` -> ``int64[N]`` pixel counts."""
-    return np.asarray(masks, bool).reshape(len(masks), -1).sum(axis=1).astype(np.int64)
+    return np.asarray(masks, bool).sum(axis=(1, 2)).astype(np.int64)
 
 
 def ellipse_masks_from_boxes(boxes: np.ndarray, height: int, width: int) -> np.ndarray:
