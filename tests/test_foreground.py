@@ -178,3 +178,12 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
         "categories": [{"id": 1, "name": "apple"}]}))
     assert main(["foreground", str(tmp_path / "nodepth" / "c.json"), str(tmp_path / "o2")]) == 2
     assert "a.png: the image has no depth" in capsys.readouterr().err
+
+
+def test_visible_fractions_of_an_image_without_instances():
+    from pomona.data.foreground import visible_fractions
+    from pomona.data.sample import Instances
+
+    fg = np.ones((4, 5), bool)
+    assert visible_fractions(Instances.empty(4, 5, with_masks=True), fg).shape == (0,)
+    assert visible_fractions(Instances.empty(), fg).shape == (0,)

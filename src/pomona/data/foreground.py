@@ -102,6 +102,8 @@ def visible_fractions(instances: Any, foreground: np.ndarray) -> np.ndarray:
         ``float64[N]`` in 0..1.
     """
     n = len(instances.boxes)
+    if n == 0:  # (reshape(0, -1) below would fail)
+        return np.zeros(0, np.float64)
     if instances.masks is not None:
         masks = instances.masks.reshape(n, -1)
         area = masks.sum(axis=1)
