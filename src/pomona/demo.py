@@ -185,7 +185,7 @@ def run_demo(
         The summary dict that is also written to ``summary.json``.
     """
     from pomona.data.synthetic import generate_scene
-    from pomona.predict import Predictor, picking_result, write_overlay
+    from pomona.predict import Predictor, load_predictor, picking_result, write_overlay
 
     out = Path(out_dir)
     (out / "frames").mkdir(parents=True, exist_ok=True)
@@ -194,15 +194,9 @@ def run_demo(
     if use_truth_masks:
         model_name = "masks:ground-truth"
     else:
-        from pomona.engine.checkpoint import load_checkpoint, model_from_checkpoint
-
         ckpt = Path(checkpoint) if checkpoint is not None else demo_checkpoint_path()
-        data = load_checkpoint(ckpt)
-        if score_threshold is None:  # the threshold chosen on validation data, stored with the weights
-            score_threshold = float(data.get("score_threshold", 0.5))
-        model = model_from_checkpoint(data, ckpt)
-        predictor = Predictor(model, localize_config=config, score_threshold=score_threshold,
-                              model_name=getattr(model, "pomona_name", None))
+        predictor = load_predictor(ckpt, localize_config=config, score_threshold=score_threshold)
+        score_threshold = predictor.score_threshold
         model_name = predictor.model_name
     frames: List[Dict[str, Any]] = []
     indices = range(int(num))

@@ -60,10 +60,17 @@ PathLike = Union[str, "os.PathLike[str]"]
 
 
 def load_predictor(checkpoint: PathLike, device: str = "cpu", **kwargs: Any) -> "Predictor":
-    """A :class:`Predictor` for a checkpoint written by ``pomona train`` (the one place models load)."""
-    from pomona.engine.checkpoint import load_model
+    """A :class:`Predictor` for a checkpoint written by ``pomona train`` (the one place models load).
 
-    model = load_model(checkpoint, device=device, eval_mode=True)
+    ``score_threshold=None`` (or absent) takes the threshold stored with the weights (chosen on
+    validation data, e.g. by ``scripts/make_demo_model.py``), else 0.5.
+    """
+    from pomona.engine.checkpoint import load_checkpoint, model_from_checkpoint
+
+    data = load_checkpoint(checkpoint)
+    if kwargs.get("score_threshold") is None:
+        kwargs["score_threshold"] = float(data.get("score_threshold", 0.5))
+    model = model_from_checkpoint(data, checkpoint, device=device, eval_mode=True)
     kwargs.setdefault("model_name", getattr(model, "pomona_name", None) or type(model).__name__)
     return Predictor(model, device=device, **kwargs)
 

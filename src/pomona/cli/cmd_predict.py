@@ -70,7 +70,8 @@ def register(subparsers) -> None:
     p.add_argument("--iou-threshold", type=float, default=0.5, help="mask/circle IoU of a pickable apple")
     p.add_argument("--max-depth", type=float, default=1.2, help="metres; farther apples are out_of_range")
     p.add_argument("--min-area", type=int, default=100, help="pixels; smaller masks are too_small")
-    p.add_argument("--score-threshold", type=float, default=0.5, help="model detections below are dropped")
+    p.add_argument("--score-threshold", type=float, default=None,
+                   help="model detections below are dropped (default: the checkpoint's stored threshold, else 0.5)")
     p.add_argument("--device", default="cpu", help="torch device for --model")
     p.add_argument("--no-overlay", action="store_true", help="write only the JSON")
     add_json_flag(p)
@@ -91,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
         max_depth_m=args.max_depth if args.max_depth > 0 else None,
         min_area_px=args.min_area,
     )
-    if not 0.0 <= args.score_threshold <= 1.0:
+    if args.score_threshold is not None and not 0.0 <= args.score_threshold <= 1.0:
         raise ConfigError(f"--score-threshold must lie in [0, 1], got {args.score_threshold}")
     if getattr(args, "source", None) is not None:
         return _run_stream(args, config)
