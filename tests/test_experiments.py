@@ -314,3 +314,23 @@ def test_learning_curve_with_equal_iterations_stretches_the_schedule(tmp_path):
     assert [r["config"]["solver"]["epochs"] for r in result["rows"]] == [4, 2, 1]
     assert [r["config"]["solver"]["milestones"] for r in result["rows"]] == [[4], [2], [1]]
     assert "stretched" in open(result["files"]["markdown"]).read()
+
+
+def test_compare_runs_the_papers_rcnn_baselines_beside_solov2(tmp_path):
+    """Issue 7: the R-CNN baselines go through the same train / val / experiment path as SOLOv2."""
+    train_data, val_data = tiny_circles(2, seed=0), tiny_circles(2, seed=7)
+    small = {"min_size": 64, "max_size": 64}
+    rows = [Row("ZF", model="faster_rcnn_zf", kwargs=dict(small, anchor_sizes=(8, 16, 32))),
+            Row("Mask R-CNN", model="mask_rcnn_r50_fpn", kwargs=small),
+            Row("SOLOv2", model="solov2_tiny", kwargs=small)]
+    spec = {"base": _base("solver.epochs=1", "solver.base_lr=0.001"), "rows": rows}
+    result = tables.run_compare(spec, tmp_path, train_dataset=train_data, val_dataset=val_data)
+    payload = json.loads(open(result["files"]["json"]).read())
+    markdown = open(result["files"]["markdown"]).read()
+    by_name = {r["name"]: r for r in payload["rows"]}
+    assert set(by_name) == {"ZF", "Mask R-CNN", "SOLOv2"}
+    assert by_name["ZF"]["summary"]["params_m"] == pytest.approx(58.903223, abs=1e-5)  # 2 classes
+    assert by_name["Mask R-CNN"]["summary"]["params_m"] == pytest.approx(43.975515, abs=1e-5)
+    for name in by_name:
+        assert f"| {name} (`" in markdown
+    assert "(box)" in markdown  # the box-only row says its mAP is box AP50
