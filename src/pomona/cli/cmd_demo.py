@@ -10,14 +10,6 @@ from pomona.errors import ConfigError
 ORDER = 0
 
 
-def _size(text: str):
-    try:
-        w, h = (int(x) for x in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WxH, got {text!r}") from None
-    return (w, h)
-
-
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "demo",
@@ -29,7 +21,7 @@ def register(subparsers) -> None:
     p.add_argument("--num", type=int, default=4, help="number of scenes (default: 4)")
     p.add_argument("--seed", type=int, default=2026, help="scene seed (default: 2026)")
     p.add_argument("--camera", default="realsense-d435", help="camera preset or intrinsics JSON")
-    p.add_argument("--size", type=_size, default=(640, 480), help="image size WxH (default: 640x480)")
+    p.add_argument("--size", default="640x480", help="image size WxH (default: 640x480)")
     p.add_argument("--model", default=None, help="checkpoint to use instead of the built-in demo model")
     p.add_argument("--masks", choices=["gt"], default=None, help="'gt': localize the ground-truth masks, no model")
     p.add_argument("--method", choices=["paper", "robust"], default="robust", help="localization method")
@@ -39,12 +31,13 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from pomona.data.synthetic import parse_size
     from pomona.demo import _report, run_demo
 
     if args.num < 1:
         raise ConfigError(f"--num must be >= 1, got {args.num}")
     summary = run_demo(
-        args.out, num=args.num, seed=args.seed, camera=args.camera, size=args.size, checkpoint=args.model,
+        args.out, num=args.num, seed=args.seed, camera=args.camera, size=parse_size(args.size), checkpoint=args.model,
         use_truth_masks=args.masks == "gt", method=args.method, score_threshold=args.score_threshold,
         progress=not args.json,
     )
