@@ -17,7 +17,8 @@ from torchvision.ops import masks_to_boxes
 from pomona.models.solov2.losses import dynamic_masks
 from pomona.ops.matrix_nms import matrix_nms
 
-__all__ = ["PostprocessConfig", "point_nms", "predict_image", "paste_masks", "empty_result"]
+__all__ = ["PostprocessConfig", "point_nms", "predict_image", "predict_batch", "paste_masks", "paste_masks_in_boxes",
+           "bilinear_matrix", "empty_result"]
 
 
 @dataclass
@@ -72,6 +73,8 @@ def predict_image(
     image_size: Tuple[int, int],
     original_size: Tuple[int, int],
     cfg: PostprocessConfig,
+    paste: str = "full",
+    score_floor: float = 0.0,
 ) -> Dict[str, Tensor]:
     """Detections of one image.
 
@@ -82,11 +85,18 @@ def predict_image(
         strides: the strides the heads see, per level (a mask must cover more pixels than this).
         input_size: (H, W) of the padded network input; image_size: (H, W) of the resized image in
             it; original_size: (H, W) of the image given to the model.
+        paste: ``"full"`` (the reference: every kept soft mask resized to the whole image) or
+            ``"box"`` (:func:`paste_masks_in_boxes`: binary masks computed only where they can be
+            on; the inference fast path).
+        score_floor: detections scoring below it after Matrix NMS are dropped before pasting
+            (0: keep all, as evaluation needs).
 
     Returns:
         The contract's dict: boxes float32[N, 4], labels int64[N] (1-based), scores float32[N],
-        masks float32[N, 1, H0, W0] in 0..1.
+        masks float32[N, 1, H0, W0] in 0..1 (``paste="box"``: bool[N, 1, H0, W0]).
     """
+    if paste not in ("full", "box"):
+        raise ValueError(f"paste must be 'full' or 'box', got {paste!r}")
     num_classes = cate_scores[0].shape[0]
     scores = torch.cat([lvl.reshape(num_classes, -1).t() for lvl in cate_scores])  # [sum S^2, C]
     flat_kernels = torch.cat([lvl.reshape(lvl.shape[0], -1).t() for lvl in kernels])  # [sum S^2, E]
@@ -117,8 +127,22 @@ def predict_image(
         binary, classes, cell_scores, kernel=cfg.kernel, sigma=cfg.sigma, filter_thr=cfg.update_thr,
         nms_pre=cfg.nms_pre, max_num=cfg.max_per_img, mask_area=area,
     )
+    if score_floor > 0 and len(keep_inds):
+        # Detections the caller will discard anyway are never pasted back to full size.
+        above = scores_out >= score_floor
+        scores_out, labels_out, keep_inds = scores_out[above], labels_out[above], keep_inds[above]
     if len(keep_inds) == 0:
         return empty_result(original_size, mask_feats.device)
+    if paste == "box":
+        final_binary, boxes = paste_masks_in_boxes(mask_probs[keep_inds], binary[keep_inds], input_size, image_size,
+                                                   original_size, cfg.mask_thr)
+        present = (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
+        return {
+            "boxes": boxes[present],
+            "labels": labels_out[present].long() + 1,
+            "scores": scores_out[present].float(),
+            "masks": final_binary[present][:, None],
+        }
     masks = paste_masks(mask_probs[keep_inds], input_size, image_size, original_size)
     final_binary = masks[:, 0] > cfg.mask_thr
     # A mask that vanishes when resized to the original size has no box: drop it.
@@ -135,6 +159,110 @@ def predict_image(
     }
 
 
+def bilinear_matrix(in_size: int, out_size: int) -> Tensor:
+    """``float64[out_size, in_size]``: 1-D bilinear resize as a matrix, exactly as
+    ``F.interpolate(mode="bilinear", align_corners=False)`` with ``size=`` computes it
+    (source ``(i + 0.5) * in / out - 0.5`` clamped at 0, neighbour clamped at the last pixel)."""
+    scale = in_size / out_size
+    src = ((torch.arange(out_size, dtype=torch.float64) + 0.5) * scale - 0.5).clamp(min=0.0)
+    lo = src.floor().long().clamp(max=in_size - 1)
+    hi = (lo + 1).clamp(max=in_size - 1)
+    frac = src - lo
+    matrix = torch.zeros(out_size, in_size, dtype=torch.float64)
+    rows = torch.arange(out_size)
+    matrix.index_put_((rows, lo), 1.0 - frac, accumulate=True)
+    matrix.index_put_((rows, hi), frac, accumulate=True)
+    return matrix
+
+
+_PASTE_CACHE: Dict[tuple, Tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]] = {}
+
+
+def _paste_axis(low: int, padded: int, resized: int, original: int):
+    """The composed resize of one axis (low-res -> padded input, crop, -> original) as a matrix
+    ``float32[original, low]``, with, per low-res index, the first/last output index it reaches and,
+    per output index, the first/last low-res index it reads."""
+    up = bilinear_matrix(low, padded)[:resized]
+    matrix = up if resized == original else bilinear_matrix(resized, original) @ up
+    nonzero = matrix > 0
+    out_idx = torch.arange(original)[:, None].expand_as(matrix)
+    in_idx = torch.arange(low)[None, :].expand_as(matrix)
+    big = original + low + 1
+    first_out = torch.where(nonzero, out_idx, big).amin(0)
+    last_out = torch.where(nonzero, out_idx, -1).amax(0)
+    first_in = torch.where(nonzero, in_idx, big).amin(1)
+    last_in = torch.where(nonzero, in_idx, -1).amax(1)
+    return matrix.float(), first_out, last_out, first_in, last_in
+
+
+def _paste_geometry(low_hw, input_size, image_size, original_size):
+    key = (tuple(low_hw), tuple(input_size), tuple(image_size), tuple(original_size))
+    if key not in _PASTE_CACHE:
+        if len(_PASTE_CACHE) > 32:
+            _PASTE_CACHE.clear()
+        _PASTE_CACHE[key] = (
+            _paste_axis(low_hw[0], input_size[0], image_size[0], original_size[0]),
+            _paste_axis(low_hw[1], input_size[1], image_size[1], original_size[1]),
+        )
+    return _PASTE_CACHE[key]
+
+
+def paste_masks_in_boxes(
+    mask_probs: Tensor,
+    binary: Tensor,
+    input_size: Tuple[int, int],
+    image_size: Tuple[int, int],
+    original_size: Tuple[int, int],
+    mask_thr: float = 0.5,
+) -> Tuple[Tensor, Tensor]:
+    """:func:`paste_masks` followed by ``> mask_thr``, computed only where a mask can be on.
+
+    Bilinear weights are non-negative and sum to one, so a full-size pixel can exceed
+    ``mask_thr`` only if one of the low-res cells it reads does; each mask is therefore resized
+    only over the rows/columns its low-res support reaches, as two small matmuls with the
+    composed resize matrices. Same pixels as the reference up to float rounding at exactly
+    ``mask_thr``.
+
+    Args:
+        mask_probs: float[N, h, w] soft masks at the mask-feature size; binary: bool[N, h, w]
+            (``mask_probs > mask_thr``).
+        input_size, image_size, original_size: as :func:`paste_masks`.
+
+    Returns:
+        ``(bool[N, H0, W0] masks, float32[N, 4] xyxy boxes enclosing their pixels)``; an empty
+        mask has a zero box.
+    """
+    count, height, width = mask_probs.shape
+    (ay, y_first_out, y_last_out, y_first_in, y_last_in), (ax, x_first_out, x_last_out, x_first_in, x_last_in) = (
+        _paste_geometry((height, width), input_size, image_size, original_size))
+    out = torch.zeros((count,) + tuple(original_size), dtype=torch.bool, device=mask_probs.device)
+    boxes = torch.zeros((count, 4), dtype=torch.float32)
+    if count == 0:
+        return out, boxes.to(mask_probs.device)
+    rows_on, cols_on = binary.any(2).cpu(), binary.any(1).cpu()
+    big = max(original_size) + max(height, width) + 1
+    # Output extent of every mask: the union of what its low-res rows/columns reach.
+    y0s = torch.where(rows_on, y_first_out[None], big).amin(1)
+    y1s = torch.where(rows_on, y_last_out[None], -1).amax(1)
+    x0s = torch.where(cols_on, x_first_out[None], big).amin(1)
+    x1s = torch.where(cols_on, x_last_out[None], -1).amax(1)
+    valid = (y1s >= y0s) & (x1s >= x0s)  # False where the support lies only in the padding
+    probs = mask_probs.float()
+    for i in valid.nonzero().flatten().tolist():
+        y0, y1, x0, x1 = int(y0s[i]), int(y1s[i]), int(x0s[i]), int(x1s[i])
+        r0, r1 = int(y_first_in[y0]), int(y_last_in[y1])
+        c0, c1 = int(x_first_in[x0]), int(x_last_in[x1])
+        crop = ay[y0 : y1 + 1, r0 : r1 + 1] @ probs[i, r0 : r1 + 1, c0 : c1 + 1] @ ax[x0 : x1 + 1, c0 : c1 + 1].t()
+        on = crop > mask_thr
+        out[i, y0 : y1 + 1, x0 : x1 + 1] = on
+        on_rows, on_cols = on.any(1), on.any(0)
+        if bool(on_rows.any()):
+            top, bottom = int(on_rows.byte().argmax()), len(on_rows) - int(on_rows.flip(0).byte().argmax())
+            left, right = int(on_cols.byte().argmax()), len(on_cols) - int(on_cols.flip(0).byte().argmax())
+            boxes[i] = torch.tensor([x0 + left, y0 + top, x0 + right, y0 + bottom], dtype=torch.float32)
+    return out, boxes.to(mask_probs.device)
+
+
 def predict_batch(
     cate_logits: Sequence[Tensor],
     kernels: Sequence[Tensor],
@@ -145,14 +273,18 @@ def predict_batch(
     image_sizes: Sequence[Tuple[int, int]],
     original_sizes: Sequence[Tuple[int, int]],
     cfg: PostprocessConfig,
+    paste: str = "full",
+    score_floor: float = 0.0,
 ) -> List[Dict[str, Tensor]]:
     """:func:`predict_image` for every image of a batch of raw network outputs (logits)."""
-    cate_scores = [point_nms(lvl.sigmoid()) for lvl in cate_logits]
+    cate_scores = [point_nms(lvl.float().sigmoid()) for lvl in cate_logits]
+    kernels = [lvl.float() for lvl in kernels]
+    mask_feats = mask_feats.float()
     return [
         predict_image(
             [lvl[b] for lvl in cate_scores], [lvl[b] for lvl in kernels], mask_feats[b],
             strides=strides, input_size=input_size, image_size=tuple(image_sizes[b]),
-            original_size=tuple(original_sizes[b]), cfg=cfg,
+            original_size=tuple(original_sizes[b]), cfg=cfg, paste=paste, score_floor=score_floor,
         )
         for b in range(len(image_sizes))
     ]

@@ -1,0 +1,73 @@
+"""`pomona bench`: end-to-end CPU latency of frame -> picking points against Mask R-CNN and YOLO.
+
+See :mod:`pomona.inference.bench` for what is measured. The Ultralytics peers need the
+benchmark-only package ``ultralytics`` (``pip install --no-deps ultralytics`` plus ``polars psutil
+ultralytics-thop requests``); without it those rows say they were skipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from pomona.cli._common import add_json_flag, emit, to_json
+from pomona.errors import ConfigError
+
+ORDER = 65
+
+
+def register(subparsers) -> None:
+    from pomona.inference.bench import DEFAULT_MODELS, DEFAULT_PEERS
+
+    parser = subparsers.add_parser("bench", help="end-to-end CPU latency against Mask R-CNN and YOLO segmenters",
+                                   description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--models", nargs="*", default=list(DEFAULT_MODELS), metavar="NAME",
+                        help=f"pomona SOLOv2 models (default: {' '.join(DEFAULT_MODELS)})")
+    parser.add_argument("--peers", nargs="*", default=list(DEFAULT_PEERS), metavar="NAME",
+                        help=f"peers (default: {' '.join(DEFAULT_PEERS)}; none: --peers with no names)")
+    parser.add_argument("--size", default="640x480", help="frame and network input WIDTHxHEIGHT (default 640x480)")
+    parser.add_argument("--repeats", type=int, default=10, help="timed runs per stage (median; default 10)")
+    parser.add_argument("--warmup", type=int, default=2, help="untimed runs first (default 2)")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's, the cores)")
+    parser.add_argument("--detections", type=int, default=30, help="instances every model returns (default 30)")
+    parser.add_argument("--memory", nargs="*", default=["640x480", "1280x720"], metavar="WxH",
+                        help="sizes for peak resident memory, each in a fresh process (none: --memory)")
+    parser.add_argument("--compile", action="store_true", help="also time torch.compile (slow to compile)")
+    parser.add_argument("--fast-only", action="store_true", help="skip the fp32 eager reference timings")
+    parser.add_argument("--out", metavar="FILE", help="also write the result as JSON (atomically)")
+    add_json_flag(parser)
+    parser.set_defaults(func=run)
+
+
+def _size(text: str, option: str):
+    from pomona.cli.cmd_model import parse_size
+
+    try:
+        height, width = parse_size(text)
+    except ConfigError as exc:
+        raise ConfigError(str(exc).split(": ", 1)[-1], option) from None
+    return width, height
+
+
+def run(args: argparse.Namespace) -> int:
+    from pomona.inference.bench import BenchConfig, format_report, run_benchmark
+    from pomona.utils.io import atomic_write_text
+
+    for option, value in (("--repeats", args.repeats), ("--detections", args.detections)):
+        if value < 1:
+            raise ConfigError(f"must be at least 1, got {value}", option)
+    if args.warmup < 0:
+        raise ConfigError(f"must be >= 0, got {args.warmup}", "--warmup")
+    if args.threads is not None and args.threads < 1:
+        raise ConfigError(f"must be at least 1, got {args.threads}", "--threads")
+    cfg = BenchConfig(
+        models=args.models, peers=args.peers, size=_size(args.size, "--size"), repeats=args.repeats,
+        warmup=args.warmup, threads=args.threads, detections=args.detections, fast_only=args.fast_only,
+        compile=args.compile, memory_sizes=[_size(s, "--memory") for s in args.memory],
+    )
+    quiet = bool(args.json)
+    result = run_benchmark(cfg, log=(lambda s: None) if quiet else (lambda s: print(s, file=sys.stderr, flush=True)))
+    if args.out:
+        atomic_write_text(args.out, to_json(result) + "\n")
+    emit(args, result, format_report)
+    return 0

@@ -1,0 +1,10 @@
+"""Inference paths: the fast CPU path (bf16, channels_last, fused BatchNorm, box-only mask
+pasting), torch.compile and onnxruntime, each checked against the fp32 eager reference
+(``tests/test_inference.py``) and timed end to end by :mod:`pomona.inference.bench`."""
+
+from pomona.inference.config import REFERENCE, InferenceConfig, cpu_bf16_support
+from pomona.inference.fusion import fuse_conv_bn
+from pomona.inference.runner import GenericInference, SOLOv2Inference, prepare_inference
+
+__all__ = ["InferenceConfig", "REFERENCE", "cpu_bf16_support", "fuse_conv_bn", "prepare_inference",
+           "SOLOv2Inference", "GenericInference"]

@@ -1,0 +1,244 @@
+"""Models prepared for inference along an :class:`InferenceConfig` path, timing each stage.
+
+``prepare_inference(model, config)`` returns a module with the detection contract
+(``forward(list[Tensor[3, H, W]] in 0..1) -> list[dict]``) that leaves ``model`` untouched:
+
+* SOLOv2 (:class:`SOLOv2Inference`): the network is copied, BatchNorm folded into convs, cast to
+  bf16 and/or channels_last, optionally compiled or run by onnxruntime; pre-processing is the
+  model's own transform and post-processing the same code as the reference, in fp32, with masks
+  pasted back only inside their boxes and detections under ``score_floor`` never pasted.
+* other contract models (:class:`GenericInference`, e.g. the R-CNN baselines): fused and
+  channels_last, bf16 through autocast.
+
+Both set ``last_timing = {"preprocess_s", "model_s", "postprocess_s"}`` after each call (read by
+:func:`pomona.engine.evaluate.iter_predictions` and the predictor).
+"""
+
+from __future__ import annotations
+
+import copy
+import io
+import logging
+import os
+import tempfile
+import time
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+import torch
+import torch.nn as nn
+from torch import Tensor
+
+from pomona.errors import ModelError
+from pomona.inference.config import InferenceConfig
+from pomona.inference.fusion import fuse_conv_bn
+
+__all__ = ["SOLOv2Inference", "GenericInference", "prepare_inference"]
+
+logger = logging.getLogger("pomona.inference")
+
+_DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+class _NetworkOutputs(nn.Module):
+    def __init__(self, network: nn.Module):
+        super().__init__()
+        self.network = network
+
+    def forward(self, images: Tensor) -> Tuple[Tensor, ...]:
+        cate_logits, kernels, mask_feats = self.network(images)
+        return (*cate_logits, *kernels, mask_feats)
+
+
+class SOLOv2Inference(nn.Module):
+    """A :class:`~pomona.models.solov2.SOLOv2` on an inference path (see the module docstring).
+
+    Args:
+        model: the SOLOv2 model (not modified).
+        config: the path.
+        device: where it runs.
+
+    Stages, usable on their own (the benchmark times them separately):
+    :meth:`preprocess` -> :meth:`run_network` -> :meth:`postprocess`.
+    """
+
+    def __init__(self, model: nn.Module, config: Optional[InferenceConfig] = None, device: Any = "cpu"):
+        super().__init__()
+        self.config = config or InferenceConfig()
+        self.device = torch.device(device)
+        self.precision = self.config.resolved_precision(self.device)
+        self.dtype = _DTYPES[self.precision]
+        self.transform = copy.deepcopy(model.transform)
+        self.strides = list(model.strides)
+        self.test_cfg = copy.deepcopy(model.test_cfg)
+        self.num_levels = len(model.network.head.num_grids)
+        self.pomona_name = getattr(model, "pomona_name", None)
+        self.pomona_kwargs = dict(getattr(model, "pomona_kwargs", {}) or {})
+        network = copy.deepcopy(model.network).eval()
+        self.num_fused = fuse_conv_bn(network) if self.config.fuse_bn else 0
+        network.to(device=self.device, dtype=self.dtype)
+        if self.config.channels_last:
+            network.to(memory_format=torch.channels_last)
+        self.network = network
+        self.transform.to(self.device)
+        self._compiled: Optional[Any] = None
+        self._sessions: Dict[Tuple[int, ...], Any] = {}
+        self.last_timing: Dict[str, float] = {}
+        self.eval()
+
+    @property
+    def num_classes(self) -> int:
+        return self.network.head.num_classes
+
+    def describe(self) -> Dict[str, Any]:
+        out = self.config.describe(self.device)
+        out["bn_fused"] = self.num_fused
+        return out
+
+    # ------------------------------------------------------------------ stages
+    def preprocess(self, images: Sequence[Tensor]) -> Tuple[Tensor, List[Tuple[int, int]], List[Tuple[int, int]]]:
+        """Images in 0..1 -> (normalised padded batch in the path's dtype and layout, resized sizes,
+        original sizes): the model's own transform."""
+        for img in images:
+            if not isinstance(img, Tensor) or img.dim() != 3 or img.shape[0] != 3:
+                raise ModelError(f"SOLOv2 expects image tensors [3, H, W], got {getattr(img, 'shape', type(img))}")
+        original_sizes = [tuple(int(v) for v in img.shape[-2:]) for img in images]
+        with torch.inference_mode():
+            image_list, _ = self.transform([img.to(self.device, torch.float32) for img in images])
+            x = image_list.tensors
+            if self.config.backend != "onnxruntime":
+                x = x.to(self.dtype)
+                if self.config.channels_last:
+                    x = x.contiguous(memory_format=torch.channels_last)
+        return x, [tuple(s) for s in image_list.image_sizes], original_sizes
+
+    def run_network(self, x: Tensor) -> Tuple[List[Tensor], List[Tensor], Tensor]:
+        """The network forward on a pre-processed batch -> (cate logits, kernels, mask features)."""
+        if self.config.backend == "onnxruntime":
+            return self._run_onnx(x)
+        fn: Any = self.network
+        if self.config.backend == "compile":
+            if self._compiled is None:
+                self._compiled = torch.compile(self.network, dynamic=False)
+            fn = self._compiled
+        with torch.inference_mode():
+            return fn(x)
+
+    def postprocess(self, outputs, input_size: Tuple[int, int], image_sizes, original_sizes) -> List[Dict[str, Tensor]]:
+        """Raw network outputs -> the contract's per-image dicts (always computed in fp32)."""
+        from pomona.models.solov2.postprocess import predict_batch
+
+        cate_logits, kernels, mask_feats = outputs
+        with torch.inference_mode():
+            return predict_batch(
+                cate_logits, kernels, mask_feats, strides=self.strides, input_size=input_size,
+                image_sizes=image_sizes, original_sizes=original_sizes, cfg=self.test_cfg,
+                paste="box" if self.config.fast_postprocess else "full", score_floor=self.config.score_floor,
+            )
+
+    def forward(self, images: Sequence[Tensor]) -> List[Dict[str, Tensor]]:
+        if not isinstance(images, (list, tuple)) or not images:
+            raise ModelError("SOLOv2 expects a non-empty list of image tensors [3, H, W]")
+        t0 = time.perf_counter()
+        x, image_sizes, original_sizes = self.preprocess(images)
+        _sync(self.device)
+        t1 = time.perf_counter()
+        outputs = self.run_network(x)
+        _sync(self.device)
+        t2 = time.perf_counter()
+        results = self.postprocess(outputs, tuple(x.shape[-2:]), image_sizes, original_sizes)
+        _sync(self.device)
+        t3 = time.perf_counter()
+        self.last_timing = {"preprocess_s": t1 - t0, "model_s": t2 - t1, "postprocess_s": t3 - t2}
+        return results
+
+    # ------------------------------------------------------------------ onnxruntime
+    def _run_onnx(self, x: Tensor):
+        key = tuple(x.shape)
+        session = self._sessions.get(key)
+        if session is None:
+            session = self._sessions[key] = self._export_session(key)
+        outs = session.run(None, {"images": x.detach().cpu().float().numpy()})
+        outs = [torch.from_numpy(o) for o in outs]
+        n = self.num_levels
+        return outs[:n], outs[n : 2 * n], outs[2 * n]
+
+    def _export_session(self, shape: Tuple[int, ...]):
+        try:
+            import onnxruntime as ort
+        except ImportError as exc:
+            raise ModelError("the onnxruntime path needs pomona[deploy] (pip install onnx onnxruntime)") from exc
+        wrapper = _NetworkOutputs(self.network).eval()
+        buffer = io.BytesIO()
+        with torch.no_grad():
+            torch.onnx.export(wrapper, (torch.zeros(*shape),), buffer, input_names=["images"], opset_version=17,
+                              dynamo=False)
+        if self.config.onnx_dir:
+            os.makedirs(self.config.onnx_dir, exist_ok=True)
+            path = os.path.join(self.config.onnx_dir, f"{self.pomona_name or 'solov2'}_{'x'.join(map(str, shape))}.onnx")
+            from pomona.utils.io import atomic_write_bytes
+
+            atomic_write_bytes(path, buffer.getvalue())
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = torch.get_num_threads()
+        options.inter_op_num_threads = 1
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        logger.info("exported %s to ONNX at %s for onnxruntime", self.pomona_name or "SOLOv2", shape)
+        return ort.InferenceSession(buffer.getvalue(), options, providers=["CPUExecutionProvider"])
+
+
+class GenericInference(nn.Module):
+    """Any detection-contract model on an inference path: BatchNorm folded, channels_last, bf16
+    by autocast (weights stay fp32, so detection heads' box arithmetic keeps its precision).
+
+    The model's own pre- and post-processing run inside its forward; ``last_timing`` reports the
+    whole call as ``model_s`` (the R-CNN baselines are benchmarked stage by stage separately).
+    """
+
+    def __init__(self, model: nn.Module, config: Optional[InferenceConfig] = None, device: Any = "cpu"):
+        super().__init__()
+        self.config = config or InferenceConfig()
+        if self.config.backend != "eager":
+            raise ModelError(f"backend {self.config.backend!r} is only available for SOLOv2 models; use eager")
+        self.device = torch.device(device)
+        self.precision = self.config.resolved_precision(self.device)
+        model = copy.deepcopy(model).eval()
+        self.num_fused = fuse_conv_bn(model) if self.config.fuse_bn else 0
+        model.to(self.device)
+        if self.config.channels_last:
+            model.to(memory_format=torch.channels_last)
+        self.model = model
+        self.pomona_name = getattr(model, "pomona_name", None)
+        self.pomona_kwargs = dict(getattr(model, "pomona_kwargs", {}) or {})
+        self.last_timing: Dict[str, float] = {}
+        self.eval()
+
+    def describe(self) -> Dict[str, Any]:
+        out = self.config.describe(self.device)
+        out["bn_fused"] = self.num_fused
+        return out
+
+    def forward(self, images: Sequence[Tensor]) -> List[Dict[str, Tensor]]:
+        t0 = time.perf_counter()
+        with torch.inference_mode(), torch.autocast(self.device.type, dtype=torch.bfloat16,
+                                                    enabled=self.precision == "bf16"):
+            outputs = self.model([img.to(self.device) for img in images])
+        outputs = [{k: (v.float() if v.is_floating_point() else v) for k, v in out.items()} for out in outputs]
+        _sync(self.device)
+        self.last_timing = {"preprocess_s": 0.0, "model_s": time.perf_counter() - t0, "postprocess_s": 0.0}
+        return outputs
+
+
+def prepare_inference(model: nn.Module, config: Optional[InferenceConfig] = None, device: Any = "cpu") -> nn.Module:
+    """``model`` on the inference path ``config`` (default: the fast CPU path), as a new module."""
+    from pomona.models.solov2 import SOLOv2
+
+    if isinstance(model, (SOLOv2Inference, GenericInference)):
+        raise ModelError("this model is already prepared for inference")
+    if isinstance(model, SOLOv2):
+        return SOLOv2Inference(model, config, device)
+    return GenericInference(model, config, device)
