@@ -11,7 +11,8 @@ pixel at (0, 0))::
       "intrinsics": {width, height, fx, fy, cx, cy, model, coeffs} | null,
       "model": str,                      # registry name, or "masks:<file>" for external masks
       "localization": {...},             # the LocalizeConfig used (method, thresholds, ...)
-      "timings_ms": {"model": float, "postprocess": float, "localize": float},
+      "timings_ms": {"preprocess": float, "model": float, "postprocess": float, "localize": float},
+      "inference": {...} | null,         # the inference path (precision, backend, ...) when one was used
       "num_apples": int, "num_pickable": int,
       "mask_source": {"path": str, ...},  # only with external masks (--masks): file, label ids / image
       "picking_order": [int, ...],       # apple indices, first to pick first
@@ -63,7 +64,9 @@ def load_predictor(checkpoint: PathLike, device: str = "cpu", **kwargs: Any) -> 
     """A :class:`Predictor` for a checkpoint written by ``pomona train`` (the one place models load).
 
     ``score_threshold=None`` (or absent) takes the threshold stored with the weights (chosen on
-    validation data, e.g. by ``scripts/make_demo_model.py``), else 0.5.
+    validation data, e.g. by ``scripts/make_demo_model.py``), else 0.5. ``inference`` (an
+    :class:`~pomona.inference.InferenceConfig`; default: the fast CPU path) says how the model
+    runs; pass :data:`pomona.inference.REFERENCE` for plain fp32 eager.
     """
     from pomona.engine.checkpoint import load_checkpoint, model_from_checkpoint
 
@@ -72,6 +75,10 @@ def load_predictor(checkpoint: PathLike, device: str = "cpu", **kwargs: Any) -> 
         kwargs["score_threshold"] = float(data.get("score_threshold", 0.5))
     model = model_from_checkpoint(data, checkpoint, device=device, eval_mode=True)
     kwargs.setdefault("model_name", getattr(model, "pomona_name", None) or type(model).__name__)
+    if "inference" not in kwargs:
+        from pomona.inference import InferenceConfig
+
+        kwargs["inference"] = InferenceConfig()
     return Predictor(model, device=device, **kwargs)
 
 
@@ -86,6 +93,9 @@ class Predictor:
         mask_threshold: soft masks are binarised at it.
         localize_config: :class:`LocalizeConfig` (default: robust).
         model_name: written into the JSON.
+        inference: an :class:`~pomona.inference.InferenceConfig`: run the model on that path
+            (:func:`~pomona.inference.prepare_inference`, with ``score_floor`` = ``score_threshold``
+            so discarded detections are never pasted back); None: call ``model`` as given.
 
     The model's ``boxes`` (when it gives them) are passed to :func:`localize` to narrow the
     search for each mask; mask models' boxes contain their masks.
@@ -99,10 +109,18 @@ class Predictor:
         mask_threshold: float = 0.5,
         localize_config: Optional[LocalizeConfig] = None,
         model_name: Optional[str] = None,
+        inference: Optional[Any] = None,
     ):
-        self.model = model
         self.device = device
         self.score_threshold = float(score_threshold)
+        self.inference: Optional[Dict[str, Any]] = None
+        if inference is not None:
+            from pomona.inference import prepare_inference
+
+            model_name = model_name or getattr(model, "pomona_name", None)
+            model = prepare_inference(model, dataclasses.replace(inference, score_floor=self.score_threshold), device)
+            self.inference = model.describe()
+        self.model = model
         self.mask_threshold = float(mask_threshold)
         self.localize_config = localize_config or LocalizeConfig()
         self.model_name = model_name or getattr(model, "pomona_name", None) or type(model).__name__
@@ -131,7 +149,13 @@ class Predictor:
         start = time.perf_counter()
         masks, scores, boxes = self._postprocess(outputs, rgb.shape[:2])
         post_ms = (time.perf_counter() - start) * 1e3
-        return masks, scores, boxes, {"model": model_ms, "postprocess": post_ms}
+        inner = getattr(self.model, "last_timing", None)
+        if inner:  # a prepared model times its own stages
+            pre_ms = inner.get("preprocess_s", 0.0) * 1e3
+            inner_post = inner.get("postprocess_s", 0.0) * 1e3
+            return masks, scores, boxes, {"preprocess": pre_ms, "model": max(model_ms - pre_ms - inner_post, 0.0),
+                                          "postprocess": post_ms + inner_post}
+        return masks, scores, boxes, {"preprocess": 0.0, "model": model_ms, "postprocess": post_ms}
 
     def _postprocess(self, outputs: Any, size: Tuple[int, int]) -> Tuple[np.ndarray, np.ndarray, Optional[np.ndarray]]:
         if not isinstance(outputs, (list, tuple)) or len(outputs) != 1 or not isinstance(outputs[0], dict):
@@ -158,7 +182,9 @@ class Predictor:
         start = time.perf_counter()
         apples = localize(masks, frame, scores, self.localize_config, boxes=boxes)
         timings["localize"] = (time.perf_counter() - start) * 1e3
-        return picking_result(frame, apples, self.model_name, self.localize_config, timings), apples, masks
+        result = picking_result(frame, apples, self.model_name, self.localize_config, timings)
+        result["inference"] = self.inference
+        return result, apples, masks
 
 
 def picking_result(
@@ -169,7 +195,7 @@ def picking_result(
     timings_ms: Optional[Dict[str, float]] = None,
 ) -> Dict[str, Any]:
     """The per-frame JSON dict (schema :data:`SCHEMA`, see the module docstring)."""
-    timings = {"model": 0.0, "postprocess": 0.0, "localize": 0.0}
+    timings = {"preprocess": 0.0, "model": 0.0, "postprocess": 0.0, "localize": 0.0}
     timings.update({k: round(float(v), 3) for k, v in (timings_ms or {}).items()})
     order = sorted((a for a in apples if a.order is not None), key=lambda a: a.order)
     return {
@@ -181,6 +207,7 @@ def picking_result(
         "model": model_name,
         "localization": _config_dict(config),
         "timings_ms": timings,
+        "inference": None,
         "num_apples": len(apples),
         "num_pickable": sum(1 for a in apples if a.pickable),
         "picking_order": [a.index for a in order],
@@ -512,7 +539,8 @@ def stream_predict(
             if frame is None:
                 break
             result, apples, masks = _predict_one(frame, predictor, external, config, source)
-            spent["model"] += (result["timings_ms"]["model"] + result["timings_ms"]["postprocess"]) / 1e3
+            spent["model"] += (result["timings_ms"]["preprocess"] + result["timings_ms"]["model"]
+                               + result["timings_ms"]["postprocess"]) / 1e3
             spent["localize"] += result["timings_ms"]["localize"] / 1e3
             tick = time.perf_counter()
             writer.write(result)

@@ -32,3 +32,36 @@ def emit(args: argparse.Namespace, data: Any, text: Optional[Callable[[Any], str
         sys.stdout.write(to_json(data) + "\n")
     else:
         sys.stdout.write(text(data).rstrip("\n") + "\n")
+
+
+def add_inference_flags(parser: argparse.ArgumentParser, default: str = "fast") -> None:
+    """``--precision / --backend / --reference``: the inference path of a model (see pomona.inference).
+
+    ``default="fast"``: without flags the fast CPU path runs; ``"reference"``: fp32 eager runs
+    unless a flag asks for another path.
+    """
+    group = parser.add_argument_group("inference path")
+    group.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=None,
+                       help="auto = bf16 where the CPU has AMX / AVX512-BF16, else fp32"
+                            + (" (default auto)" if default == "fast" else ""))
+    group.add_argument("--backend", choices=("eager", "compile", "onnxruntime"), default=None,
+                       help="eager (default), torch.compile, or onnxruntime (fp32)")
+    group.add_argument("--reference", action="store_true",
+                       help="plain fp32 eager with full-size mask pasting (what fast paths are checked against)"
+                            + (" (the default here)" if default == "reference" else ""))
+    parser.set_defaults(inference_default=default)
+
+
+def inference_config(args: argparse.Namespace):
+    """The :class:`~pomona.inference.InferenceConfig` the flags of :func:`add_inference_flags` ask for."""
+    from pomona.errors import ConfigError
+    from pomona.inference import REFERENCE, InferenceConfig
+
+    asked = args.precision is not None or args.backend is not None
+    if args.reference:
+        if asked:
+            raise ConfigError("--reference runs plain fp32 eager; drop --precision/--backend", "--reference")
+        return REFERENCE
+    if not asked and getattr(args, "inference_default", "fast") == "reference":
+        return REFERENCE
+    return InferenceConfig(precision=args.precision or "auto", backend=args.backend or "eager")

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 from typing import Any, Dict, List
 
-from pomona.cli._common import add_json_flag, emit
+from pomona.cli._common import add_inference_flags, add_json_flag, emit, inference_config
 from pomona.errors import ConfigError
 
 ORDER = 60
@@ -74,6 +74,7 @@ def register(subparsers) -> None:
                    help="model detections below are dropped (default: the checkpoint's stored threshold, else 0.5)")
     p.add_argument("--device", default="cpu", help="torch device for --model")
     p.add_argument("--no-overlay", action="store_true", help="write only the JSON")
+    add_inference_flags(p)
     add_json_flag(p)
     p.set_defaults(func=run)
 
@@ -101,7 +102,8 @@ def run(args: argparse.Namespace) -> int:
     predictor = external = None
     if args.model:
         predictor = load_predictor(
-            args.model, device=args.device, score_threshold=args.score_threshold, localize_config=config
+            args.model, device=args.device, score_threshold=args.score_threshold, localize_config=config,
+            inference=inference_config(args),
         )
     else:
         external = ExternalMasks(args.masks)
@@ -166,7 +168,8 @@ def _run_stream(args: argparse.Namespace, config: Any) -> int:
     predictor = external = None
     if args.model:
         predictor = load_predictor(
-            args.model, device=args.device, score_threshold=args.score_threshold, localize_config=config
+            args.model, device=args.device, score_threshold=args.score_threshold, localize_config=config,
+            inference=inference_config(args),
         )
     else:
         external = ExternalMasks(args.masks)

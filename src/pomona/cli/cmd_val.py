@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any, Dict, List
 
-from pomona.cli._common import add_json_flag, emit
+from pomona.cli._common import add_inference_flags, add_json_flag, emit, inference_config
 from pomona.errors import CheckpointError, ConfigError
 
 ORDER = 41
@@ -32,6 +32,7 @@ def _add_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", metavar="PATH", help="dataset to evaluate on (any format pomona reads)")
     parser.add_argument("--out", metavar="DIR", help="where to write metrics.json, predictions.json, plots")
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: the config's train.device)")
+    add_inference_flags(parser, default="reference")
     add_json_flag(parser)
 
 
@@ -45,6 +46,12 @@ def summary_lines(m: Dict[str, Any]) -> List[str]:
     """Human-readable lines of an :func:`pomona.engine.evaluate.evaluate` result."""
     paper = m["paper"]
     lines = [f"images {m['num_images']}, ground truth {m['num_gt']}, predictions {m['num_predictions']}"]
+    if m.get("inference"):
+        path = m["inference"]
+        lines.append(f"inference path: {path['precision']} {path['backend']}"
+                     f"{' channels_last' if path['channels_last'] else ''}"
+                     f"{' fused-BN' if path['fuse_bn'] else ''}"
+                     f"{' box-paste' if path['fast_postprocess'] else ' full-paste'} (the AP below is this path's)")
     for kind in ("segm", "bbox"):
         s = m.get(kind)
         if s:
@@ -95,6 +102,7 @@ def run(args: argparse.Namespace) -> int:
     from pomona.engine.data import build_dataset, take_first
     from pomona.engine.evaluate import evaluate
     from pomona.engine.train import import_config_modules
+    from pomona.inference import prepare_inference
 
     from pomona.cli.cmd_train import split_overrides
 
@@ -114,6 +122,8 @@ def run(args: argparse.Namespace) -> int:
 
         device = "cuda" if torch.cuda.is_available() else "cpu"
     model = model_from_checkpoint(ckpt_data, ckpt_path, device=device)
+    # Always through an inference path, so metrics.json says which one produced the AP.
+    model = prepare_inference(model, inference_config(args), device)
     categories = ckpt_data.get("categories")
     ev = config["eval"]
     out_dir = Path(args.out) if args.out else ckpt_path.parent / "eval"

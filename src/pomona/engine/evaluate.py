@@ -222,8 +222,9 @@ def evaluate(
         ``num_images``, ``num_gt``, ``num_predictions``, ``categories``, ``iou_type`` (``segm`` when the
         data and the model have masks, else ``bbox``), ``segm`` / ``bbox`` (COCO stats, see
         :func:`pomona.engine.metrics.coco_evaluate`; ``segm`` None for box-only), ``paper`` (see
-        :func:`pomona.engine.metrics.paper_metrics`), ``params``, ``flops``, ``timing`` and, with
-        ``out_dir``, ``files``.
+        :func:`pomona.engine.metrics.paper_metrics`), ``params``, ``flops``, ``timing``,
+        ``inference`` (the path of a model from :func:`pomona.inference.prepare_inference`, else None)
+        and, with ``out_dir``, ``files``.
     """
     if len(samples) == 0:
         raise EmptyDatasetError("nothing to evaluate: the dataset is empty", getattr(samples, "source", None))
@@ -251,6 +252,8 @@ def evaluate(
         "params": count_parameters(model),
         "timing": _timing_summary(timing),
         "flops": _flops_summary(model, acc.first, device) if flops and acc.first is not None else None,
+        # the inference path (pomona.inference) when the model was prepared for one, else None
+        "inference": model.describe() if callable(getattr(model, "describe", None)) else None,
     }
     if out_dir is not None:
         result["files"] = _write_outputs(Path(out_dir), result, acc.results_segm if segm else acc.results_bbox,

@@ -10,7 +10,12 @@ Used by ``pomona bench`` and ``benchmarks/latency.py``. For every model, in one 
   timed on the frame's ground-truth apple masks and added to every row);
 * **equal work**: every model is made to return its top ``detections`` instances (score
   thresholds 0), so post-processing does the same amount of work whatever the weights (the
-  benchmark needs no trained weights: models are built from their definitions);
+  benchmark needs no trained weights: models are built from their definitions). SOLOv2 sends
+  ``4 x detections`` grid cells to Matrix NMS, as the trained demo model does per apple; Mask
+  R-CNN and YOLO run their own NMS over all their proposals / anchors. Random weights make
+  masks far larger than apples (SOLOv2: about a third of the frame, against ~1-2k pixels for a
+  trained model's apple), so every row's paste-back time is an upper bound; the edge model is
+  also timed with the built-in trained demo weights (``trained_edge``) for a realistic load;
 * **paths**: each model is timed fp32 eager and on its fast path (bf16 + channels_last + fused
   BatchNorm when the CPU has bf16 units), and its best is used for the end-to-end figure;
 * **efficiency**: network FLOPs (``torch.utils.flop_counter``, 2 x multiply-adds) over the
@@ -50,6 +55,9 @@ DEFAULT_PEERS = ("mask_rcnn_r50_fpn", "yolov8n-seg", "yolov8s-seg")
 TARGETS = ((PAPER_MODEL, "mask_rcnn_r50_fpn", 3.0), (PAPER_MODEL, "yolov8s-seg", 1.0), (EDGE_MODEL, "yolov8n-seg", 1.0))
 PEAK_FRACTION_TARGET = 0.5
 STAGES = ("preprocess", "model", "postprocess", "localize")
+#: SOLOv2 grid cells that reach Matrix NMS per returned instance. Measured with the trained demo
+#: model on synthetic frames: 80-146 cells score above the 0.1 threshold for 29-58 apples (3-4 each).
+CANDIDATES_PER_DETECTION = 4
 
 
 @dataclasses.dataclass
@@ -158,7 +166,8 @@ def build_pomona_model(name: str, size: Tuple[int, int], detections: int):
     model = build_model(name, **kwargs).eval()
     if not isinstance(model, SOLOv2):
         raise ConfigError(f"{name} is not a SOLOv2 model; pass R-CNN baselines as peers")
-    model.test_cfg = PostprocessConfig(score_thr=0.0, update_thr=0.0, max_per_img=detections)
+    model.test_cfg = PostprocessConfig(score_thr=0.0, update_thr=0.0, nms_pre=CANDIDATES_PER_DETECTION * detections,
+                                       max_per_img=detections)
     return model
 
 
@@ -477,6 +486,15 @@ def run_benchmark(cfg: BenchConfig, log: Callable[[str], None] = lambda s: None)
     """Measure everything :class:`BenchConfig` asks for; a JSON-ready dict (see :func:`format_report`)."""
     from pomona.localize import localize
 
+    for name in cfg.peers:
+        if name != "mask_rcnn_r50_fpn" and not name.startswith("yolo"):
+            raise ConfigError(f"unknown peer {name!r}; peers: mask_rcnn_r50_fpn, yolov8n-seg, yolov8s-seg, "
+                              "yolo11n-seg, ... (any Ultralytics *-seg.yaml)", "--peers")
+    from pomona.models import list_models
+
+    for name in cfg.models:
+        if name not in list_models():
+            raise ConfigError(f"unknown model {name!r}; see `pomona model list`", "--models")
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     threads = torch.get_num_threads()
@@ -511,8 +529,41 @@ def run_benchmark(cfg: BenchConfig, log: Callable[[str], None] = lambda s: None)
         "matmul_peak_gflops": peaks,
         "rows": [dataclasses.asdict(r) | {"total_ms": r.total_ms} for r in rows],
     }
+    log("timing the edge model with the built-in trained weights ...")
+    result["trained_edge"] = bench_trained_edge(cfg, frame, localize_ms)
     result["targets"] = evaluate_targets(result)
     return result
+
+
+def bench_trained_edge(cfg: BenchConfig, frame, localize_ms: float) -> Optional[Dict[str, Any]]:
+    """The built-in demo checkpoint (the edge model, trained) on the frame as deployed: its own
+    thresholds and stored score threshold, on the fast path, at the frame's native size."""
+    from pomona.demo import demo_checkpoint_path
+    from pomona.engine.checkpoint import load_checkpoint, model_from_checkpoint
+    from pomona.inference import InferenceConfig, prepare_inference
+
+    try:
+        path = demo_checkpoint_path()
+    except ModelError:
+        return None
+    data = load_checkpoint(path)
+    model = model_from_checkpoint(data, path)
+    width, height = cfg.size
+    model.transform.min_size, model.transform.max_size = (min(width, height),), max(width, height)
+    floor = float(data.get("score_threshold", 0.5))
+    runner = prepare_inference(model, InferenceConfig(score_floor=floor))
+    image = _to_tensor(frame.rgb)
+    x, image_sizes, original_sizes = runner.preprocess([image])
+    model_ms, outputs = _median_ms(lambda: runner.run_network(x), cfg.repeats, cfg.warmup)
+
+    def post():
+        out = runner.postprocess(outputs, tuple(x.shape[-2:]), image_sizes, original_sizes)[0]
+        return _masks_to_numpy(out["masks"])
+
+    post_ms, masks = _median_ms(post, cfg.repeats, cfg.warmup)
+    return {"name": f"{EDGE_MODEL} (built-in demo weights)", "path": runner.config.label(), "score_threshold": floor,
+            "detections": int(len(masks)), "median_mask_px": float(np.median(masks.reshape(len(masks), -1).sum(1)))
+            if len(masks) else 0.0, "stages_ms": {"model": model_ms, "postprocess": post_ms, "localize": localize_ms}}
 
 
 def _cpu_flags() -> Dict[str, bool]:
@@ -590,6 +641,12 @@ def format_report(result: Dict[str, Any]) -> str:
         for r in profiled:
             lines.append(f"  {r['name']}: " + ", ".join(
                 f"{p['part']} {p['ms']:.1f} ms / {p['gflops']:.1f} GFLOP" for p in r["profile"]))
+    trained = result.get("trained_edge")
+    if trained:
+        st = trained["stages_ms"]
+        lines += ["", f"{trained['name']}, as deployed (score >= {trained['score_threshold']:.3f}, {trained['path']}): "
+                      f"model {st['model']:.1f} ms, post-processing {st['postprocess']:.1f} ms for "
+                      f"{trained['detections']} apples (median mask {trained['median_mask_px']:.0f} px)"]
     mem = [r for r in done if r.get("memory_mb")]
     if mem:
         lines += ["", "peak resident memory of a fresh process inferring (MB; after import / after build / peak):"]

@@ -20,8 +20,8 @@ import copy
 import io
 import logging
 import os
-import tempfile
 import time
+import warnings
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import torch
@@ -174,7 +174,8 @@ class SOLOv2Inference(nn.Module):
             raise ModelError("the onnxruntime path needs pomona[deploy] (pip install onnx onnxruntime)") from exc
         wrapper = _NetworkOutputs(self.network).eval()
         buffer = io.BytesIO()
-        with torch.no_grad():
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # tracer notes on shapes that are constant at a fixed size
             torch.onnx.export(wrapper, (torch.zeros(*shape),), buffer, input_names=["images"], opset_version=17,
                               dynamo=False)
         if self.config.onnx_dir:
@@ -187,6 +188,8 @@ class SOLOv2Inference(nn.Module):
         options.intra_op_num_threads = torch.get_num_threads()
         options.inter_op_num_threads = 1
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        # Idle onnxruntime threads spin by default and steal the cores post-processing needs.
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         logger.info("exported %s to ONNX at %s for onnxruntime", self.pomona_name or "SOLOv2", shape)
         return ort.InferenceSession(buffer.getvalue(), options, providers=["CPUExecutionProvider"])
 

@@ -112,14 +112,15 @@ def predict_image(
         top = cell_scores.topk(cfg.nms_pre).indices
         cells, classes, cell_scores = cells[top], classes[top], cell_scores[top]
 
-    mask_probs = dynamic_masks(flat_kernels[cells], mask_feats).sigmoid()
+    mask_probs = dynamic_masks(flat_kernels[cells], mask_feats).sigmoid_()
     binary = mask_probs > cfg.mask_thr
     area = binary.flatten(1).sum(1).float()
     keep = area > cell_strides[cells]
     if not bool(keep.any()):
         return empty_result(original_size, mask_feats.device)
-    mask_probs, binary, area = mask_probs[keep], binary[keep], area[keep]
-    classes, cell_scores = classes[keep], cell_scores[keep]
+    if not bool(keep.all()):  # (indexing copies every mask: skip it when nothing is dropped)
+        mask_probs, binary, area = mask_probs[keep], binary[keep], area[keep]
+        classes, cell_scores = classes[keep], cell_scores[keep]
     maskness = (mask_probs * binary).flatten(1).sum(1) / area
     cell_scores = cell_scores * maskness
 

@@ -1,0 +1,285 @@
+"""Inference paths (pomona.inference): each fast path against the fp32 eager reference.
+
+Tolerances, on the built-in demo model (trained, so its masks are real apples) over synthetic
+scenes, for detections scoring >= 0.3 in the reference:
+* fp32 + channels_last + fused BatchNorm, and onnxruntime: every reference mask has a fast-path
+  mask with IoU >= 0.99 and a score within 1e-3 (only float rounding differs);
+* bf16: IoU >= 0.9 for 95 % of masks, median >= 0.97; scores within 0.06 for 90 % of them,
+  median change <= 0.02, and the number of confident detections per image within 1. bf16
+  keeps 8 bits of mantissa; Matrix NMS can then decay the other one of two near-duplicate masks,
+  which moves single scores further (measured here: 1 of 28 detections went 0.42 -> 0.16 while
+  its duplicate rose; median IoU 0.995, median score change 0.003).
+Box-only pasting is exact: the same pixels and boxes as full-size pasting.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from torchvision.ops import masks_to_boxes
+
+from pomona.cli import main
+from pomona.data.frame import RGBDFrame
+from pomona.data.synthetic import SyntheticDataset
+from pomona.demo import demo_checkpoint_path, mask_iou_matrix
+from pomona.engine.checkpoint import load_model
+from pomona.errors import ConfigError, ModelError
+from pomona.inference import REFERENCE, InferenceConfig, fuse_conv_bn, prepare_inference
+from pomona.models import build_model
+from pomona.models.backbones import build_backbone
+from pomona.models.solov2.postprocess import bilinear_matrix, paste_masks, paste_masks_in_boxes
+
+CONFIDENT = 0.3
+
+
+@pytest.fixture(scope="module")
+def demo_model():
+    return load_model(demo_checkpoint_path())
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return [torch.from_numpy(s.image).permute(2, 0, 1).float() / 255 for s in SyntheticDataset(3, seed=77, size=(320, 240))]
+
+
+@pytest.fixture(scope="module")
+def reference_outputs(demo_model, scenes):
+    runner = prepare_inference(demo_model, REFERENCE)
+    return [runner([img])[0] for img in scenes]
+
+
+def _binary(masks: torch.Tensor) -> np.ndarray:
+    masks = masks[:, 0]
+    return (masks if masks.dtype == torch.bool else masks > 0.5).numpy()
+
+
+def _compare(reference, outputs):
+    """Best-match IoU and score difference of every confident reference detection."""
+    ious, score_diffs = [], []
+    for ref, out in zip(reference, outputs):
+        keep = ref["scores"].numpy() >= CONFIDENT
+        ref_masks, ref_scores = _binary(ref["masks"])[keep], ref["scores"].numpy()[keep]
+        if not keep.any():
+            continue
+        assert len(out["scores"]) > 0, "the fast path lost every detection of an image"
+        iou = mask_iou_matrix(ref_masks, _binary(out["masks"]))
+        best = iou.argmax(1)
+        ious += list(iou.max(1))
+        score_diffs += list(np.abs(ref_scores - out["scores"].numpy()[best]))
+    assert ious, "no confident detections to compare: the demo model or the scenes changed"
+    return np.array(ious), np.array(score_diffs)
+
+
+# ------------------------------------------------------------------------------- exact pieces
+@pytest.mark.parametrize("src,dst", [(7, 28), (120, 480), (60, 480), (100, 37), (5, 5)])
+def test_bilinear_matrix_is_torch_bilinear_resize(src, dst):
+    x = torch.rand(1, 1, src, 6, dtype=torch.float64)
+    ref = F.interpolate(x, size=(dst, 6), mode="bilinear", align_corners=False)[0, 0]
+    assert torch.allclose(bilinear_matrix(src, dst) @ x[0, 0], ref, atol=1e-12)
+
+
+@pytest.mark.parametrize("low,padded,resized,original", [
+    ((60, 80), (240, 320), (240, 320), (240, 320)),  # native size: no resize
+    ((30, 40), (120, 160), (120, 160), (240, 320)),  # network at half the frame size
+    ((25, 42), (100, 168), (94, 168), (180, 321)),  # padding, odd sizes, non-integer scale
+])
+def test_box_paste_gives_the_reference_pixels_and_boxes(low, padded, resized, original):
+    gen = torch.Generator().manual_seed(3)
+    n = 12
+    yy, xx = torch.meshgrid(torch.arange(low[0]).float(), torch.arange(low[1]).float(), indexing="ij")
+    cy, cx = torch.rand(n, generator=gen) * low[0], torch.rand(n, generator=gen) * low[1]
+    radius = torch.rand(n, generator=gen) * low[0] / 4 + 0.6
+    dist = ((yy - cy[:, None, None]) ** 2 + (xx - cx[:, None, None]) ** 2).sqrt()
+    probs = torch.sigmoid((radius[:, None, None] - dist) * 2)
+    probs[0] = 0.2  # nothing on
+    probs[1, :, :] = 0.0
+    probs[1, -1, -1] = 0.9  # on only in the bottom-right corner (in the padding when there is some)
+    ref = paste_masks(probs, padded, resized, original)[:, 0] > 0.5
+    fast, boxes = paste_masks_in_boxes(probs, probs > 0.5, padded, resized, original)
+    assert fast.shape == ref.shape and fast.dtype == torch.bool
+    assert torch.equal(fast, ref)
+    present = ref.flatten(1).any(1)
+    assert torch.equal(boxes[present], masks_to_boxes(ref[present]) + torch.tensor([0.0, 0.0, 1.0, 1.0]))
+    assert torch.all(boxes[~present] == 0)
+
+
+@pytest.mark.parametrize("name", ["resnet18", "mobilenet_v3_large", "efficientnet_lite0"])
+def test_fuse_conv_bn_keeps_backbone_outputs(name):
+    kwargs = {"pretrained": False} if "lite" in name else {}
+    backbone = build_backbone(name, **kwargs).eval()
+    for module in backbone.modules():  # non-trivial statistics, so a wrong fold shows
+        if isinstance(module, torch.nn.BatchNorm2d):
+            module.running_mean.uniform_(-0.5, 0.5)
+            module.running_var.uniform_(0.5, 2.0)
+            module.weight.data.uniform_(0.5, 1.5)
+            module.bias.data.uniform_(-0.2, 0.2)
+    x = torch.randn(1, 3, 96, 128)
+    with torch.no_grad():
+        ref = backbone(x)
+        fused = fuse_conv_bn(backbone)
+        out = backbone(x)
+    assert fused > 10
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in backbone.modules())
+    for key in ref:
+        assert torch.allclose(out[key], ref[key], rtol=1e-4, atol=1e-4 * float(ref[key].abs().max())), key
+
+
+def test_fuse_conv_bn_refuses_training_mode():
+    with pytest.raises(ValueError, match="eval mode"):
+        fuse_conv_bn(build_backbone("resnet18").train())
+
+
+def test_inference_config_errors():
+    with pytest.raises(ConfigError, match="precision"):
+        InferenceConfig(precision="fp16")
+    with pytest.raises(ConfigError, match="backend"):
+        InferenceConfig(backend="tensorrt")
+    with pytest.raises(ConfigError, match="onnxruntime path runs fp32"):
+        InferenceConfig(precision="bf16", backend="onnxruntime")
+    with pytest.raises(ConfigError, match="unknown inference option"):
+        InferenceConfig.from_dict({"precison": "bf16"})
+    assert InferenceConfig(precision="fp32").label() == "fp32+cl+fuse/eager"
+    assert InferenceConfig(backend="onnxruntime").resolved_precision() == "fp32"
+
+
+# ------------------------------------------------------------------------------- paths vs reference
+def test_reference_path_is_the_model_itself(demo_model, scenes, reference_outputs):
+    with torch.no_grad():
+        direct = demo_model([scenes[0]])[0]
+    for key in ("scores", "boxes", "masks", "labels"):
+        assert torch.equal(direct[key], reference_outputs[0][key]), key
+
+
+def test_fp32_fused_channels_last_path_matches_reference(demo_model, scenes, reference_outputs):
+    runner = prepare_inference(demo_model, InferenceConfig(precision="fp32"))
+    assert runner.num_fused > 20 and runner.precision == "fp32"
+    outputs = [runner([img])[0] for img in scenes]
+    assert all(o["masks"].dtype == torch.bool for o in outputs if len(o["scores"]))
+    ious, diffs = _compare(reference_outputs, outputs)
+    assert ious.min() >= 0.99 and diffs.max() <= 1e-3
+    assert set(runner.last_timing) == {"preprocess_s", "model_s", "postprocess_s"}
+
+
+def test_bf16_path_matches_reference_within_tolerance(demo_model, scenes, reference_outputs):
+    runner = prepare_inference(demo_model, InferenceConfig(precision="bf16"))
+    assert next(runner.network.parameters()).dtype == torch.bfloat16
+    outputs = [runner([img])[0] for img in scenes]
+    ious, diffs = _compare(reference_outputs, outputs)
+    assert np.mean(ious >= 0.9) >= 0.95 and np.median(ious) >= 0.97, ious
+    assert np.mean(diffs <= 0.06) >= 0.9 and np.median(diffs) <= 0.02, diffs
+    for ref, out in zip(reference_outputs, outputs):
+        assert abs(int((ref["scores"] >= CONFIDENT).sum()) - int((out["scores"] >= CONFIDENT).sum())) <= 1
+    assert all(o["scores"].dtype == torch.float32 for o in outputs)
+
+
+def test_onnxruntime_path_matches_reference(demo_model, scenes, reference_outputs, tmp_path):
+    pytest.importorskip("onnxruntime")
+    runner = prepare_inference(demo_model, InferenceConfig(backend="onnxruntime", onnx_dir=str(tmp_path)))
+    outputs = [runner([img])[0] for img in scenes]
+    ious, diffs = _compare(reference_outputs, outputs)
+    assert ious.min() >= 0.99 and diffs.max() <= 1e-3
+    assert len(list(tmp_path.glob("*.onnx"))) == 1  # exported once for the one input size
+
+
+def test_score_floor_drops_only_low_scores(demo_model, scenes, reference_outputs):
+    floor = 0.3
+    runner = prepare_inference(demo_model, InferenceConfig(precision="fp32", score_floor=floor))
+    for img, ref in zip(scenes, reference_outputs):
+        out = runner([img])[0]
+        assert torch.all(out["scores"] >= floor)
+        assert len(out["scores"]) == int((ref["scores"] >= floor).sum())
+
+
+def test_generic_path_for_rcnn_baselines():
+    model = build_model("faster_rcnn_lite0_fpn", pretrained=False, min_size=128, max_size=160).eval()
+    image = torch.rand(3, 120, 160)
+    with torch.no_grad():
+        ref = model([image])[0]
+    runner = prepare_inference(model, InferenceConfig(precision="fp32"))
+    out = runner([image])[0]
+    assert runner.num_fused > 10
+    assert torch.allclose(out["scores"], ref["scores"], atol=1e-3) and torch.allclose(out["boxes"], ref["boxes"], atol=0.05)
+    with pytest.raises(ModelError, match="only available for SOLOv2"):
+        prepare_inference(model, InferenceConfig(backend="compile"))
+    with pytest.raises(ModelError, match="already prepared"):
+        prepare_inference(runner)
+
+
+def test_predictor_on_the_fast_path_reports_it(demo_model):
+    from pomona.predict import Predictor
+
+    sample = SyntheticDataset(1, seed=78, size=(320, 240))[0]
+    frame = RGBDFrame(sample.image, sample.depth, sample.intrinsics)
+    fast = Predictor(demo_model, score_threshold=0.3, inference=InferenceConfig(precision="fp32"))
+    plain = Predictor(demo_model, score_threshold=0.3)
+    result, apples, masks = fast.predict_frame(frame)
+    ref_result, _, ref_masks = plain.predict_frame(frame)
+    assert result["inference"]["precision"] == "fp32" and result["inference"]["fast_postprocess"]
+    assert ref_result["inference"] is None
+    assert set(result["timings_ms"]) == {"preprocess", "model", "postprocess", "localize"}
+    assert result["num_apples"] == ref_result["num_apples"] > 0
+    assert mask_iou_matrix(masks, ref_masks).max(1).min() >= 0.99
+
+
+def test_val_reports_the_path_it_used(tmp_path, capsys):
+    ckpt = str(demo_checkpoint_path())
+    data = ["data.val.source=synthetic", "data.val.kwargs={num: 2, seed: 91, size: [320, 240]}", "eval.flops=false"]
+    assert main(["val", ckpt, *data, "--out", str(tmp_path / "ref"), "--json"]) == 0
+    ref = json.loads(capsys.readouterr().out)
+    assert main(["val", ckpt, *data, "--precision", "bf16", "--out", str(tmp_path / "bf16"), "--json"]) == 0
+    fast = json.loads(capsys.readouterr().out)
+    assert ref["inference"]["precision"] == "fp32" and not ref["inference"]["fast_postprocess"]
+    assert fast["inference"]["precision"] == "bf16" and fast["inference"]["fast_postprocess"]
+    written = json.loads((tmp_path / "bf16" / "metrics.json").read_text())
+    assert written["inference"]["precision"] == "bf16"
+    assert ref["segm"]["AP50"] > 0.05
+    assert abs(fast["segm"]["AP50"] - ref["segm"]["AP50"]) <= 0.05
+    assert main(["val", ckpt, *data, "--reference", "--precision", "bf16"]) == 2
+    assert "--reference" in capsys.readouterr().err
+
+
+def test_compile_backend_matches_eager():
+    model = build_model("solov2_tiny").eval()
+    image = torch.rand(3, 96, 128)
+    eager = prepare_inference(model, InferenceConfig(precision="fp32"))
+    compiled = prepare_inference(model, InferenceConfig(precision="fp32", backend="compile"))
+    x, _, _ = eager.preprocess([image])
+    ref, out = eager.run_network(x), compiled.run_network(x)
+    for a, b in zip(ref[0] + ref[1] + [ref[2]], out[0] + out[1] + [out[2]]):
+        assert torch.allclose(a, b, rtol=1e-3, atol=1e-4)
+
+
+def test_bench_cli_measures_every_stage(tmp_path, capsys, monkeypatch):
+    from pomona.inference import bench
+
+    monkeypatch.setattr(bench, "_ultralytics", lambda: None)  # as where the benchmark-only peer is absent
+    out = tmp_path / "bench.json"
+    code = main(["bench", "--models", "solov2_tiny", "--peers", "mask_rcnn_r50_fpn", "yolov8n-seg", "--size", "160x128",
+                 "--repeats", "2", "--warmup", "1", "--detections", "5", "--memory", "160x128", "--out", str(out),
+                 "--json"])
+    assert code == 0
+    result = json.loads(capsys.readouterr().out)
+    assert json.loads(out.read_text())["rows"] == result["rows"]
+    rows = {r["name"]: r for r in result["rows"]}
+    tiny, rcnn, yolo = rows["solov2_tiny"], rows["mask_rcnn_r50_fpn"], rows["yolov8n-seg"]
+    assert "ultralytics is not installed" in yolo["skipped"]
+    for row in (tiny, rcnn):
+        assert set(row["stages_ms"]) == {"preprocess", "model", "postprocess", "localize"}
+        assert all(v > 0 for v in row["stages_ms"].values())
+        assert row["total_ms"] == pytest.approx(sum(row["stages_ms"].values()))
+        assert 0 < row["detections"] <= 5 and row["gflops"] > 0
+        assert "fp32 eager" in row["forward_ms"] and row["stages_ms"]["model"] == min(row["forward_ms"].values())
+        memory = row["memory_mb"]["160x128"]
+        assert memory["peak_mb"] >= memory["after_build_mb"] > memory["after_import_mb"] > 50
+    assert rcnn["params"] > 40e6
+    assert {p["part"] for p in tiny["profile"]} == {"backbone", "neck", "mask_branch", "head"}
+    assert result["matmul_peak_gflops"]["fp32"] > 0 and result["threads"] >= 1
+    fp32_target = [t for t in result["targets"] if t["target"].startswith("solov2_tiny forward")]
+    assert len(fp32_target) == 1 and fp32_target[0]["ratio"] > 0
+    assert main(["bench", "--models", "solov2_tiny", "--peers", "--repeats", "0"]) == 2
+    assert main(["bench", "--models", "solov2_tiny", "--peers", "detr", "--memory", "--repeats", "1"]) == 2
+    assert "unknown peer" in capsys.readouterr().err
