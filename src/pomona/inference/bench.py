@@ -49,10 +49,18 @@ __all__ = ["BenchConfig", "ModelRow", "run_benchmark", "format_report", "matmul_
 
 PAPER_MODEL = "solov2_effv2s_att"
 EDGE_MODEL = "solov2_lite0_att"
-DEFAULT_MODELS = (PAPER_MODEL, "solov2_r50", EDGE_MODEL)
-DEFAULT_PEERS = ("mask_rcnn_r50_fpn", "yolov8n-seg", "yolov8s-seg")
+#: the edge model as shipped (the built-in demo model): trained and run at 320x240 network input
+EDGE_SHIPPED = EDGE_MODEL + "@320x240"
+DEFAULT_MODELS = (PAPER_MODEL, "solov2_r50", EDGE_MODEL, EDGE_SHIPPED)
+DEFAULT_PEERS = ("mask_rcnn_r50_fpn", "yolov8n-seg", "yolov8s-seg", "yolov8n-seg@320x240")
 #: (ours, peer, required ratio peer_total / ours_total): "at least this many times faster"
-TARGETS = ((PAPER_MODEL, "mask_rcnn_r50_fpn", 3.0), (PAPER_MODEL, "yolov8s-seg", 1.0), (EDGE_MODEL, "yolov8n-seg", 1.0))
+TARGETS = (
+    (PAPER_MODEL, "mask_rcnn_r50_fpn", 3.0),
+    (PAPER_MODEL, "yolov8s-seg", 1.0),
+    (EDGE_MODEL, "yolov8n-seg", 1.0),
+    (EDGE_SHIPPED, "yolov8n-seg", 1.0),
+    (EDGE_SHIPPED, "yolov8n-seg@320x240", 1.0),
+)
 PEAK_FRACTION_TARGET = 0.5
 STAGES = ("preprocess", "model", "postprocess", "localize")
 #: SOLOv2 grid cells that reach Matrix NMS per returned instance. Measured with the trained demo
@@ -98,6 +106,21 @@ class ModelRow:
 
 
 # ----------------------------------------------------------------------------- helpers
+def parse_spec(spec: str, frame_size: Tuple[int, int]) -> Tuple[str, Tuple[int, int]]:
+    """``"name"`` or ``"name@WxH"`` -> (name, network input (width, height)); without ``@`` the
+    network takes the frame at its native size, with it the frame is resized to fit WxH."""
+    name, _, size = spec.partition("@")
+    if not size:
+        return name, (int(frame_size[0]), int(frame_size[1]))
+    try:
+        width, height = (int(v) for v in size.lower().split("x"))
+    except ValueError:
+        raise ConfigError(f"model spec {spec!r}: the input size after @ must look like 320x240") from None
+    if width < 32 or height < 32:
+        raise ConfigError(f"model spec {spec!r}: input size must be at least 32x32")
+    return name, (width, height)
+
+
 def _median_ms(fn: Callable[[], Any], repeats: int, warmup: int) -> Tuple[float, Any]:
     out = None
     for _ in range(max(warmup, 0)):
@@ -152,14 +175,14 @@ def _fast_config(precision: str = "auto", backend: str = "eager"):
 
 
 # ----------------------------------------------------------------------------- pomona models
-def build_pomona_model(name: str, size: Tuple[int, int], detections: int):
-    """Model ``name`` (random init; no weights needed for timing) taking ``size`` frames at
-    native resolution, made to return its top ``detections`` instances."""
+def build_pomona_model(spec: str, size: Tuple[int, int], detections: int):
+    """Model ``spec`` (``name[@WxH]``; random init, no weights needed for timing) for ``size``
+    frames, made to return its top ``detections`` instances."""
     from pomona.models import build_model
     from pomona.models.solov2 import SOLOv2
     from pomona.models.solov2.postprocess import PostprocessConfig
 
-    width, height = size
+    name, (width, height) = parse_spec(spec, size)
     kwargs: Dict[str, Any] = {"min_size": min(width, height), "max_size": max(width, height)}
     if "lite" in name:
         kwargs["pretrained"] = False
@@ -252,15 +275,15 @@ def bench_pomona(name: str, cfg: BenchConfig, frame, gt_masks: np.ndarray, local
 
 
 # ----------------------------------------------------------------------------- peers
-def _peer_mask_rcnn(cfg: BenchConfig, frame, localize_ms: float) -> ModelRow:
+def _peer_mask_rcnn(spec: str, cfg: BenchConfig, frame, localize_ms: float) -> ModelRow:
     import torchvision
 
-    width, height = cfg.size
+    _, (width, height) = parse_spec(spec, cfg.size)
     model = torchvision.models.detection.maskrcnn_resnet50_fpn(
         weights=None, weights_backbone=None, num_classes=2, min_size=min(width, height), max_size=max(width, height),
         box_score_thresh=0.0, box_detections_per_img=cfg.detections,
     ).eval()
-    row = ModelRow("mask_rcnn_r50_fpn", "peer", params=sum(p.numel() for p in model.parameters()))
+    row = ModelRow(spec, "peer", params=sum(p.numel() for p in model.parameters()))
     image = _to_tensor(frame.rgb)
     original = [tuple(image.shape[-2:])]
 
@@ -326,8 +349,9 @@ def _ultralytics():
     return SegmentationModel, nms, ops
 
 
-def _peer_yolo(name: str, cfg: BenchConfig, frame, localize_ms: float) -> ModelRow:
-    row = ModelRow(name, "peer")
+def _peer_yolo(spec: str, cfg: BenchConfig, frame, localize_ms: float) -> ModelRow:
+    row = ModelRow(spec, "peer")
+    name, (in_w, in_h) = parse_spec(spec, cfg.size)
     modules = _ultralytics()
     if modules is None:
         row.skipped = ("ultralytics is not installed (benchmark-only: pip install --no-deps ultralytics && "
@@ -337,14 +361,17 @@ def _peer_yolo(name: str, cfg: BenchConfig, frame, localize_ms: float) -> ModelR
     with contextlib.redirect_stdout(open(os.devnull, "w")):
         model = SegmentationModel(f"{name}.yaml", nc=1, verbose=False).eval()
     row.params = sum(p.numel() for p in model.parameters())
-    width, height = cfg.size
+    frame_h, frame_w = frame.rgb.shape[:2]
+    scale = min(in_w / frame_w, in_h / frame_h)  # ultralytics' letterbox: fit, then pad to a stride multiple
+    height, width = int(round(frame_h * scale)), int(round(frame_w * scale))
     pad_h, pad_w = -(-height // 32) * 32, -(-width // 32) * 32
 
     def pre(channels_last: bool, bf16: bool):
-        x = torch.from_numpy(np.ascontiguousarray(frame.rgb)).permute(2, 0, 1).float().div_(255.0)
+        x = torch.from_numpy(np.ascontiguousarray(frame.rgb)).permute(2, 0, 1).float().div_(255.0)[None]
+        if (height, width) != (frame_h, frame_w):
+            x = torch.nn.functional.interpolate(x, size=(height, width), mode="bilinear", align_corners=False)
         if (pad_h, pad_w) != (height, width):
             x = torch.nn.functional.pad(x, (0, pad_w - width, 0, pad_h - height), value=114 / 255)
-        x = x[None]
         if channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
         return x.to(torch.bfloat16) if bf16 else x
@@ -379,8 +406,11 @@ def _peer_yolo(name: str, cfg: BenchConfig, frame, localize_ms: float) -> ModelR
         det = nms.non_max_suppression(pred, 0.0, 0.7, max_det=cfg.detections, nc=1)[0]
         if len(det) == 0:
             return np.zeros((0, height, width), bool)
-        masks = ops.process_mask(protos[0], det[:, 6:], det[:, :4], (pad_h, pad_w), upsample=True)
-        return (masks[:, :height, :width] > 0.5).cpu().numpy()
+        masks = ops.process_mask(protos[0], det[:, 6:], det[:, :4], (pad_h, pad_w), upsample=True)[:, :height, :width]
+        if (height, width) != (frame_h, frame_w):  # back to the frame, as Results.masks are scaled for use
+            masks = torch.nn.functional.interpolate(masks[None].float(), size=(frame_h, frame_w), mode="bilinear",
+                                                    align_corners=False)[0]
+        return (masks > 0.5).cpu().numpy()
 
     post_ms, masks = _median_ms(post, cfg.repeats, cfg.warmup)
     row.detections = len(masks)
@@ -394,11 +424,12 @@ def _bf16_fast() -> bool:
     return any(cpu_bf16_support().values())
 
 
-def bench_peer(name: str, cfg: BenchConfig, frame, localize_ms: float) -> ModelRow:
+def bench_peer(spec: str, cfg: BenchConfig, frame, localize_ms: float) -> ModelRow:
+    name, _ = parse_spec(spec, cfg.size)
     if name == "mask_rcnn_r50_fpn":
-        return _peer_mask_rcnn(cfg, frame, localize_ms)
+        return _peer_mask_rcnn(spec, cfg, frame, localize_ms)
     if name.startswith("yolo"):
-        return _peer_yolo(name, cfg, frame, localize_ms)
+        return _peer_yolo(spec, cfg, frame, localize_ms)
     raise ConfigError(f"unknown peer {name!r}; peers: mask_rcnn_r50_fpn, yolov8n-seg, yolov8s-seg, yolo11n-seg, ...")
 
 
@@ -416,27 +447,31 @@ def _memory_child(spec: str, width: int, height: int, detections: int) -> Dict[s
     after_import = rss_mb()
     cfg = BenchConfig(size=(width, height), detections=detections, repeats=1, warmup=0)
     image = torch.rand(3, height, width)
-    if spec == "mask_rcnn_r50_fpn":
+    name, (in_w, in_h) = parse_spec(spec, (width, height))
+    if name == "mask_rcnn_r50_fpn":
         import torchvision
 
         model = torchvision.models.detection.maskrcnn_resnet50_fpn(
-            weights=None, weights_backbone=None, num_classes=2, min_size=min(width, height),
-            max_size=max(width, height), box_score_thresh=0.0, box_detections_per_img=detections).eval()
+            weights=None, weights_backbone=None, num_classes=2, min_size=min(in_w, in_h),
+            max_size=max(in_w, in_h), box_score_thresh=0.0, box_detections_per_img=detections).eval()
         model.to(memory_format=torch.channels_last)
         bf16 = _bf16_fast()
 
         def infer():
             with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 model([image])
-    elif spec.startswith("yolo"):
+    elif name.startswith("yolo"):
         modules = _ultralytics()
         if modules is None:
             raise ModelError("ultralytics is not installed")
         with contextlib.redirect_stdout(open(os.devnull, "w")):
-            model = modules[0](f"{spec}.yaml", nc=1, verbose=False).eval()
+            model = modules[0](f"{name}.yaml", nc=1, verbose=False).eval()
         bf16 = _bf16_fast()
         model.to(dtype=torch.bfloat16 if bf16 else torch.float32, memory_format=torch.channels_last)
-        x = torch.nn.functional.pad(image, (0, -(-width // 32) * 32 - width, 0, -(-height // 32) * 32 - height))[None]
+        scale = min(in_w / width, in_h / height)
+        h, w = int(round(height * scale)), int(round(width * scale))
+        x = torch.nn.functional.interpolate(image[None], size=(h, w), mode="bilinear", align_corners=False)
+        x = torch.nn.functional.pad(x, (0, -(-w // 32) * 32 - w, 0, -(-h // 32) * 32 - h))
         x = x.to(torch.bfloat16 if bf16 else torch.float32).contiguous(memory_format=torch.channels_last)
 
         def infer():
@@ -486,13 +521,13 @@ def run_benchmark(cfg: BenchConfig, log: Callable[[str], None] = lambda s: None)
     """Measure everything :class:`BenchConfig` asks for; a JSON-ready dict (see :func:`format_report`)."""
     from pomona.localize import localize
 
-    for name in cfg.peers:
+    for name in (parse_spec(p, cfg.size)[0] for p in cfg.peers):
         if name != "mask_rcnn_r50_fpn" and not name.startswith("yolo"):
             raise ConfigError(f"unknown peer {name!r}; peers: mask_rcnn_r50_fpn, yolov8n-seg, yolov8s-seg, "
                               "yolo11n-seg, ... (any Ultralytics *-seg.yaml)", "--peers")
     from pomona.models import list_models
 
-    for name in cfg.models:
+    for name in (parse_spec(m, cfg.size)[0] for m in cfg.models):
         if name not in list_models():
             raise ConfigError(f"unknown model {name!r}; see `pomona model list`", "--models")
     if cfg.threads:
@@ -537,7 +572,7 @@ def run_benchmark(cfg: BenchConfig, log: Callable[[str], None] = lambda s: None)
 
 def bench_trained_edge(cfg: BenchConfig, frame, localize_ms: float) -> Optional[Dict[str, Any]]:
     """The built-in demo checkpoint (the edge model, trained) on the frame as deployed: its own
-    thresholds and stored score threshold, on the fast path, at the frame's native size."""
+    input size (320x240), thresholds and stored score threshold, on the fast path."""
     from pomona.demo import demo_checkpoint_path
     from pomona.engine.checkpoint import load_checkpoint, model_from_checkpoint
     from pomona.inference import InferenceConfig, prepare_inference
@@ -548,8 +583,6 @@ def bench_trained_edge(cfg: BenchConfig, frame, localize_ms: float) -> Optional[
         return None
     data = load_checkpoint(path)
     model = model_from_checkpoint(data, path)
-    width, height = cfg.size
-    model.transform.min_size, model.transform.max_size = (min(width, height),), max(width, height)
     floor = float(data.get("score_threshold", 0.5))
     runner = prepare_inference(model, InferenceConfig(score_floor=floor))
     image = _to_tensor(frame.rgb)
@@ -561,7 +594,7 @@ def bench_trained_edge(cfg: BenchConfig, frame, localize_ms: float) -> Optional[
         return _masks_to_numpy(out["masks"])
 
     post_ms, masks = _median_ms(post, cfg.repeats, cfg.warmup)
-    return {"name": f"{EDGE_MODEL} (built-in demo weights)", "path": runner.config.label(), "score_threshold": floor,
+    return {"name": f"{EDGE_MODEL} (built-in demo weights, input {x.shape[-1]}x{x.shape[-2]})", "path": runner.config.label(), "score_threshold": floor,
             "detections": int(len(masks)), "median_mask_px": float(np.median(masks.reshape(len(masks), -1).sum(1)))
             if len(masks) else 0.0, "stages_ms": {"model": model_ms, "postprocess": post_ms, "localize": localize_ms}}
 
@@ -601,36 +634,37 @@ def format_report(result: Dict[str, Any]) -> str:
     frame = result["frame"]
     peaks = result["matmul_peak_gflops"]
     lines = [
-        f"frame {frame['width']}x{frame['height']} RGB-D (synthetic, {frame['apples']} apples), every network at "
-        f"that native size; torch {result['torch']}, {result['threads']} threads; medians of {result['repeats']} "
+        f"frame {frame['width']}x{frame['height']} RGB-D (synthetic, {frame['apples']} apples); networks take it at "
+        f"that native size unless the name says @WxH; torch {result['torch']}, {result['threads']} threads; medians of {result['repeats']} "
         f"runs after {result['warmup']} warm-up; every model returns its top {result['detections']} instances",
         "matmul peak (2048^3): " + ", ".join(f"{k} {v:.0f} GFLOP/s" for k, v in peaks.items()),
         "",
-        f"{'model':<20} {'path':<26} {'pre':>6} {'model':>8} {'post':>7} {'local':>6} {'total':>8} "
+        f"{'model':<26} {'path':<26} {'pre':>6} {'model':>8} {'post':>7} {'local':>6} {'total':>8} "
         f"{'dets':>4} {'params':>7} {'GFLOP':>6} {'GFLOP/s':>8} {'%peak':>6}",
     ]
     rows = result["rows"]
     for r in rows:
         if r.get("skipped"):
-            lines.append(f"{r['name']:<20} skipped: {r['skipped']}")
+            lines.append(f"{r['name']:<26} skipped: {r['skipped']}")
             continue
         s = r["stages_ms"]
         achieved = r["gflops"] / (s["model"] / 1e3) if r.get("gflops") else None
         peak = peaks.get(r["dtype"])
         lines.append(
-            f"{r['name']:<20} {r['path']:<26} {s['preprocess']:6.1f} {s['model']:8.1f} {s['postprocess']:7.1f} "
+            f"{r['name']:<26} {r['path']:<26} {s['preprocess']:6.1f} {s['model']:8.1f} {s['postprocess']:7.1f} "
             f"{s['localize']:6.1f} {r['total_ms']:8.1f} {r['detections']:4d} {r['params'] / 1e6:6.2f}M "
             f"{r['gflops']:6.1f} {achieved:8.0f} {100 * achieved / peak if peak else float('nan'):5.0f}%")
     lines += ["", "forward (ms) per path tried:"]
     for r in rows:
         if not r.get("skipped"):
-            lines.append(f"  {r['name']:<20} " + ", ".join(f"{k} {v:.1f}" for k, v in r["forward_ms"].items()))
+            lines.append(f"  {r['name']:<26} " + ", ".join(f"{k} {v:.1f}" for k, v in r["forward_ms"].items()))
     done = [r for r in rows if not r.get("skipped")]
     if done:
         lines += ["", "end-to-end latency ratios (column / row; > 1: the row is faster):"]
-        lines.append(f"  {'':<20} " + " ".join(f"{r['name'][:14]:>14}" for r in done))
-        for a in done:
-            lines.append(f"  {a['name']:<20} " + " ".join(f"{b['total_ms'] / a['total_ms']:14.2f}" for b in done))
+        lines.append(f"  {'':<26} " + " ".join(f"{'#' + str(i + 1):>6}" for i in range(len(done))))
+        for i, a in enumerate(done):
+            lines.append(f"  {'#' + str(i + 1) + ' ' + a['name']:<26} "
+                         + " ".join(f"{b['total_ms'] / a['total_ms']:6.2f}" for b in done))
     lines += ["", "targets:"]
     for t in result["targets"]:
         verdict = "met" if t["met"] else (f"MISSED by {t['shortfall']:.2f}x" if t.get("shortfall") else "MISSED")
@@ -655,5 +689,5 @@ def format_report(result: Dict[str, Any]) -> str:
             for size, m in r["memory_mb"].items():
                 cells.append(f"{size}: " + (m["error"] if "error" in m else
                                             f"{m['after_import_mb']:.0f} / {m['after_build_mb']:.0f} / {m['peak_mb']:.0f}"))
-            lines.append(f"  {r['name']:<20} " + "; ".join(cells))
+            lines.append(f"  {r['name']:<26} " + "; ".join(cells))
     return "\n".join(lines)

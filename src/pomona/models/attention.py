@@ -77,17 +77,37 @@ class StripConv(nn.Module):
         bound = 1 / (in_channels * kernel_size) ** 0.5
         nn.init.uniform_(self.bias, -bound, bound)
 
+    def band(self, length: int) -> Tensor:
+        """The ``[O L, C L]`` band matrix for maps of ``length`` along the axis.
+
+        Without autograd (inference) it is cached per (length, dtype, device) and rebuilt when the
+        weight changes (its version counter moves on every in-place update, load_state_dict
+        included); building it is most of the cost of a strip conv on small maps.
+        """
+        out_ch, in_ch, _ = self.weight.shape
+        if torch.is_grad_enabled() and self.weight.requires_grad:
+            return _band_matrix(self.weight, length).reshape(out_ch * length, in_ch * length)
+        key = (length, self.weight.dtype, self.weight.device, self.weight._version, self.weight.data_ptr())
+        cache = self.__dict__.setdefault("_band_cache", {})
+        band = cache.get(key)
+        if band is None:
+            if len(cache) > 16:
+                cache.clear()
+            # A normal tensor (not an inference tensor), so the cache serves both modes.
+            with torch.inference_mode(False), torch.no_grad():
+                band = _band_matrix(self.weight, length).reshape(out_ch * length, in_ch * length)
+            cache[key] = band
+        return band
+
     def forward(self, x: Tensor) -> Tensor:
         batch, channels, height, width = x.shape
         out_ch = self.weight.shape[0]
         if self.axis == "vertical":
-            band = _band_matrix(self.weight, int(height)).reshape(out_ch * height, channels * height)
-            y = band @ x.reshape(batch, channels * height, width)  # [B, O H, W]
+            y = self.band(int(height)) @ x.reshape(batch, channels * height, width)  # [B, O H, W]
             y = y.reshape(batch, out_ch, height, width)
         else:
-            band = _band_matrix(self.weight, int(width)).reshape(out_ch * width, channels * width)
             rows = x.permute(0, 2, 1, 3).reshape(batch, height, channels * width)
-            y = (rows @ band.t()).reshape(batch, height, out_ch, width).permute(0, 2, 1, 3)
+            y = (rows @ self.band(int(width)).t()).reshape(batch, height, out_ch, width).permute(0, 2, 1, 3)
         return y + self.bias[None, :, None, None]
 
 
