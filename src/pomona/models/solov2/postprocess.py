@@ -138,12 +138,11 @@ def predict_image(
         final_binary, boxes = paste_masks_in_boxes(mask_probs[keep_inds], binary[keep_inds], input_size, image_size,
                                                    original_size, cfg.mask_thr)
         present = (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
-        return {
-            "boxes": boxes[present],
-            "labels": labels_out[present].long() + 1,
-            "scores": scores_out[present].float(),
-            "masks": final_binary[present][:, None],
-        }
+        if not bool(present.all()):  # (indexing copies every full-size mask: only when some vanished)
+            final_binary, boxes, labels_out, scores_out = (final_binary[present], boxes[present], labels_out[present],
+                                                           scores_out[present])
+        return {"boxes": boxes, "labels": labels_out.long() + 1, "scores": scores_out.float(),
+                "masks": final_binary[:, None]}
     masks = paste_masks(mask_probs[keep_inds], input_size, image_size, original_size)
     final_binary = masks[:, 0] > cfg.mask_thr
     # A mask that vanishes when resized to the original size has no box: drop it.
@@ -254,9 +253,9 @@ def paste_masks_in_boxes(
         r0, r1 = int(y_first_in[y0]), int(y_last_in[y1])
         c0, c1 = int(x_first_in[x0]), int(x_last_in[x1])
         crop = ay[y0 : y1 + 1, r0 : r1 + 1] @ probs[i, r0 : r1 + 1, c0 : c1 + 1] @ ax[x0 : x1 + 1, c0 : c1 + 1].t()
-        on = crop > mask_thr
-        out[i, y0 : y1 + 1, x0 : x1 + 1] = on
-        on_rows, on_cols = on.any(1), on.any(0)
+        out[i, y0 : y1 + 1, x0 : x1 + 1] = crop > mask_thr
+        # (a float max is ~10x faster than torch.any over a bool map on the CPU)
+        on_rows, on_cols = crop.amax(1) > mask_thr, crop.amax(0) > mask_thr
         if bool(on_rows.any()):
             top, bottom = int(on_rows.byte().argmax()), len(on_rows) - int(on_rows.flip(0).byte().argmax())
             left, right = int(on_cols.byte().argmax()), len(on_cols) - int(on_cols.flip(0).byte().argmax())
