@@ -283,3 +283,28 @@ def test_bench_cli_measures_every_stage(tmp_path, capsys, monkeypatch):
     assert main(["bench", "--models", "solov2_tiny", "--peers", "--repeats", "0"]) == 2
     assert main(["bench", "--models", "solov2_tiny", "--peers", "detr", "--memory", "--repeats", "1"]) == 2
     assert "unknown peer" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("attention", ["none", "kernel", "both"])
+def test_rewrites_keep_the_network_function(attention):
+    import copy
+
+    from pomona.inference.rewrite import FoldedSOLOv2Head, rewrite_solov2_network
+
+    model = build_model("solov2_tiny", attention=attention).eval()
+    for module in model.modules():  # non-trivial GroupNorm affine terms
+        if isinstance(module, torch.nn.GroupNorm):
+            module.weight.data.uniform_(0.5, 1.5)
+            module.bias.data.uniform_(-0.3, 0.3)
+    network = copy.deepcopy(model.network)
+    done = rewrite_solov2_network(network)
+    assert isinstance(network.head, FoldedSOLOv2Head) and done
+    for layout in (torch.contiguous_format, torch.channels_last):
+        network.to(memory_format=layout)
+        for size in ((128, 128), (96, 160)):  # the cached coordinate terms follow the input size
+            x = torch.randn(1, 3, *size).contiguous(memory_format=layout)
+            with torch.no_grad():
+                ref, out = model.network(x), network(x)
+            for a, b in zip(ref[0] + ref[1], out[0] + out[1]):
+                assert torch.allclose(a, b, rtol=1e-4, atol=1e-5), (attention, layout, size)
+            assert torch.allclose(ref[2], out[2], rtol=1e-4, atol=1e-5)  # the mask branch is not rewritten

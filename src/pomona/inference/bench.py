@@ -14,8 +14,9 @@ Used by ``pomona bench`` and ``benchmarks/latency.py``. For every model, in one 
   ``4 x detections`` grid cells to Matrix NMS, as the trained demo model does per apple; Mask
   R-CNN and YOLO run their own NMS over all their proposals / anchors. Random weights make
   masks far larger than apples (SOLOv2: about a third of the frame, against ~1-2k pixels for a
-  trained model's apple), so every row's paste-back time is an upper bound; the edge model is
-  also timed with the built-in trained demo weights (``trained_edge``) for a realistic load;
+  trained model's apple), so paste-back time is an upper bound for those rows; the edge model
+  rows therefore use the built-in demo weights (the same architecture, trained), and the demo
+  model is also timed as deployed, with its own thresholds (``trained_edge``);
 * **paths**: each model is timed fp32 eager and on its fast path (bf16 + channels_last + fused
   BatchNorm when the CPU has bf16 units), and its best is used for the end-to-end figure;
 * **efficiency**: network FLOPs (``torch.utils.flop_counter``, 2 x multiply-adds) over the
@@ -99,6 +100,7 @@ class ModelRow:
     profile: List[Dict[str, Any]] = dataclasses.field(default_factory=list)
     memory_mb: Dict[str, Dict[str, float]] = dataclasses.field(default_factory=dict)
     skipped: Optional[str] = None
+    weights: str = "random"  # "random" or "built-in demo" (trained)
 
     @property
     def total_ms(self) -> float:
@@ -189,6 +191,20 @@ def build_pomona_model(spec: str, size: Tuple[int, int], detections: int):
     model = build_model(name, **kwargs).eval()
     if not isinstance(model, SOLOv2):
         raise ConfigError(f"{name} is not a SOLOv2 model; pass R-CNN baselines as peers")
+    model.pomona_weights = "random"
+    if name == EDGE_MODEL:
+        # The built-in demo model is this architecture trained: its masks are apple-sized, so
+        # post-processing does realistic work (random weights give masks of a third of the frame).
+        from pomona.demo import demo_checkpoint_path
+        from pomona.engine.checkpoint import load_checkpoint
+
+        try:
+            data = load_checkpoint(demo_checkpoint_path())
+        except ModelError:
+            data = None
+        if data is not None and data.get("model_name") == EDGE_MODEL:
+            model.load_state_dict(data["model"])
+            model.pomona_weights = "built-in demo"
     model.test_cfg = PostprocessConfig(score_thr=0.0, update_thr=0.0, nms_pre=CANDIDATES_PER_DETECTION * detections,
                                        max_per_img=detections)
     return model
@@ -228,7 +244,7 @@ def bench_pomona(name: str, cfg: BenchConfig, frame, gt_masks: np.ndarray, local
     from pomona.inference import REFERENCE, prepare_inference
 
     model = build_pomona_model(name, cfg.size, cfg.detections)
-    row = ModelRow(name, "pomona", params=sum(p.numel() for p in model.parameters()))
+    row = ModelRow(name, "pomona", params=sum(p.numel() for p in model.parameters()), weights=model.pomona_weights)
     image = _to_tensor(frame.rgb)
     candidates = {"fp32 eager": REFERENCE}
     fast = _fast_config()
@@ -651,9 +667,11 @@ def format_report(result: Dict[str, Any]) -> str:
         achieved = r["gflops"] / (s["model"] / 1e3) if r.get("gflops") else None
         peak = peaks.get(r["dtype"])
         lines.append(
-            f"{r['name']:<26} {r['path']:<26} {s['preprocess']:6.1f} {s['model']:8.1f} {s['postprocess']:7.1f} "
+            f"{r['name'] + (' *' if r.get('weights') != 'random' else ''):<26} {r['path']:<26} {s['preprocess']:6.1f} {s['model']:8.1f} {s['postprocess']:7.1f} "
             f"{s['localize']:6.1f} {r['total_ms']:8.1f} {r['detections']:4d} {r['params'] / 1e6:6.2f}M "
             f"{r['gflops']:6.1f} {achieved:8.0f} {100 * achieved / peak if peak else float('nan'):5.0f}%")
+    if any(r.get("weights", "random") != "random" for r in rows):
+        lines.append("  * trained weights (the built-in demo model); every other row has random weights")
     lines += ["", "forward (ms) per path tried:"]
     for r in rows:
         if not r.get("skipped"):

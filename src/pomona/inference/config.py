@@ -43,6 +43,8 @@ class InferenceConfig:
         backend: ``eager``; ``compile`` (``torch.compile``, inductor: fastest once compiled, but the
             first frame of every new input size compiles for a minute or more on 2 cores); or
             ``onnxruntime`` (fp32 only; exported once per input size).
+        rewrite: SOLOv2's function-preserving inference rewrites (coordinate channels folded into
+            cached constants, GroupNorm layout on small grids; :mod:`pomona.inference.rewrite`).
         fast_postprocess: paste masks back only inside their boxes, as binary masks (exact; see
             :func:`pomona.models.solov2.postprocess.paste_masks_in_boxes`).
         score_floor: detections below this score after Matrix NMS are dropped before pasting
@@ -54,6 +56,7 @@ class InferenceConfig:
     channels_last: bool = True
     fuse_bn: bool = True
     backend: str = "eager"
+    rewrite: bool = True
     fast_postprocess: bool = True
     score_floor: float = 0.0
     onnx_dir: Optional[str] = None
@@ -104,5 +107,5 @@ class InferenceConfig:
 
 
 #: plain fp32 eager with the reference post-processing: what every fast path is checked against
-REFERENCE = InferenceConfig(precision="fp32", channels_last=False, fuse_bn=False, backend="eager",
+REFERENCE = InferenceConfig(precision="fp32", channels_last=False, fuse_bn=False, backend="eager", rewrite=False,
                             fast_postprocess=False)

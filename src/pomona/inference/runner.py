@@ -31,6 +31,7 @@ from torch import Tensor
 from pomona.errors import ModelError
 from pomona.inference.config import InferenceConfig
 from pomona.inference.fusion import fuse_conv_bn
+from pomona.inference.rewrite import rewrite_solov2_network
 
 __all__ = ["SOLOv2Inference", "GenericInference", "prepare_inference"]
 
@@ -81,6 +82,7 @@ class SOLOv2Inference(nn.Module):
         network = copy.deepcopy(model.network).eval()
         self.num_fused = fuse_conv_bn(network) if self.config.fuse_bn else 0
         network.to(device=self.device, dtype=self.dtype)
+        self.rewrites = rewrite_solov2_network(network) if self.config.rewrite else []
         if self.config.channels_last:
             network.to(memory_format=torch.channels_last)
         self.network = network
@@ -97,6 +99,7 @@ class SOLOv2Inference(nn.Module):
     def describe(self) -> Dict[str, Any]:
         out = self.config.describe(self.device)
         out["bn_fused"] = self.num_fused
+        out["rewrites"] = list(self.rewrites)
         return out
 
     # ------------------------------------------------------------------ stages
