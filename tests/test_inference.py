@@ -307,4 +307,4 @@ def test_rewrites_keep_the_network_function(attention):
                 ref, out = model.network(x), network(x)
             for a, b in zip(ref[0] + ref[1], out[0] + out[1]):
                 assert torch.allclose(a, b, rtol=1e-4, atol=1e-5), (attention, layout, size)
-            assert torch.allclose(ref[2], out[2], rtol=1e-4, atol=1e-5)  # the mask branch is not rewritten
+            assert torch.allclose(ref[2], out[2], rtol=1e-4, atol=1e-5)  # the mask branch: only its layout differs

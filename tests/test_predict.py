@@ -64,7 +64,8 @@ def test_predictor_runs_contract_model_then_localize():
     assert result["schema"] == SCHEMA == "pomona.picking/1"
     assert result["frame_id"] == "f0" and result["timestamp"] == 12.5 and result["model"] == "fake"
     assert result["image"] == {"width": 640, "height": 480} and result["intrinsics"]["fx"] == INTR.fx
-    assert set(result["timings_ms"]) == {"model", "postprocess", "localize"}
+    assert set(result["timings_ms"]) == {"preprocess", "model", "postprocess", "localize"}
+    assert result["inference"] is None  # a plain callable runs as given
     assert result["num_apples"] == 2 and len(kept) == 2  # the 0.2 detection is dropped
     direct = localize(masks[:2], frame, [0.95, 0.8], cfg)
     for got, want in zip(result["apples"], direct):
