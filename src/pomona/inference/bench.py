@@ -285,8 +285,9 @@ def bench_pomona(name: str, cfg: BenchConfig, frame, gt_masks: np.ndarray, local
     row.detections = len(masks)
     row.stages_ms = {"preprocess": pre_ms, "model": row.forward_ms[best], "postprocess": post_ms,
                      "localize": localize_ms}
-    if runner.config.backend == "eager":
-        row.profile = _profile_solov2(runner, x, cfg.repeats)
+    eager = runner if runner.config.backend == "eager" else runners.get(fast.label(), (None,))[0]
+    if eager is not None:  # (hooks cannot time the parts of a compiled graph: profile the eager fast path)
+        row.profile = _profile_solov2(eager, runners[fast.label()][1], cfg.repeats)
     return row
 
 

@@ -82,7 +82,10 @@ class SOLOv2Inference(nn.Module):
         network = copy.deepcopy(model.network).eval()
         self.num_fused = fuse_conv_bn(network) if self.config.fuse_bn else 0
         network.to(device=self.device, dtype=self.dtype)
-        self.rewrites = rewrite_solov2_network(network) if self.config.rewrite else []
+        # The rewrites' shape-dependent branches and caches would break a compiled graph into
+        # pieces; inductor does its own folding, so the compile backend runs without them.
+        self.rewrites = (rewrite_solov2_network(network) if self.config.rewrite and self.config.backend != "compile"
+                         else [])
         if self.config.channels_last:
             network.to(memory_format=torch.channels_last)
         self.network = network
@@ -126,7 +129,8 @@ class SOLOv2Inference(nn.Module):
         fn: Any = self.network
         if self.config.backend == "compile":
             if self._compiled is None:
-                self._compiled = torch.compile(self.network, dynamic=False)
+                # freezing: weights become constants (prepacked for oneDNN, conv + pointwise fused)
+                self._compiled = torch.compile(self.network, dynamic=False, options={"freezing": True})
             fn = self._compiled
         with torch.inference_mode():
             return fn(x)

@@ -85,7 +85,8 @@ class StripConv(nn.Module):
         included); building it is most of the cost of a strip conv on small maps.
         """
         out_ch, in_ch, _ = self.weight.shape
-        if torch.is_grad_enabled() and self.weight.requires_grad:
+        if (torch.is_grad_enabled() and self.weight.requires_grad) or torch.compiler.is_compiling():
+            # (a compiled graph folds it into a constant itself; a dict cache would break the graph)
             return _band_matrix(self.weight, length).reshape(out_ch * length, in_ch * length)
         key = (length, self.weight.dtype, self.weight.device, self.weight._version, self.weight.data_ptr())
         cache = self.__dict__.setdefault("_band_cache", {})
