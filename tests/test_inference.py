@@ -308,3 +308,20 @@ def test_rewrites_keep_the_network_function(attention):
             for a, b in zip(ref[0] + ref[1], out[0] + out[1]):
                 assert torch.allclose(a, b, rtol=1e-4, atol=1e-5), (attention, layout, size)
             assert torch.allclose(ref[2], out[2], rtol=1e-4, atol=1e-5)  # the mask branch: only its layout differs
+
+
+def test_conv_activation_fusion_is_exact_for_relu6_and_keeps_tf_padding():
+    from pomona.inference.fusion import FusedConvAct, fuse_conv_activation
+
+    backbone = build_backbone("efficientnet_lite0", pretrained=False).eval()
+    fuse_conv_bn(backbone)
+    x = torch.randn(1, 3, 97, 131)  # odd sizes: the TF "SAME" convs pad asymmetrically
+    with torch.no_grad():
+        ref = backbone(x)
+        count = fuse_conv_activation(backbone)
+        out = backbone(x)
+    if count == 0:
+        pytest.skip("oneDNN's fused convolution is not available in this torch build")
+    assert any(isinstance(m, FusedConvAct) and type(m.conv).__name__ == "Conv2dSame" for m in backbone.modules())
+    for key in ref:
+        assert torch.allclose(out[key], ref[key], rtol=1e-5, atol=1e-5), key

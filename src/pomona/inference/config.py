@@ -39,7 +39,8 @@ class InferenceConfig:
         precision: ``fp32``, ``bf16`` (weights and activations; post-processing stays fp32), or
             ``auto`` = bf16 on CPUs with AMX or AVX512-BF16 (and on CUDA), else fp32.
         channels_last: NHWC memory layout (oneDNN's native layout; 1.1-2x faster on CPU).
-        fuse_bn: fold inference-mode BatchNorm into the preceding convolution.
+        fuse_bn: fold inference-mode BatchNorm into the preceding convolution, and run conv +
+            ReLU / ReLU6 / SiLU / Hardswish as one oneDNN kernel (:mod:`pomona.inference.fusion`).
         backend: ``eager``; ``compile`` (``torch.compile``, inductor: fastest once compiled, but the
             first frame of every new input size compiles for a minute or more on 2 cores); or
             ``onnxruntime`` (fp32 only; exported once per input size).

@@ -30,7 +30,7 @@ from torch import Tensor
 
 from pomona.errors import ModelError
 from pomona.inference.config import InferenceConfig
-from pomona.inference.fusion import fuse_conv_bn
+from pomona.inference.fusion import fuse_conv_activation, fuse_conv_bn
 from pomona.inference.rewrite import rewrite_solov2_network
 
 __all__ = ["SOLOv2Inference", "GenericInference", "prepare_inference"]
@@ -82,6 +82,8 @@ class SOLOv2Inference(nn.Module):
         network = copy.deepcopy(model.network).eval()
         self.num_fused = fuse_conv_bn(network) if self.config.fuse_bn else 0
         network.to(device=self.device, dtype=self.dtype)
+        if self.config.fuse_bn and self.device.type == "cpu" and self.config.backend == "eager":
+            self.num_fused += fuse_conv_activation(network)
         # The rewrites' shape-dependent branches and caches would break a compiled graph into
         # pieces; inductor does its own folding, so the compile backend runs without them.
         self.rewrites = (rewrite_solov2_network(network) if self.config.rewrite and self.config.backend != "compile"

@@ -158,12 +158,16 @@ class Conv2dSame(nn.Conv2d):
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int, stride: int = 1, **kwargs):
         super().__init__(in_channels, out_channels, kernel_size, stride, padding=0, **kwargs)
 
-    def forward(self, x: Tensor) -> Tensor:
+    def pad_input(self, x: Tensor) -> Tensor:
+        """``x`` zero-padded as TF "SAME" pads it for this conv (then convolved without padding)."""
         top, bottom = tf_same_padding(x.shape[-2], self.kernel_size[0], self.stride[0], self.dilation[0])
         left, right = tf_same_padding(x.shape[-1], self.kernel_size[1], self.stride[1], self.dilation[1])
         if top or bottom or left or right:
             x = F.pad(x, (left, right, top, bottom))
-        return super().forward(x)
+        return x
+
+    def forward(self, x: Tensor) -> Tensor:
+        return super().forward(self.pad_input(x))
 
 
 def _conv_norm_act(
