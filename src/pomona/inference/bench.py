@@ -210,8 +210,10 @@ def build_pomona_model(spec: str, size: Tuple[int, int], detections: int):
     return model
 
 
-def _profile_solov2(runner, x: torch.Tensor, repeats: int) -> List[Dict[str, Any]]:
-    """Forward time and FLOPs per part of a prepared SOLOv2 network."""
+def _profile_solov2(runner, x: torch.Tensor, repeats: int, reference: torch.nn.Module,
+                    x_reference: torch.Tensor) -> List[Dict[str, Any]]:
+    """Forward time per part of a prepared SOLOv2 network, FLOPs per part counted on the unprepared
+    ``reference`` network (the flop counter does not see oneDNN's fused kernels)."""
     from torch.utils.flop_counter import FlopCounterMode
 
     net = runner.network
@@ -231,7 +233,7 @@ def _profile_solov2(runner, x: torch.Tensor, repeats: int) -> List[Dict[str, Any
         for h in hooks:
             h.remove()
     with FlopCounterMode(display=False, depth=2) as counter, torch.inference_mode():
-        net(x)
+        reference(x_reference)
     per_module = counter.get_flop_counts()
     flops = {}
     for key in parts:
@@ -272,7 +274,8 @@ def bench_pomona(name: str, cfg: BenchConfig, frame, gt_masks: np.ndarray, local
     runner, x = runners[best]
     row.path, row.dtype = best, runner.precision
     reference_net = model.network.eval()
-    row.gflops = _flops(lambda: reference_net(x_fp32 if x_fp32 is not None else x.float().contiguous())) / 1e9
+    x_reference = x_fp32 if x_fp32 is not None else x.float().contiguous()
+    row.gflops = _flops(lambda: reference_net(x_reference)) / 1e9
 
     pre_ms, (x, image_sizes, original_sizes) = _median_ms(lambda: runner.preprocess([image]), cfg.repeats, cfg.warmup)
     outputs = runner.run_network(x)
@@ -287,7 +290,7 @@ def bench_pomona(name: str, cfg: BenchConfig, frame, gt_masks: np.ndarray, local
                      "localize": localize_ms}
     eager = runner if runner.config.backend == "eager" else runners.get(fast.label(), (None,))[0]
     if eager is not None:  # (hooks cannot time the parts of a compiled graph: profile the eager fast path)
-        row.profile = _profile_solov2(eager, runners[fast.label()][1], cfg.repeats)
+        row.profile = _profile_solov2(eager, runners[fast.label()][1], cfg.repeats, reference_net, x_reference)
     return row
 
 
@@ -462,6 +465,7 @@ def _memory_child(spec: str, width: int, height: int, detections: int) -> Dict[s
             return _peak_rss_mb()
 
     after_import = rss_mb()
+    torch.manual_seed(0)
     cfg = BenchConfig(size=(width, height), detections=detections, repeats=1, warmup=0)
     image = torch.rand(3, height, width)
     name, (in_w, in_h) = parse_spec(spec, (width, height))
@@ -560,9 +564,11 @@ def run_benchmark(cfg: BenchConfig, log: Callable[[str], None] = lambda s: None)
     rows: List[ModelRow] = []
     for name in cfg.models:
         log(f"timing {name} ...")
+        torch.manual_seed(cfg.seed)  # random weights decide how many proposals survive: same for every run
         rows.append(bench_pomona(name, cfg, frame, gt_masks, localize_ms))
     for name in cfg.peers:
         log(f"timing peer {name} ...")
+        torch.manual_seed(cfg.seed)
         rows.append(bench_peer(name, cfg, frame, localize_ms))
     for row in rows:
         if row.skipped:
@@ -686,8 +692,8 @@ def format_report(result: Dict[str, Any]) -> str:
                          + " ".join(f"{b['total_ms'] / a['total_ms']:6.2f}" for b in done))
     lines += ["", "targets:"]
     for t in result["targets"]:
-        verdict = "met" if t["met"] else (f"MISSED by {t['shortfall']:.2f}x" if t.get("shortfall") else "MISSED")
-        lines.append(f"  {t['target']}: {t['ratio']:.2f} (need {t['required']:g}) -> {verdict}")
+        verdict = "met" if t["met"] else (f"MISSED by {t['shortfall']:.3f}x" if t.get("shortfall") else "MISSED")
+        lines.append(f"  {t['target']}: {t['ratio']:.3f} (need {t['required']:g}) -> {verdict}")
     profiled = [r for r in done if r.get("profile")]
     if profiled:
         lines += ["", "where the forward time goes (pomona models, best path):"]
