@@ -242,15 +242,12 @@ def test_val_reports_the_path_it_used(tmp_path, capsys):
     assert "--reference" in capsys.readouterr().err
 
 
-def test_compile_backend_matches_eager():
-    model = build_model("solov2_tiny").eval()
-    image = torch.rand(3, 96, 128)
-    eager = prepare_inference(model, InferenceConfig(precision="fp32"))
-    compiled = prepare_inference(model, InferenceConfig(precision="fp32", backend="compile"))
-    x, _, _ = eager.preprocess([image])
-    ref, out = eager.run_network(x), compiled.run_network(x)
-    for a, b in zip(ref[0] + ref[1] + [ref[2]], out[0] + out[1] + [out[2]]):
-        assert torch.allclose(a, b, rtol=1e-3, atol=1e-4)
+def test_compile_backend_matches_reference(demo_model, scenes, reference_outputs):
+    runner = prepare_inference(demo_model, InferenceConfig(precision="fp32", backend="compile"))
+    assert runner.rewrites == []  # graph-breaking rewrites stay out of compiled graphs
+    outputs = [runner([img])[0] for img in scenes]
+    ious, diffs = _compare(reference_outputs, outputs)
+    assert ious.min() >= 0.99 and diffs.max() <= 1e-3
 
 
 def test_bench_cli_measures_every_stage(tmp_path, capsys, monkeypatch):
