@@ -576,6 +576,11 @@ def run_benchmark(cfg: BenchConfig, log: Callable[[str], None] = lambda s: None)
         for size in cfg.memory_sizes:
             log(f"memory of {row.name} at {size[0]}x{size[1]} ...")
             row.memory_mb[f"{size[0]}x{size[1]}"] = measure_memory(row.name, tuple(size), cfg.detections, cfg.threads)
+    # The peak is measured again after the models (clock and memory state drift on shared machines);
+    # the higher of the two is the peak.
+    for dtype, value in list(peaks.items()):
+        again = matmul_peak(torch.float32 if dtype == "fp32" else torch.bfloat16)
+        peaks[dtype] = max(value, again)
     result = {
         "frame": {"width": cfg.size[0], "height": cfg.size[1], "apples": int(len(gt_masks))},
         "threads": threads,
@@ -635,9 +640,12 @@ def evaluate_targets(result: Dict[str, Any]) -> List[Dict[str, Any]]:
     for ours, peer, required in TARGETS:
         if ours in rows and peer in rows:
             ratio = rows[peer]["total_ms"] / rows[ours]["total_ms"]
+            forward = rows[peer]["stages_ms"]["model"] / rows[ours]["stages_ms"]["model"]
             out.append({"target": f"{ours} at least {required:g}x faster than {peer} (end to end)",
                         "ratio": ratio, "required": required, "met": ratio >= required,
-                        "shortfall": None if ratio >= required else required / ratio})
+                        "shortfall": None if ratio >= required else required / ratio,
+                        # weight-independent: the peers' post-processing depends on their random weights
+                        "forward_ratio": forward})
     for name, row in rows.items():
         if row["family"] != "pomona" or not row.get("gflops"):
             continue
@@ -693,7 +701,8 @@ def format_report(result: Dict[str, Any]) -> str:
     lines += ["", "targets:"]
     for t in result["targets"]:
         verdict = "met" if t["met"] else (f"MISSED by {t['shortfall']:.3f}x" if t.get("shortfall") else "MISSED")
-        lines.append(f"  {t['target']}: {t['ratio']:.3f} (need {t['required']:g}) -> {verdict}")
+        extra = f"; forward alone {t['forward_ratio']:.3f}" if "forward_ratio" in t else ""
+        lines.append(f"  {t['target']}: {t['ratio']:.3f} (need {t['required']:g}) -> {verdict}{extra}")
     profiled = [r for r in done if r.get("profile")]
     if profiled:
         lines += ["", "where the forward time goes (pomona models, best path):"]
