@@ -16,7 +16,10 @@ Used by ``pomona bench`` and ``benchmarks/latency.py``. For every model, in one 
   masks far larger than apples (SOLOv2: about a third of the frame, against ~1-2k pixels for a
   trained model's apple), so paste-back time is an upper bound for those rows; the edge model
   rows therefore use the built-in demo weights (the same architecture, trained), and the demo
-  model is also timed as deployed, with its own thresholds (``trained_edge``);
+  model is also timed as deployed, with its own thresholds (``trained_edge``). The peers' random
+  weights give degenerate boxes too (YOLO's are nearly all full-frame), so their NMS time
+  depends on the initialisation; weights are seeded (``seed``) so a run is reproducible, and
+  every target is also given as a forward-only ratio, which no weights affect;
 * **paths**: each model is timed fp32 eager and on its fast path (bf16 + channels_last + fused
   BatchNorm when the CPU has bf16 units), and its best is used for the end-to-end figure;
 * **efficiency**: network FLOPs (``torch.utils.flop_counter``, 2 x multiply-adds) over the
