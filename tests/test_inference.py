@@ -2,9 +2,9 @@
 
 Tolerances, on the built-in demo model (trained, so its masks are real apples) over synthetic
 scenes, for detections scoring >= 0.3 in the reference:
-* fp32 + channels_last + fused BatchNorm, and onnxruntime: every reference mask has a fast-path
+* fp32 + channels_last + fused BatchNorm, onnxruntime, openvino fp32 and compile: every reference mask has a fast-path
   mask with IoU >= 0.99 and a score within 1e-3 (only float rounding differs);
-* bf16: IoU >= 0.9 for 95 % of masks, median >= 0.97; scores within 0.06 for 90 % of them,
+* bf16 (PyTorch and openvino): IoU >= 0.9 for 95 % of masks, median >= 0.97; scores within 0.06 for 90 % of them,
   median change <= 0.02, and the number of confident detections per image within 1. bf16
   keeps 8 bits of mantissa; Matrix NMS can then decay the other one of two near-duplicate masks,
   which moves single scores further (measured here: 1 of 28 detections went 0.42 -> 0.16 while
@@ -183,6 +183,19 @@ def test_onnxruntime_path_matches_reference(demo_model, scenes, reference_output
     ious, diffs = _compare(reference_outputs, outputs)
     assert ious.min() >= 0.99 and diffs.max() <= 1e-3
     assert len(list(tmp_path.glob("*.onnx"))) == 1  # exported once for the one input size
+
+
+def test_openvino_paths_match_reference(demo_model, scenes, reference_outputs):
+    pytest.importorskip("openvino")
+    runner = prepare_inference(demo_model, InferenceConfig(precision="fp32", backend="openvino"))
+    ious, diffs = _compare(reference_outputs, [runner([img])[0] for img in scenes])
+    assert ious.min() >= 0.99 and diffs.max() <= 1e-3
+    runner = prepare_inference(demo_model, InferenceConfig(precision="bf16", backend="openvino"))
+    assert runner.describe()["precision"] == "bf16"
+    ious, diffs = _compare(reference_outputs, [runner([img])[0] for img in scenes])
+    # the same tolerance as PyTorch's bf16 path (see the module docstring)
+    assert np.mean(ious >= 0.9) >= 0.95 and np.median(ious) >= 0.97, ious
+    assert np.mean(diffs <= 0.06) >= 0.9 and np.median(diffs) <= 0.02, diffs
 
 
 def test_score_floor_drops_only_low_scores(demo_model, scenes, reference_outputs):

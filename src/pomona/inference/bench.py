@@ -257,6 +257,9 @@ def bench_pomona(name: str, cfg: BenchConfig, frame, gt_masks: np.ndarray, local
     if cfg.compile:
         compiled = _fast_config(backend="compile")
         candidates[compiled.label()] = compiled
+    if _has_openvino():
+        openvino = _fast_config(backend="openvino")
+        candidates[openvino.label()] = openvino
     if cfg.fast_only:
         candidates.pop("fp32 eager")
     runners = {}
@@ -418,9 +421,23 @@ def _peer_yolo(spec: str, cfg: BenchConfig, frame, localize_ms: float) -> ModelR
         ms, out = _median_ms(lambda: network(x, bf16), cfg.repeats, cfg.warmup)
         row.forward_ms[label] = ms
         results[label] = (out, bf16, channels_last)
+    if _has_openvino():  # Ultralytics' own recommendation for Intel CPUs (its `export(format="openvino")`)
+        model.to(dtype=torch.float32, memory_format=torch.contiguous_format)
+        bf16 = _bf16_fast()
+        label = f"{'bf16' if bf16 else 'fp32'}/openvino"
+        run = _openvino_network(_YoloOutputs(model).eval(), pre(False, False), bf16)
+        x = pre(False, False)
+        ms, out = _median_ms(lambda: run(x), cfg.repeats, cfg.warmup)
+        row.forward_ms[label] = ms
+        results[label] = (out, False, False)
+        pre_for = {label: (False, False)}
+    else:
+        pre_for = {}
     best = min(results, key=lambda k: row.forward_ms[k])
     (pred, protos), bf16, channels_last = results[best]
-    row.path, row.dtype = best, "bf16" if bf16 else "fp32"
+    row.path, row.dtype = best, "bf16" if (bf16 or best.startswith("bf16")) else "fp32"
+    if best in pre_for:  # the exported graph takes fp32 NCHW input
+        bf16, channels_last = pre_for[best]
     model.to(dtype=torch.float32, memory_format=torch.contiguous_format)
     row.gflops = _flops(lambda: model(pre(False, False))) / 1e9
     pre_ms, _ = _median_ms(lambda: pre(channels_last, bf16), cfg.repeats, cfg.warmup)
@@ -441,6 +458,55 @@ def _peer_yolo(spec: str, cfg: BenchConfig, frame, localize_ms: float) -> ModelR
     return row
 
 
+def _has_openvino() -> bool:
+    try:
+        import openvino  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _openvino_network(module: torch.nn.Module, example: torch.Tensor, bf16: bool) -> Callable[[torch.Tensor], Any]:
+    """``module`` (tensor -> tuple of tensors) exported to ONNX and compiled by OpenVINO for the CPU."""
+    import io
+    import warnings
+
+    import openvino as ov
+
+    buffer = io.BytesIO()
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(module, (example,), buffer, input_names=["images"], opset_version=17, dynamo=False)
+    core = ov.Core()
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "network.onnx")
+        with open(path, "wb") as fh:
+            fh.write(buffer.getvalue())
+        compiled = core.compile_model(core.read_model(path), "CPU", {
+            "INFERENCE_PRECISION_HINT": "bf16" if bf16 else "f32", "INFERENCE_NUM_THREADS": torch.get_num_threads(),
+            "PERFORMANCE_HINT": "LATENCY"})
+    request = compiled.create_infer_request()
+    outputs = list(compiled.outputs)
+
+    def run(x: torch.Tensor):
+        result = request.infer({"images": x.detach().float().contiguous().numpy()})
+        return tuple(torch.from_numpy(result[o]) for o in outputs)
+
+    return run
+
+
+class _YoloOutputs(torch.nn.Module):
+    """A YOLO segmenter's eval outputs as ``(predictions, prototypes)`` for export."""
+
+    def __init__(self, model: torch.nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, x: torch.Tensor):
+        pred, protos = self.model(x)[0]
+        return pred, protos
+
+
 def _bf16_fast() -> bool:
     from pomona.inference.config import cpu_bf16_support
 
@@ -457,7 +523,7 @@ def bench_peer(spec: str, cfg: BenchConfig, frame, localize_ms: float) -> ModelR
 
 
 # ----------------------------------------------------------------------------- memory
-def _memory_child(spec: str, width: int, height: int, detections: int) -> Dict[str, float]:
+def _memory_child(spec: str, width: int, height: int, detections: int, backend: str = "eager") -> Dict[str, float]:
     """Run in a fresh process: build ``spec`` on its best path, infer 3 frames of ``width x height``;
     resident memory (MB) after import, after building, and the peak."""
     def rss_mb() -> float:
@@ -491,20 +557,26 @@ def _memory_child(spec: str, width: int, height: int, detections: int) -> Dict[s
         with contextlib.redirect_stdout(open(os.devnull, "w")):
             model = modules[0](f"{name}.yaml", nc=1, verbose=False).eval()
         bf16 = _bf16_fast()
-        model.to(dtype=torch.bfloat16 if bf16 else torch.float32, memory_format=torch.channels_last)
         scale = min(in_w / width, in_h / height)
         h, w = int(round(height * scale)), int(round(width * scale))
         x = torch.nn.functional.interpolate(image[None], size=(h, w), mode="bilinear", align_corners=False)
         x = torch.nn.functional.pad(x, (0, -(-w // 32) * 32 - w, 0, -(-h // 32) * 32 - h))
-        x = x.to(torch.bfloat16 if bf16 else torch.float32).contiguous(memory_format=torch.channels_last)
+        if backend == "openvino":
+            run = _openvino_network(_YoloOutputs(model).eval(), x, bf16)
 
-        def infer():
-            with torch.inference_mode():
-                model(x)
+            def infer():
+                run(x)
+        else:
+            model.to(dtype=torch.bfloat16 if bf16 else torch.float32, memory_format=torch.channels_last)
+            x = x.to(torch.bfloat16 if bf16 else torch.float32).contiguous(memory_format=torch.channels_last)
+
+            def infer():
+                with torch.inference_mode():
+                    model(x)
     else:
         from pomona.inference import prepare_inference
 
-        runner = prepare_inference(build_pomona_model(spec, cfg.size, detections), _fast_config())
+        runner = prepare_inference(build_pomona_model(spec, cfg.size, detections), _fast_config(backend=backend))
 
         def infer():
             runner([image])
@@ -528,11 +600,13 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def measure_memory(spec: str, size: Tuple[int, int], detections: int, threads: Optional[int]) -> Dict[str, float]:
-    """Peak resident memory of ``spec`` inferring ``size`` frames, in a fresh Python process."""
+def measure_memory(spec: str, size: Tuple[int, int], detections: int, threads: Optional[int],
+                   backend: str = "eager") -> Dict[str, float]:
+    """Peak resident memory of ``spec`` inferring ``size`` frames on ``backend`` (``eager`` = the
+    PyTorch fast path, or ``openvino``), in a fresh Python process."""
     code = ("import json, sys, torch; from pomona.inference.bench import _memory_child; "
             f"torch.set_num_threads({threads or torch.get_num_threads()}); "
-            f"print(json.dumps(_memory_child({spec!r}, {size[0]}, {size[1]}, {detections})))")
+            f"print(json.dumps(_memory_child({spec!r}, {size[0]}, {size[1]}, {detections}, {backend!r})))")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=900)
     if proc.returncode != 0:
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
@@ -578,7 +652,9 @@ def run_benchmark(cfg: BenchConfig, log: Callable[[str], None] = lambda s: None)
             continue
         for size in cfg.memory_sizes:
             log(f"memory of {row.name} at {size[0]}x{size[1]} ...")
-            row.memory_mb[f"{size[0]}x{size[1]}"] = measure_memory(row.name, tuple(size), cfg.detections, cfg.threads)
+            backend = "openvino" if "openvino" in row.path else "eager"
+            row.memory_mb[f"{size[0]}x{size[1]}"] = measure_memory(row.name, tuple(size), cfg.detections, cfg.threads,
+                                                                   backend)
     # The peak is measured again after the models (clock and memory state drift on shared machines);
     # the higher of the two is the peak.
     for dtype, value in list(peaks.items()):
@@ -720,7 +796,8 @@ def format_report(result: Dict[str, Any]) -> str:
                       f"{trained['detections']} apples (median mask {trained['median_mask_px']:.0f} px)"]
     mem = [r for r in done if r.get("memory_mb")]
     if mem:
-        lines += ["", "peak resident memory of a fresh process inferring (MB; after import / after build / peak):"]
+        lines += ["", "peak resident memory of a fresh process inferring on the row's path (openvino or PyTorch; "
+                      "MB; after import / after build / peak):"]
         for r in mem:
             cells = []
             for size, m in r["memory_mb"].items():

@@ -12,7 +12,7 @@ from pomona.errors import ConfigError
 __all__ = ["InferenceConfig", "cpu_bf16_support", "REFERENCE"]
 
 PRECISIONS = ("auto", "fp32", "bf16")
-BACKENDS = ("eager", "compile", "onnxruntime")
+BACKENDS = ("eager", "compile", "onnxruntime", "openvino")
 
 
 def cpu_bf16_support() -> Dict[str, bool]:
@@ -42,8 +42,10 @@ class InferenceConfig:
         fuse_bn: fold inference-mode BatchNorm into the preceding convolution, and run conv +
             ReLU / ReLU6 / SiLU / Hardswish as one oneDNN kernel (:mod:`pomona.inference.fusion`).
         backend: ``eager``; ``compile`` (``torch.compile``, inductor: fastest once compiled, but the
-            first frame of every new input size compiles for a minute or more on 2 cores); or
-            ``onnxruntime`` (fp32 only; exported once per input size).
+            first frame of every new input size compiles for a minute or more on 2 cores);
+            ``onnxruntime`` (fp32 only; exported once per input size); or ``openvino`` (Intel's
+            runtime, fp32 or bf16 via its precision hint; exported once per input size; the fastest
+            path measured on this project's CPU, see ``benchmarks/README.md``).
         rewrite: SOLOv2's function-preserving inference rewrites (coordinate channels folded into
             cached constants, GroupNorm layout on small grids; :mod:`pomona.inference.rewrite`).
         fast_postprocess: paste masks back only inside their boxes, as binary masks (exact; see
@@ -76,7 +78,7 @@ class InferenceConfig:
             return self.precision
         if self.backend == "onnxruntime":
             return "fp32"
-        if str(device).startswith("cuda"):
+        if str(device).startswith("cuda") and self.backend != "openvino":
             return "bf16"
         support = cpu_bf16_support()
         return "bf16" if (support["amx"] or support["avx512_bf16"]) else "fp32"
@@ -89,7 +91,9 @@ class InferenceConfig:
         return out
 
     def label(self, device: Any = "cpu") -> str:
-        """A short name such as ``bf16+cl+fuse/eager``."""
+        """A short name such as ``bf16+cl+fuse/eager`` (``bf16/openvino`` for exported graphs)."""
+        if self.backend in ("onnxruntime", "openvino"):
+            return f"{self.resolved_precision(device)}/{self.backend}"
         parts = [self.resolved_precision(device)]
         if self.channels_last:
             parts.append("cl")

@@ -20,6 +20,7 @@ import copy
 import io
 import logging
 import os
+import tempfile
 import time
 import warnings
 from typing import Any, Dict, List, Optional, Sequence, Tuple
@@ -38,6 +39,8 @@ __all__ = ["SOLOv2Inference", "GenericInference", "prepare_inference"]
 logger = logging.getLogger("pomona.inference")
 
 _DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
+#: backends that run an exported graph (the network stays fp32 in PyTorch; the runtime picks precision)
+_EXPORTED = ("onnxruntime", "openvino")
 
 
 def _sync(device: torch.device) -> None:
@@ -72,7 +75,7 @@ class SOLOv2Inference(nn.Module):
         self.config = config or InferenceConfig()
         self.device = torch.device(device)
         self.precision = self.config.resolved_precision(self.device)
-        self.dtype = _DTYPES[self.precision]
+        self.dtype = _DTYPES[self.precision] if self.config.backend not in _EXPORTED else torch.float32
         self.transform = copy.deepcopy(model.transform)
         self.strides = list(model.strides)
         self.test_cfg = copy.deepcopy(model.test_cfg)
@@ -118,7 +121,7 @@ class SOLOv2Inference(nn.Module):
         with torch.inference_mode():
             image_list, _ = self.transform([img.to(self.device, torch.float32) for img in images])
             x = image_list.tensors
-            if self.config.backend != "onnxruntime":
+            if self.config.backend not in _EXPORTED:
                 x = x.to(self.dtype)
                 if self.config.channels_last:
                     x = x.contiguous(memory_format=torch.channels_last)
@@ -126,8 +129,8 @@ class SOLOv2Inference(nn.Module):
 
     def run_network(self, x: Tensor) -> Tuple[List[Tensor], List[Tensor], Tensor]:
         """The network forward on a pre-processed batch -> (cate logits, kernels, mask features)."""
-        if self.config.backend == "onnxruntime":
-            return self._run_onnx(x)
+        if self.config.backend in _EXPORTED:
+            return self._run_exported(x)
         fn: Any = self.network
         if self.config.backend == "compile":
             if self._compiled is None:
@@ -165,22 +168,17 @@ class SOLOv2Inference(nn.Module):
         self.last_timing = {"preprocess_s": t1 - t0, "model_s": t2 - t1, "postprocess_s": t3 - t2}
         return results
 
-    # ------------------------------------------------------------------ onnxruntime
-    def _run_onnx(self, x: Tensor):
+    # ------------------------------------------------------------------ onnxruntime / openvino
+    def _run_exported(self, x: Tensor):
         key = tuple(x.shape)
-        session = self._sessions.get(key)
-        if session is None:
-            session = self._sessions[key] = self._export_session(key)
-        outs = session.run(None, {"images": x.detach().cpu().float().numpy()})
-        outs = [torch.from_numpy(o) for o in outs]
+        run = self._sessions.get(key)
+        if run is None:
+            run = self._sessions[key] = self._export_session(key)
+        outs = [torch.from_numpy(o) for o in run(x.detach().cpu().float().contiguous().numpy())]
         n = self.num_levels
         return outs[:n], outs[n : 2 * n], outs[2 * n]
 
-    def _export_session(self, shape: Tuple[int, ...]):
-        try:
-            import onnxruntime as ort
-        except ImportError as exc:
-            raise ModelError("the onnxruntime path needs pomona[deploy] (pip install onnx onnxruntime)") from exc
+    def _onnx_bytes(self, shape: Tuple[int, ...]) -> bytes:
         wrapper = _NetworkOutputs(self.network).eval()
         buffer = io.BytesIO()
         with torch.no_grad(), warnings.catch_warnings():
@@ -193,14 +191,50 @@ class SOLOv2Inference(nn.Module):
             from pomona.utils.io import atomic_write_bytes
 
             atomic_write_bytes(path, buffer.getvalue())
+        logger.info("exported %s to ONNX at %s for %s", self.pomona_name or "SOLOv2", shape, self.config.backend)
+        return buffer.getvalue()
+
+    def _export_session(self, shape: Tuple[int, ...]):
+        if self.config.backend == "openvino":
+            return self._openvino_session(shape)
+        try:
+            import onnxruntime as ort
+        except ImportError as exc:
+            raise ModelError("the onnxruntime path needs pomona[deploy] (pip install onnx onnxruntime)") from exc
+        model_bytes = self._onnx_bytes(shape)
         options = ort.SessionOptions()
         options.intra_op_num_threads = torch.get_num_threads()
         options.inter_op_num_threads = 1
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         # Idle onnxruntime threads spin by default and steal the cores post-processing needs.
         options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        logger.info("exported %s to ONNX at %s for onnxruntime", self.pomona_name or "SOLOv2", shape)
-        return ort.InferenceSession(buffer.getvalue(), options, providers=["CPUExecutionProvider"])
+        session = ort.InferenceSession(model_bytes, options, providers=["CPUExecutionProvider"])
+        return lambda x: session.run(None, {"images": x})
+
+    def _openvino_session(self, shape: Tuple[int, ...]):
+        try:
+            import openvino as ov
+        except ImportError as exc:
+            raise ModelError("the openvino path needs pomona[deploy] (pip install openvino)") from exc
+        model_bytes = self._onnx_bytes(shape)
+        core = ov.Core()
+        with tempfile.TemporaryDirectory() as tmp:  # OpenVINO reads ONNX from a file; the compiled model is in memory
+            path = os.path.join(tmp, "network.onnx")
+            with open(path, "wb") as fh:
+                fh.write(model_bytes)
+            compiled = core.compile_model(core.read_model(path), "CPU", {
+                "INFERENCE_PRECISION_HINT": "bf16" if self.precision == "bf16" else "f32",
+                "INFERENCE_NUM_THREADS": torch.get_num_threads(),
+                "PERFORMANCE_HINT": "LATENCY",
+            })
+        request = compiled.create_infer_request()
+        outputs = list(compiled.outputs)
+
+        def run(x):
+            result = request.infer({"images": x})
+            return [result[o] for o in outputs]
+
+        return run
 
 
 class GenericInference(nn.Module):
