@@ -44,8 +44,9 @@ def add_inference_flags(parser: argparse.ArgumentParser, default: str = "fast") 
     group.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=None,
                        help="auto = bf16 where the CPU has AMX / AVX512-BF16, else fp32"
                             + (" (default auto)" if default == "fast" else ""))
-    group.add_argument("--backend", choices=("eager", "compile", "onnxruntime"), default=None,
-                       help="eager (default), torch.compile, or onnxruntime (fp32)")
+    group.add_argument("--backend", choices=("eager", "compile", "onnxruntime", "openvino"), default=None,
+                       help="eager (default), torch.compile, onnxruntime (fp32) or openvino (fp32/bf16; "
+                            "the fastest on Intel CPUs, pomona[deploy])")
     group.add_argument("--reference", action="store_true",
                        help="plain fp32 eager with full-size mask pasting (what fast paths are checked against)"
                             + (" (the default here)" if default == "reference" else ""))

@@ -459,11 +459,9 @@ def _peer_yolo(spec: str, cfg: BenchConfig, frame, localize_ms: float) -> ModelR
 
 
 def _has_openvino() -> bool:
-    try:
-        import openvino  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    import importlib.util
+
+    return importlib.util.find_spec("openvino") is not None
 
 
 def _openvino_network(module: torch.nn.Module, example: torch.Tensor, bf16: bool) -> Callable[[torch.Tensor], Any]:
