@@ -677,7 +677,8 @@ def run_benchmark(cfg: BenchConfig, log: Callable[[str], None] = lambda s: None)
 
 def bench_trained_edge(cfg: BenchConfig, frame, localize_ms: float) -> Optional[Dict[str, Any]]:
     """The built-in demo checkpoint (the edge model, trained) on the frame as deployed: its own
-    input size (320x240), thresholds and stored score threshold, on the fast path."""
+    input size (320x240), thresholds and stored score threshold, on the fastest path installed
+    (openvino, else the eager fast path)."""
     from pomona.demo import demo_checkpoint_path
     from pomona.engine.checkpoint import load_checkpoint, model_from_checkpoint
     from pomona.inference import InferenceConfig, prepare_inference
@@ -689,7 +690,8 @@ def bench_trained_edge(cfg: BenchConfig, frame, localize_ms: float) -> Optional[
     data = load_checkpoint(path)
     model = model_from_checkpoint(data, path)
     floor = float(data.get("score_threshold", 0.5))
-    runner = prepare_inference(model, InferenceConfig(score_floor=floor))
+    backend = "openvino" if _has_openvino() else "eager"  # the fastest path measured, when installed
+    runner = prepare_inference(model, InferenceConfig(score_floor=floor, backend=backend))
     image = _to_tensor(frame.rgb)
     x, image_sizes, original_sizes = runner.preprocess([image])
     model_ms, outputs = _median_ms(lambda: runner.run_network(x), cfg.repeats, cfg.warmup)
@@ -782,7 +784,7 @@ def format_report(result: Dict[str, Any]) -> str:
         lines.append(f"  {t['target']}: {t['ratio']:.3f} (need {t['required']:g}) -> {verdict}{extra}")
     profiled = [r for r in done if r.get("profile")]
     if profiled:
-        lines += ["", "where the forward time goes (pomona models, best path):"]
+        lines += ["", "where the forward time goes (pomona models, PyTorch eager fast path; FLOPs of the unprepared network):"]
         for r in profiled:
             lines.append(f"  {r['name']}: " + ", ".join(
                 f"{p['part']} {p['ms']:.1f} ms / {p['gflops']:.1f} GFLOP" for p in r["profile"]))
