@@ -264,9 +264,9 @@ def test_compile_backend_matches_reference(demo_model, scenes, reference_outputs
 
 
 def test_bench_cli_measures_every_stage(tmp_path, capsys, monkeypatch):
-    from pomona.inference import bench
+    from pomona.inference.bench import peers
 
-    monkeypatch.setattr(bench, "_ultralytics", lambda: None)  # as where the benchmark-only peer is absent
+    monkeypatch.setattr(peers, "_ultralytics", lambda: None)  # as where the benchmark-only peer is absent
     out = tmp_path / "bench.json"
     code = main(["bench", "--models", "solov2_tiny", "--peers", "mask_rcnn_r50_fpn", "yolov8n-seg", "--size", "160x128",
                  "--repeats", "2", "--warmup", "1", "--detections", "5", "--memory", "160x128", "--out", str(out),

@@ -33,6 +33,7 @@ from pomona.errors import ModelError
 from pomona.inference.config import InferenceConfig
 from pomona.inference.fusion import fuse_conv_activation, fuse_conv_bn
 from pomona.inference.rewrite import rewrite_solov2_network
+from pomona.models.export import _NetworkOutputs
 
 __all__ = ["SOLOv2Inference", "GenericInference", "prepare_inference"]
 
@@ -46,16 +47,6 @@ _EXPORTED = ("onnxruntime", "openvino")
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-
-
-class _NetworkOutputs(nn.Module):
-    def __init__(self, network: nn.Module):
-        super().__init__()
-        self.network = network
-
-    def forward(self, images: Tensor) -> Tuple[Tensor, ...]:
-        cate_logits, kernels, mask_feats = self.network(images)
-        return (*cate_logits, *kernels, mask_feats)
 
 
 class SOLOv2Inference(nn.Module):

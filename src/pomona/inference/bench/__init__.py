@@ -1,0 +1,113 @@
+"""End-to-end CPU latency of RGB-D frame -> picking points, against the peers users would pick instead.
+
+Used by ``pomona bench`` and ``benchmarks/latency.py``. For every model, in one process and run:
+
+* **stages**, each the median of ``repeats`` runs after ``warmup`` runs: ``preprocess`` (uint8
+  frame -> normalised padded tensor), ``model`` (the network forward; for Mask R-CNN everything
+  up to its mask head, RPN and box NMS included), ``postprocess`` (SOLOv2: Matrix NMS, mask
+  paste-back, boxes; Mask R-CNN: pasting masks into the image; YOLO: NMS and prototype masks; all
+  ending in numpy bool masks) and ``localize`` (:func:`pomona.localize.localize`, model-independent,
+  timed on the frame's ground-truth apple masks and added to every row);
+* **equal work**: every model is made to return its top ``detections`` instances (score
+  thresholds 0), so post-processing does the same amount of work whatever the weights (the
+  benchmark needs no trained weights: models are built from their definitions). SOLOv2 sends
+  ``4 x detections`` grid cells to Matrix NMS, as the trained demo model does per apple; Mask
+  R-CNN and YOLO run their own NMS over all their proposals / anchors. Random weights make
+  masks far larger than apples (SOLOv2: about a third of the frame, against ~1-2k pixels for a
+  trained model's apple), so paste-back time is an upper bound for those rows; the edge model
+  rows therefore use the built-in demo weights (the same architecture, trained), and the demo
+  model is also timed as deployed, with its own thresholds (``trained_edge``). The peers' random
+  weights give degenerate boxes too (YOLO's are nearly all full-frame), so their NMS time
+  depends on the initialisation; weights are seeded (``seed``) so a run is reproducible, and
+  every target is also given as a forward-only ratio, which no weights affect;
+* **paths**: each model is timed fp32 eager and on its fast path (bf16 + channels_last + fused
+  BatchNorm when the CPU has bf16 units), and its best is used for the end-to-end figure;
+* **efficiency**: network FLOPs (``torch.utils.flop_counter``, 2 x multiply-adds) over the
+  forward time, against this machine's matmul peak measured in the same run for the same dtype;
+* **profile**: for pomona's models, the forward split into backbone / neck / mask branch / head
+  with the FLOPs of each, so a missed target shows where the time goes;
+* **memory**: peak resident memory of a fresh process running the model at each size (optional).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Dict, List
+
+import torch
+
+from pomona.errors import ConfigError
+from pomona.inference.bench.common import (
+    DEFAULT_MODELS, DEFAULT_PEERS, EDGE_MODEL, EDGE_SHIPPED, PAPER_MODEL, TARGETS, BenchConfig, ModelRow,
+    _bench_frame, _bf16_fast, _median_ms, cpu_flags, matmul_peak, parse_spec,
+)
+from pomona.inference.bench.memory import measure_memory
+from pomona.inference.bench.ours import bench_pomona, bench_trained_edge, build_pomona_model
+from pomona.inference.bench.peers import bench_peer
+from pomona.inference.bench.report import evaluate_targets, format_report
+
+__all__ = ["BenchConfig", "ModelRow", "run_benchmark", "format_report", "evaluate_targets", "matmul_peak",
+           "parse_spec", "measure_memory", "build_pomona_model", "PAPER_MODEL", "EDGE_MODEL", "EDGE_SHIPPED",
+           "DEFAULT_MODELS", "DEFAULT_PEERS", "TARGETS"]
+
+
+def run_benchmark(cfg: BenchConfig, log: Callable[[str], None] = lambda s: None) -> Dict[str, Any]:
+    """Measure everything :class:`BenchConfig` asks for; a JSON-ready dict (see :func:`format_report`)."""
+    from pomona.localize import localize
+
+    for name in (parse_spec(p, cfg.size)[0] for p in cfg.peers):
+        if name != "mask_rcnn_r50_fpn" and not name.startswith("yolo"):
+            raise ConfigError(f"unknown peer {name!r}; peers: mask_rcnn_r50_fpn, yolov8n-seg, yolov8s-seg, "
+                              "yolo11n-seg, ... (any Ultralytics *-seg.yaml)", "--peers")
+    from pomona.models import list_models
+
+    for name in (parse_spec(m, cfg.size)[0] for m in cfg.models):
+        if name not in list_models():
+            raise ConfigError(f"unknown model {name!r}; see `pomona model list`", "--models")
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    threads = torch.get_num_threads()
+    frame, gt_masks = _bench_frame(tuple(cfg.size), cfg.seed)
+    localize_ms, apples = _median_ms(lambda: localize(gt_masks, frame), cfg.repeats, cfg.warmup)
+    log(f"localization of {len(gt_masks)} ground-truth apples: {localize_ms:.1f} ms")
+    peaks = {"fp32": matmul_peak(torch.float32)}
+    if _bf16_fast():
+        peaks["bf16"] = matmul_peak(torch.bfloat16)
+    log("matmul peak GFLOP/s: " + ", ".join(f"{k} {v:.0f}" for k, v in peaks.items()))
+    rows: List[ModelRow] = []
+    for name in cfg.models:
+        log(f"timing {name} ...")
+        torch.manual_seed(cfg.seed)  # random weights decide how many proposals survive: same for every run
+        rows.append(bench_pomona(name, cfg, frame, gt_masks, localize_ms))
+    for name in cfg.peers:
+        log(f"timing peer {name} ...")
+        torch.manual_seed(cfg.seed)
+        rows.append(bench_peer(name, cfg, frame, localize_ms))
+    for row in rows:
+        if row.skipped:
+            continue
+        for size in cfg.memory_sizes:
+            log(f"memory of {row.name} at {size[0]}x{size[1]} ...")
+            backend = "openvino" if "openvino" in row.path else "eager"
+            row.memory_mb[f"{size[0]}x{size[1]}"] = measure_memory(row.name, tuple(size), cfg.detections, cfg.threads,
+                                                                   backend)
+    # The peak is measured again after the models (clock and memory state drift on shared machines);
+    # the higher of the two is the peak.
+    for dtype, value in list(peaks.items()):
+        again = matmul_peak(torch.float32 if dtype == "fp32" else torch.bfloat16)
+        peaks[dtype] = max(value, again)
+    result = {
+        "frame": {"width": cfg.size[0], "height": cfg.size[1], "apples": int(len(gt_masks))},
+        "threads": threads,
+        "torch": torch.__version__,
+        "cpu_bf16": cpu_flags(),
+        "repeats": cfg.repeats,
+        "warmup": cfg.warmup,
+        "detections": cfg.detections,
+        "matmul_peak_gflops": peaks,
+        "rows": [dataclasses.asdict(r) | {"total_ms": r.total_ms} for r in rows],
+    }
+    log("timing the edge model with the built-in trained weights ...")
+    result["trained_edge"] = bench_trained_edge(cfg, frame, localize_ms)
+    result["targets"] = evaluate_targets(result)
+    return result

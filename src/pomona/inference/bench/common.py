@@ -1,0 +1,158 @@
+"""What every part of the benchmark shares: settings, result rows, timing and small helpers."""
+
+from __future__ import annotations
+
+import dataclasses
+import statistics
+import time
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+import torch
+
+from pomona.errors import ConfigError
+
+PAPER_MODEL = "solov2_effv2s_att"
+EDGE_MODEL = "solov2_lite0_att"
+#: the edge model as shipped (the built-in demo model): trained and run at 320x240 network input
+EDGE_SHIPPED = EDGE_MODEL + "@320x240"
+DEFAULT_MODELS = (PAPER_MODEL, "solov2_r50", EDGE_MODEL, EDGE_SHIPPED)
+DEFAULT_PEERS = ("mask_rcnn_r50_fpn", "yolov8n-seg", "yolov8s-seg", "yolov8n-seg@320x240")
+#: (ours, peer, required ratio peer_total / ours_total): "at least this many times faster"
+TARGETS = (
+    (PAPER_MODEL, "mask_rcnn_r50_fpn", 3.0),
+    (PAPER_MODEL, "yolov8s-seg", 1.0),
+    (EDGE_MODEL, "yolov8n-seg", 1.0),
+    (EDGE_SHIPPED, "yolov8n-seg", 1.0),
+    (EDGE_SHIPPED, "yolov8n-seg@320x240", 1.0),
+)
+PEAK_FRACTION_TARGET = 0.5
+STAGES = ("preprocess", "model", "postprocess", "localize")
+#: SOLOv2 grid cells that reach Matrix NMS per returned instance. Measured with the trained demo
+#: model on synthetic frames: 80-146 cells score above the 0.1 threshold for 29-58 apples (3-4 each).
+CANDIDATES_PER_DETECTION = 4
+
+
+@dataclasses.dataclass
+class BenchConfig:
+    """What to measure (see the module docstring)."""
+
+    models: Sequence[str] = DEFAULT_MODELS
+    peers: Sequence[str] = DEFAULT_PEERS
+    size: Tuple[int, int] = (640, 480)  # width, height of the frame and of every network input
+    repeats: int = 10
+    warmup: int = 2
+    threads: Optional[int] = None  # None: torch's default (the machine's cores)
+    detections: int = 30
+    fast_only: bool = False  # skip the fp32 eager reference timing
+    compile: bool = False  # also time torch.compile (slow to compile on small CPUs)
+    memory_sizes: Sequence[Tuple[int, int]] = ((640, 480), (1280, 720))
+    seed: int = 0
+
+
+@dataclasses.dataclass
+class ModelRow:
+    name: str
+    family: str  # "pomona" or "peer"
+    path: str = ""
+    stages_ms: Dict[str, float] = dataclasses.field(default_factory=dict)
+    forward_ms: Dict[str, float] = dataclasses.field(default_factory=dict)  # per path tried
+    detections: int = 0
+    params: int = 0
+    gflops: Optional[float] = None
+    dtype: str = "fp32"
+    profile: List[Dict[str, Any]] = dataclasses.field(default_factory=list)
+    memory_mb: Dict[str, Dict[str, float]] = dataclasses.field(default_factory=dict)
+    skipped: Optional[str] = None
+    weights: str = "random"  # "random" or "built-in demo" (trained)
+
+    @property
+    def total_ms(self) -> float:
+        return float(sum(self.stages_ms.get(s, 0.0) for s in STAGES))
+
+
+# ----------------------------------------------------------------------------- helpers
+def parse_spec(spec: str, frame_size: Tuple[int, int]) -> Tuple[str, Tuple[int, int]]:
+    """``"name"`` or ``"name@WxH"`` -> (name, network input (width, height)); without ``@`` the
+    network takes the frame at its native size, with it the frame is resized to fit WxH."""
+    name, _, size = spec.partition("@")
+    if not size:
+        return name, (int(frame_size[0]), int(frame_size[1]))
+    try:
+        width, height = (int(v) for v in size.lower().split("x"))
+    except ValueError:
+        raise ConfigError(f"model spec {spec!r}: the input size after @ must look like 320x240") from None
+    if width < 32 or height < 32:
+        raise ConfigError(f"model spec {spec!r}: input size must be at least 32x32")
+    return name, (width, height)
+
+
+def _median_ms(fn: Callable[[], Any], repeats: int, warmup: int) -> Tuple[float, Any]:
+    out = None
+    for _ in range(max(warmup, 0)):
+        out = fn()
+    times = []
+    for _ in range(max(repeats, 1)):
+        t = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times) * 1e3, out
+
+
+def matmul_peak(dtype: torch.dtype, n: int = 2048, repeats: int = 5) -> float:
+    """Median GFLOP/s of an ``n x n`` by ``n x n`` matmul in ``dtype`` with the current threads."""
+    a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
+    ms, _ = _median_ms(lambda: torch.mm(a, b), repeats, 2)
+    return 2 * n**3 / (ms * 1e-3) / 1e9
+
+
+def _flops(fn: Callable[[], Any]) -> int:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter, torch.inference_mode():
+        fn()
+    return int(counter.get_total_flops())
+
+
+def _bench_frame(size: Tuple[int, int], seed: int):
+    """A synthetic RGB-D frame and its ground-truth visible apple masks."""
+    from pomona.data.frame import RGBDFrame
+    from pomona.data.synthetic import SyntheticDataset
+
+    sample = SyntheticDataset(1, seed=seed, size=size)[0]
+    masks = sample.instances.masks if sample.instances.masks is not None else np.zeros((0,) + size[::-1], bool)
+    return RGBDFrame(sample.image, sample.depth, sample.intrinsics, frame_id="bench"), masks.astype(bool)
+
+
+def _to_tensor(rgb: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float().div_(255.0)
+
+
+def _masks_to_numpy(masks: torch.Tensor) -> np.ndarray:
+    if masks.ndim == 4:
+        masks = masks[:, 0]
+    return (masks if masks.dtype == torch.bool else masks > 0.5).cpu().numpy()
+
+
+def _fast_config(precision: str = "auto", backend: str = "eager"):
+    from pomona.inference.config import InferenceConfig
+
+    return InferenceConfig(precision=precision, backend=backend)
+
+
+def _has_openvino() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("openvino") is not None
+
+
+def _bf16_fast() -> bool:
+    from pomona.inference.config import cpu_bf16_support
+
+    return any(cpu_bf16_support().values())
+
+
+def cpu_flags() -> Dict[str, bool]:
+    from pomona.inference.config import cpu_bf16_support
+
+    return cpu_bf16_support()

@@ -1,0 +1,109 @@
+"""Peak resident memory of inference, each model in a fresh Python process."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import resource
+import subprocess
+import sys
+from typing import Dict, Optional, Tuple
+
+import torch
+
+from pomona.errors import ModelError
+from pomona.inference.bench.ours import build_pomona_model
+from pomona.inference.bench.peers import _openvino_network, _ultralytics, _YoloOutputs
+from pomona.inference.bench.common import BenchConfig, _bf16_fast, _fast_config, parse_spec
+
+
+def _memory_child(spec: str, width: int, height: int, detections: int, backend: str = "eager") -> Dict[str, float]:
+    """Run in a fresh process: build ``spec`` on its best path, infer 3 frames of ``width x height``;
+    resident memory (MB) after import, after building, and the peak."""
+    def rss_mb() -> float:
+        try:
+            with open("/proc/self/statm") as fh:
+                return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+        except OSError:  # not Linux: the high-water mark is the best there is
+            return _peak_rss_mb()
+
+    after_import = rss_mb()
+    torch.manual_seed(0)
+    cfg = BenchConfig(size=(width, height), detections=detections, repeats=1, warmup=0)
+    image = torch.rand(3, height, width)
+    name, (in_w, in_h) = parse_spec(spec, (width, height))
+    if name == "mask_rcnn_r50_fpn":
+        import torchvision
+
+        model = torchvision.models.detection.maskrcnn_resnet50_fpn(
+            weights=None, weights_backbone=None, num_classes=2, min_size=min(in_w, in_h),
+            max_size=max(in_w, in_h), box_score_thresh=0.0, box_detections_per_img=detections).eval()
+        model.to(memory_format=torch.channels_last)
+        bf16 = _bf16_fast()
+
+        def infer():
+            with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                model([image])
+    elif name.startswith("yolo"):
+        modules = _ultralytics()
+        if modules is None:
+            raise ModelError("ultralytics is not installed")
+        with contextlib.redirect_stdout(open(os.devnull, "w")):
+            model = modules[0](f"{name}.yaml", nc=1, verbose=False).eval()
+        bf16 = _bf16_fast()
+        scale = min(in_w / width, in_h / height)
+        h, w = int(round(height * scale)), int(round(width * scale))
+        x = torch.nn.functional.interpolate(image[None], size=(h, w), mode="bilinear", align_corners=False)
+        x = torch.nn.functional.pad(x, (0, -(-w // 32) * 32 - w, 0, -(-h // 32) * 32 - h))
+        if backend == "openvino":
+            run = _openvino_network(_YoloOutputs(model).eval(), x, bf16)
+
+            def infer():
+                run(x)
+        else:
+            model.to(dtype=torch.bfloat16 if bf16 else torch.float32, memory_format=torch.channels_last)
+            x = x.to(torch.bfloat16 if bf16 else torch.float32).contiguous(memory_format=torch.channels_last)
+
+            def infer():
+                with torch.inference_mode():
+                    model(x)
+    else:
+        from pomona.inference import prepare_inference
+
+        runner = prepare_inference(build_pomona_model(spec, cfg.size, detections), _fast_config(backend=backend))
+
+        def infer():
+            runner([image])
+    after_build = rss_mb()
+    for _ in range(3):
+        infer()
+    return {"after_import_mb": after_import, "after_build_mb": after_build, "peak_mb": _peak_rss_mb()}
+
+
+def _peak_rss_mb() -> float:
+    """This process's resident high-water mark. ``/proc/self/status`` VmHWM where there is one:
+    ``getrusage``'s ``ru_maxrss`` survives ``exec`` on Linux, so a child started from a big
+    process would report its parent's peak."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def measure_memory(spec: str, size: Tuple[int, int], detections: int, threads: Optional[int],
+                   backend: str = "eager") -> Dict[str, float]:
+    """Peak resident memory of ``spec`` inferring ``size`` frames on ``backend`` (``eager`` = the
+    PyTorch fast path, or ``openvino``), in a fresh Python process."""
+    code = ("import json, sys, torch; from pomona.inference.bench.memory import _memory_child; "
+            f"torch.set_num_threads({threads or torch.get_num_threads()}); "
+            f"print(json.dumps(_memory_child({spec!r}, {size[0]}, {size[1]}, {detections}, {backend!r})))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=900)
+    if proc.returncode != 0:
+        tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
+        return {"error": tail[0]}
+    return json.loads(proc.stdout.strip().splitlines()[-1])

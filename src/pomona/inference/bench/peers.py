@@ -1,0 +1,223 @@
+"""The peers: torchvision's Mask R-CNN R50-FPN and Ultralytics YOLO segmenters (benchmark-only)."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from pomona.errors import ConfigError
+from pomona.inference.bench.common import (
+    BenchConfig, _bf16_fast, _flops, _has_openvino, _masks_to_numpy, _median_ms, ModelRow, parse_spec, _to_tensor
+)
+
+
+def _peer_mask_rcnn(spec: str, cfg: BenchConfig, frame, localize_ms: float) -> ModelRow:
+    import torchvision
+
+    _, (width, height) = parse_spec(spec, cfg.size)
+    model = torchvision.models.detection.maskrcnn_resnet50_fpn(
+        weights=None, weights_backbone=None, num_classes=2, min_size=min(width, height), max_size=max(width, height),
+        box_score_thresh=0.0, box_detections_per_img=cfg.detections,
+    ).eval()
+    row = ModelRow(spec, "peer", params=sum(p.numel() for p in model.parameters()))
+    image = _to_tensor(frame.rgb)
+    original = [tuple(image.shape[-2:])]
+
+    def network(images, bf16: bool):
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            features = model.backbone(images.tensors)
+            proposals, _ = model.rpn(images, features)
+            detections, _ = model.roi_heads(features, proposals, images.image_sizes)
+        return [{k: (v.float() if v.is_floating_point() else v) for k, v in d.items()} for d in detections]
+
+    paths = {"fp32 eager": (False, False), "bf16+cl/eager (autocast)": (True, True)}
+    if not _bf16_fast():
+        paths.pop("bf16+cl/eager (autocast)")
+    if cfg.fast_only and len(paths) > 1:
+        paths.pop("fp32 eager")
+    results = {}
+    for label, (bf16, channels_last) in paths.items():
+        model.to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
+        with torch.inference_mode():
+            images, _ = model.transform([image])
+        if channels_last:
+            images.tensors = images.tensors.contiguous(memory_format=torch.channels_last)
+        ms, dets = _median_ms(lambda: network(images, bf16), cfg.repeats, cfg.warmup)
+        row.forward_ms[label] = ms
+        results[label] = (images, dets, bf16, channels_last)
+    best = min(results, key=lambda k: row.forward_ms[k])
+    images, dets, bf16, channels_last = results[best]
+    model.to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
+    row.path, row.dtype = best, "bf16" if bf16 else "fp32"
+    model.to(memory_format=torch.contiguous_format)
+    row.gflops = _flops(lambda: model([image])) / 1e9
+    model.to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
+
+    def pre():
+        with torch.inference_mode():
+            out, _ = model.transform([image])
+        if channels_last:
+            out.tensors = out.tensors.contiguous(memory_format=torch.channels_last)
+        return out
+
+    pre_ms, _ = _median_ms(pre, cfg.repeats, cfg.warmup)
+
+    def post():
+        with torch.inference_mode():
+            out = model.transform.postprocess([dict(d) for d in dets], images.image_sizes, original)[0]
+        return _masks_to_numpy(out["masks"])
+
+    post_ms, masks = _median_ms(post, cfg.repeats, cfg.warmup)
+    row.detections = len(masks)
+    row.stages_ms = {"preprocess": pre_ms, "model": row.forward_ms[best], "postprocess": post_ms, "localize": localize_ms}
+    return row
+
+
+def _ultralytics():
+    os.environ.setdefault("YOLO_OFFLINE", "1")
+    os.environ.setdefault("YOLO_VERBOSE", "False")
+    os.environ.setdefault("YOLO_CONFIG_DIR", os.path.join(tempfile.gettempdir(), "pomona-ultralytics"))
+    try:
+        from ultralytics.nn.tasks import SegmentationModel
+        from ultralytics.utils import nms, ops
+    except ImportError:
+        return None
+    return SegmentationModel, nms, ops
+
+
+def _peer_yolo(spec: str, cfg: BenchConfig, frame, localize_ms: float) -> ModelRow:
+    row = ModelRow(spec, "peer")
+    name, (in_w, in_h) = parse_spec(spec, cfg.size)
+    modules = _ultralytics()
+    if modules is None:
+        row.skipped = ("ultralytics is not installed (benchmark-only: pip install --no-deps ultralytics && "
+                       "pip install polars psutil ultralytics-thop requests)")
+        return row
+    SegmentationModel, nms, ops = modules
+    with contextlib.redirect_stdout(open(os.devnull, "w")):
+        model = SegmentationModel(f"{name}.yaml", nc=1, verbose=False).eval()
+    row.params = sum(p.numel() for p in model.parameters())
+    frame_h, frame_w = frame.rgb.shape[:2]
+    scale = min(in_w / frame_w, in_h / frame_h)  # ultralytics' letterbox: fit, then pad to a stride multiple
+    height, width = int(round(frame_h * scale)), int(round(frame_w * scale))
+    pad_h, pad_w = -(-height // 32) * 32, -(-width // 32) * 32
+
+    def pre(channels_last: bool, bf16: bool):
+        x = torch.from_numpy(np.ascontiguousarray(frame.rgb)).permute(2, 0, 1).float().div_(255.0)[None]
+        if (height, width) != (frame_h, frame_w):
+            x = torch.nn.functional.interpolate(x, size=(height, width), mode="bilinear", align_corners=False)
+        if (pad_h, pad_w) != (height, width):
+            x = torch.nn.functional.pad(x, (0, pad_w - width, 0, pad_h - height), value=114 / 255)
+        if channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        return x.to(torch.bfloat16) if bf16 else x
+
+    def network(x, bf16: bool):
+        with torch.inference_mode():
+            out = model(x)
+        pred, protos = out[0]
+        return pred.float(), protos.float()
+
+    paths = {"fp32 eager": (False, False), "bf16+cl/eager": (True, True)}
+    if not _bf16_fast():
+        paths.pop("bf16+cl/eager")
+    if cfg.fast_only and len(paths) > 1:
+        paths.pop("fp32 eager")
+    results = {}
+    for label, (bf16, channels_last) in paths.items():
+        model.to(dtype=torch.bfloat16 if bf16 else torch.float32,
+                 memory_format=torch.channels_last if channels_last else torch.contiguous_format)
+        x = pre(channels_last, bf16)
+        ms, out = _median_ms(lambda: network(x, bf16), cfg.repeats, cfg.warmup)
+        row.forward_ms[label] = ms
+        results[label] = (out, bf16, channels_last)
+    if _has_openvino():  # Ultralytics' own recommendation for Intel CPUs (its `export(format="openvino")`)
+        model.to(dtype=torch.float32, memory_format=torch.contiguous_format)
+        bf16 = _bf16_fast()
+        label = f"{'bf16' if bf16 else 'fp32'}/openvino"
+        run = _openvino_network(_YoloOutputs(model).eval(), pre(False, False), bf16)
+        x = pre(False, False)
+        ms, out = _median_ms(lambda: run(x), cfg.repeats, cfg.warmup)
+        row.forward_ms[label] = ms
+        results[label] = (out, False, False)
+        pre_for = {label: (False, False)}
+    else:
+        pre_for = {}
+    best = min(results, key=lambda k: row.forward_ms[k])
+    (pred, protos), bf16, channels_last = results[best]
+    row.path, row.dtype = best, "bf16" if (bf16 or best.startswith("bf16")) else "fp32"
+    if best in pre_for:  # the exported graph takes fp32 NCHW input
+        bf16, channels_last = pre_for[best]
+    model.to(dtype=torch.float32, memory_format=torch.contiguous_format)
+    row.gflops = _flops(lambda: model(pre(False, False))) / 1e9
+    pre_ms, _ = _median_ms(lambda: pre(channels_last, bf16), cfg.repeats, cfg.warmup)
+
+    def post():
+        det = nms.non_max_suppression(pred, 0.0, 0.7, max_det=cfg.detections, nc=1)[0]
+        if len(det) == 0:
+            return np.zeros((0, height, width), bool)
+        masks = ops.process_mask(protos[0], det[:, 6:], det[:, :4], (pad_h, pad_w), upsample=True)[:, :height, :width]
+        if (height, width) != (frame_h, frame_w):  # back to the frame, as Results.masks are scaled for use
+            masks = torch.nn.functional.interpolate(masks[None].float(), size=(frame_h, frame_w), mode="bilinear",
+                                                    align_corners=False)[0]
+        return (masks > 0.5).cpu().numpy()
+
+    post_ms, masks = _median_ms(post, cfg.repeats, cfg.warmup)
+    row.detections = len(masks)
+    row.stages_ms = {"preprocess": pre_ms, "model": row.forward_ms[best], "postprocess": post_ms, "localize": localize_ms}
+    return row
+
+
+def _openvino_network(module: torch.nn.Module, example: torch.Tensor, bf16: bool) -> Callable[[torch.Tensor], Any]:
+    """``module`` (tensor -> tuple of tensors) exported to ONNX and compiled by OpenVINO for the CPU."""
+    import io
+    import warnings
+
+    import openvino as ov
+
+    buffer = io.BytesIO()
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(module, (example,), buffer, input_names=["images"], opset_version=17, dynamo=False)
+    core = ov.Core()
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "network.onnx")
+        with open(path, "wb") as fh:
+            fh.write(buffer.getvalue())
+        compiled = core.compile_model(core.read_model(path), "CPU", {
+            "INFERENCE_PRECISION_HINT": "bf16" if bf16 else "f32", "INFERENCE_NUM_THREADS": torch.get_num_threads(),
+            "PERFORMANCE_HINT": "LATENCY"})
+    request = compiled.create_infer_request()
+    outputs = list(compiled.outputs)
+
+    def run(x: torch.Tensor):
+        result = request.infer({"images": x.detach().float().contiguous().numpy()})
+        return tuple(torch.from_numpy(result[o]) for o in outputs)
+
+    return run
+
+
+class _YoloOutputs(torch.nn.Module):
+    """A YOLO segmenter's eval outputs as ``(predictions, prototypes)`` for export."""
+
+    def __init__(self, model: torch.nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, x: torch.Tensor):
+        pred, protos = self.model(x)[0]
+        return pred, protos
+
+
+def bench_peer(spec: str, cfg: BenchConfig, frame, localize_ms: float) -> ModelRow:
+    name, _ = parse_spec(spec, cfg.size)
+    if name == "mask_rcnn_r50_fpn":
+        return _peer_mask_rcnn(spec, cfg, frame, localize_ms)
+    if name.startswith("yolo"):
+        return _peer_yolo(spec, cfg, frame, localize_ms)
+    raise ConfigError(f"unknown peer {name!r}; peers: mask_rcnn_r50_fpn, yolov8n-seg, yolov8s-seg, yolo11n-seg, ...")
