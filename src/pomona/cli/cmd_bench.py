@@ -17,14 +17,16 @@ ORDER = 65
 
 
 def register(subparsers) -> None:
-    from pomona.inference.bench import DEFAULT_MODELS, DEFAULT_PEERS
-
     parser = subparsers.add_parser("bench", help="end-to-end CPU latency against Mask R-CNN and YOLO segmenters",
                                    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--models", nargs="*", default=list(DEFAULT_MODELS), metavar="NAME",
-                        help=f"pomona SOLOv2 models (default: {' '.join(DEFAULT_MODELS)})")
-    parser.add_argument("--peers", nargs="*", default=list(DEFAULT_PEERS), metavar="NAME",
-                        help=f"peers (default: {' '.join(DEFAULT_PEERS)}; none: --peers with no names)")
+    # (defaults resolved in run(): importing the benchmark here would load torch for every `pomona` call)
+    parser.add_argument("--models", nargs="*", default=None, metavar="NAME",
+                        help="pomona SOLOv2 models, NAME or NAME@WxH for a network input size (default: the paper "
+                             "model, SOLOv2-R50, the edge model at the frame size and as shipped at 320x240)")
+    parser.add_argument("--peers", nargs="*", default=None, metavar="NAME",
+                        help="peers: mask_rcnn_r50_fpn, yolov8n-seg, yolov8s-seg, ... also @WxH (default: Mask "
+                             "R-CNN, YOLOv8n-seg and YOLOv8s-seg at the frame size, YOLOv8n-seg at 320x240; none: "
+                             "--peers with no names)")
     parser.add_argument("--size", default="640x480", help="frame and network input WIDTHxHEIGHT (default 640x480)")
     parser.add_argument("--repeats", type=int, default=10, help="timed runs per stage (median; default 10)")
     parser.add_argument("--warmup", type=int, default=2, help="untimed runs first (default 2)")
@@ -50,7 +52,7 @@ def _size(text: str, option: str):
 
 
 def run(args: argparse.Namespace) -> int:
-    from pomona.inference.bench import BenchConfig, format_report, run_benchmark
+    from pomona.inference.bench import DEFAULT_MODELS, DEFAULT_PEERS, BenchConfig, format_report, run_benchmark
     from pomona.utils.io import atomic_write_text
 
     for option, value in (("--repeats", args.repeats), ("--detections", args.detections)):
@@ -61,7 +63,8 @@ def run(args: argparse.Namespace) -> int:
     if args.threads is not None and args.threads < 1:
         raise ConfigError(f"must be at least 1, got {args.threads}", "--threads")
     cfg = BenchConfig(
-        models=args.models, peers=args.peers, size=_size(args.size, "--size"), repeats=args.repeats,
+        models=list(DEFAULT_MODELS) if args.models is None else args.models,
+        peers=list(DEFAULT_PEERS) if args.peers is None else args.peers, size=_size(args.size, "--size"), repeats=args.repeats,
         warmup=args.warmup, threads=args.threads, detections=args.detections, fast_only=args.fast_only,
         compile=args.compile, memory_sizes=[_size(s, "--memory") for s in args.memory],
     )
