@@ -335,3 +335,27 @@ def test_conv_activation_fusion_is_exact_for_relu6_and_keeps_tf_padding():
     assert any(isinstance(m, FusedConvAct) and type(m.conv).__name__ == "Conv2dSame" for m in backbone.modules())
     for key in ref:
         assert torch.allclose(out[key], ref[key], rtol=1e-5, atol=1e-5), key
+
+
+@pytest.mark.parametrize("flags,precision,backend", [
+    (["--reference"], "fp32", "eager"),
+    (["--precision", "fp32", "--backend", "onnxruntime"], "fp32", "onnxruntime"),
+    (["--backend", "openvino"], None, "openvino"),
+])
+def test_cli_predict_runs_and_reports_the_path(tmp_path, capsys, flags, precision, backend):
+    from pomona.data.synthetic import write_synthetic
+
+    pytest.importorskip({"onnxruntime": "onnxruntime", "openvino": "openvino"}.get(backend, "torch"))
+    write_synthetic(tmp_path / "scenes", num=1, seed=93, size=(320, 240))
+    data = tmp_path / "scenes" / "annotations.json"
+    out = tmp_path / "out"
+    code = main(["predict", "--model", str(demo_checkpoint_path()), str(data), "--out", str(out), "--no-overlay",
+                 *flags])
+    assert code == 0
+    results = [json.loads(p.read_text()) for p in out.glob("*.json") if p.name != "summary.json"]
+    results = [r for r in results if r.get("schema") == "pomona.picking/1"]
+    assert len(results) == 1 and results[0]["num_apples"] > 0
+    path = results[0]["inference"]
+    assert path["backend"] == backend and path["fast_postprocess"] == (flags != ["--reference"])
+    if precision:
+        assert path["precision"] == precision
