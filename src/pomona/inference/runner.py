@@ -3,8 +3,9 @@
 ``prepare_inference(model, config)`` returns a module with the detection contract
 (``forward(list[Tensor[3, H, W]] in 0..1) -> list[dict]``) that leaves ``model`` untouched:
 
-* SOLOv2 (:class:`SOLOv2Inference`): the network is copied, BatchNorm folded into convs, cast to
-  bf16 and/or channels_last, optionally compiled or run by onnxruntime; pre-processing is the
+* SOLOv2 (:class:`SOLOv2Inference`): the network is copied, BatchNorm and activations fused into
+  convs, rewritten (:mod:`pomona.inference.rewrite`), cast to bf16 and/or channels_last, or
+  compiled, or exported to onnxruntime / OpenVINO; pre-processing is the
   model's own transform and post-processing the same code as the reference, in fp32, with masks
   pasted back only inside their boxes and detections under ``score_floor`` never pasted.
 * other contract models (:class:`GenericInference`, e.g. the R-CNN baselines): fused and
