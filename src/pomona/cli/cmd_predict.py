@@ -79,9 +79,19 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+def _predictor_or_masks(args: argparse.Namespace, config):
+    """(predictor, None) for --model on the inference path the flags ask for, else (None, external masks)."""
+    from pomona.predict import ExternalMasks, load_predictor
+
+    if args.model:
+        return load_predictor(args.model, device=args.device, score_threshold=args.score_threshold,
+                              localize_config=config, inference=inference_config(args)), None
+    return None, ExternalMasks(args.masks)
+
+
 def run(args: argparse.Namespace) -> int:
     from pomona.localize import LocalizeConfig, localize
-    from pomona.predict import ExternalMasks, iter_input_frames, load_predictor, picking_result, write_overlay
+    from pomona.predict import iter_input_frames, picking_result, write_overlay
     from pomona.utils.io import atomic_write_text
 
     config = LocalizeConfig(
@@ -99,14 +109,7 @@ def run(args: argparse.Namespace) -> int:
         return _run_stream(args, config)
     if not args.inputs or not args.out:
         raise ConfigError("give INPUT(s) and --out DIR, or --source SRC and --jsonl FILE")
-    predictor = external = None
-    if args.model:
-        predictor = load_predictor(
-            args.model, device=args.device, score_threshold=args.score_threshold, localize_config=config,
-            inference=inference_config(args),
-        )
-    else:
-        external = ExternalMasks(args.masks)
+    predictor, external = _predictor_or_masks(args, config)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     summary: List[Dict[str, Any]] = []
@@ -149,7 +152,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _run_stream(args: argparse.Namespace, config: Any) -> int:
     """``--source``: frames from a camera, recording, bag or folder -> one JSON line each."""
-    from pomona.predict import ExternalMasks, JsonLinesWriter, load_predictor, stream_predict
+    from pomona.predict import JsonLinesWriter, stream_predict
     from pomona.sources import open_source
 
     if args.inputs or args.out:
@@ -165,14 +168,7 @@ def _run_stream(args: argparse.Namespace, config: Any) -> int:
     }
     if args.depth_unit is not None:
         options["depth_unit"] = args.depth_unit
-    predictor = external = None
-    if args.model:
-        predictor = load_predictor(
-            args.model, device=args.device, score_threshold=args.score_threshold, localize_config=config,
-            inference=inference_config(args),
-        )
-    else:
-        external = ExternalMasks(args.masks)
+    predictor, external = _predictor_or_masks(args, config)
     if args.overlay_dir:
         Path(args.overlay_dir).mkdir(parents=True, exist_ok=True)
     with open_source(args.source, **options) as source, JsonLinesWriter(args.jsonl) as writer:
