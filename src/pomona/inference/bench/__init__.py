@@ -11,7 +11,7 @@ Used by ``pomona bench`` and ``benchmarks/latency.py``. For every model, in one 
 * **equal work**: every model is made to return its top ``detections`` instances (score
   thresholds 0), so post-processing does the same amount of work whatever the weights (the
   benchmark needs no trained weights: models are built from their definitions). SOLOv2 sends
-  ``4 x detections`` grid cells to Matrix NMS, as the trained demo model does per apple; Mask
+  ``4 x detections`` grid cells to Matrix NMS, the upper end of what the trained demo model does per apple; Mask
   R-CNN and YOLO run their own NMS over all their proposals / anchors. Random weights make
   masks far larger than apples (SOLOv2: about a third of the frame, against ~1-2k pixels for a
   trained model's apple), so paste-back time is an upper bound for those rows; the edge model

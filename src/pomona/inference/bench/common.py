@@ -28,8 +28,9 @@ TARGETS = (
 )
 PEAK_FRACTION_TARGET = 0.5
 STAGES = ("preprocess", "model", "postprocess", "localize")
-#: SOLOv2 grid cells that reach Matrix NMS per returned instance. Measured with the trained demo
-#: model on synthetic frames: 80-146 cells score above the 0.1 threshold for 29-58 apples (3-4 each).
+#: SOLOv2 grid cells that reach Matrix NMS per returned instance: the upper end of what the trained
+#: demo model gives on synthetic frames (2.1-3.0 cells above the 0.1 threshold per apple at 640x480,
+#: 2.6-3.7 at its 320x240 input; ``benchmarks/bench_inference_paths.py`` prints the 640x480 counts).
 CANDIDATES_PER_DETECTION = 4
 
 

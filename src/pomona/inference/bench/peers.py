@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import os
 import tempfile
-from typing import Any, Callable
+from typing import Any, Callable, Dict, Tuple
 
 import numpy as np
 import torch
@@ -35,11 +35,7 @@ def _peer_mask_rcnn(spec: str, cfg: BenchConfig, frame, localize_ms: float) -> M
             detections, _ = model.roi_heads(features, proposals, images.image_sizes)
         return [{k: (v.float() if v.is_floating_point() else v) for k, v in d.items()} for d in detections]
 
-    paths = {"fp32 eager": (False, False), "bf16+cl/eager (autocast)": (True, True)}
-    if not _bf16_fast():
-        paths.pop("bf16+cl/eager (autocast)")
-    if cfg.fast_only and len(paths) > 1:
-        paths.pop("fp32 eager")
+    paths = _eager_paths(cfg, "bf16+cl/eager (autocast)")
     results = {}
     for label, (bf16, channels_last) in paths.items():
         model.to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
@@ -76,6 +72,17 @@ def _peer_mask_rcnn(spec: str, cfg: BenchConfig, frame, localize_ms: float) -> M
     row.detections = len(masks)
     row.stages_ms = {"preprocess": pre_ms, "model": row.forward_ms[best], "postprocess": post_ms, "localize": localize_ms}
     return row
+
+
+def _eager_paths(cfg: BenchConfig, bf16_label: str) -> Dict[str, Tuple[bool, bool]]:
+    """The PyTorch set-ups a peer is timed in: ``{label: (bf16, channels_last)}``; bf16 only where
+    the CPU has bf16 units, fp32 eager left out with ``fast_only`` when there is another."""
+    paths = {"fp32 eager": (False, False)}
+    if _bf16_fast():
+        paths[bf16_label] = (True, True)
+    if cfg.fast_only and len(paths) > 1:
+        paths.pop("fp32 eager")
+    return paths
 
 
 def _ultralytics():
@@ -123,11 +130,7 @@ def _peer_yolo(spec: str, cfg: BenchConfig, frame, localize_ms: float) -> ModelR
         pred, protos = out[0]
         return pred.float(), protos.float()
 
-    paths = {"fp32 eager": (False, False), "bf16+cl/eager": (True, True)}
-    if not _bf16_fast():
-        paths.pop("bf16+cl/eager")
-    if cfg.fast_only and len(paths) > 1:
-        paths.pop("fp32 eager")
+    paths = _eager_paths(cfg, "bf16+cl/eager")
     results = {}
     for label, (bf16, channels_last) in paths.items():
         model.to(dtype=torch.bfloat16 if bf16 else torch.float32,
