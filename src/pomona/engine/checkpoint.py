@@ -32,6 +32,7 @@ __all__ = [
     "load_model",
     "model_from_checkpoint",
     "model_identity",
+    "inference_state",
     "export_weights",
     "capture_rng_state",
     "restore_rng_state",
@@ -166,6 +167,17 @@ def load_checkpoint(path: PathLike, map_location: Any = "cpu") -> Dict[str, Any]
     return data
 
 
+def inference_state(data: Mapping[str, Any]) -> Mapping[str, torch.Tensor]:
+    """The weights to predict with: the EMA of the weights when training kept one, else the weights.
+
+    A training checkpoint keeps the raw weights under ``model`` (training resumes from them) and,
+    with ``solver.ema_decay > 0``, their moving average under ``ema``; evaluation, prediction,
+    fine-tuning and export use the average.
+    """
+    ema = data.get("ema")
+    return ema if isinstance(ema, Mapping) and ema else data["model"]
+
+
 def load_state_into(model: nn.Module, state_dict: Mapping[str, torch.Tensor], source: Any) -> None:
     """``model.load_state_dict(strict=True)`` with mismatches reported as :class:`CheckpointError`."""
     module = getattr(model, "module", model)
@@ -210,7 +222,7 @@ def model_from_checkpoint(data: Mapping[str, Any], source: Any = None, device: A
         raise CheckpointError(f"cannot rebuild model {name!r}: {exc}", source) from None
     except TypeError as exc:
         raise CheckpointError(f"cannot rebuild model {name!r} with {kwargs}: {exc}", source) from None
-    load_state_into(model, data["model"], source)
+    load_state_into(model, inference_state(data), source)
     attach_identity(model, name, kwargs)
     model.to(device)
     if eval_mode:
@@ -227,7 +239,7 @@ def export_weights(src: PathLike, dst: PathLike, half: bool = False, **extra: An
         **extra: more entries to store (e.g. ``metrics=...`` for a model card).
     """
     data = load_checkpoint(src)
-    model = {k: (v.half() if half and v.is_floating_point() else v) for k, v in data["model"].items()}
+    model = {k: (v.half() if half and v.is_floating_point() else v) for k, v in inference_state(data).items()}
     payload: Dict[str, Any] = {k: data[k] for k in ("format", "version", "model_name", "model_kwargs", "config",
                                                     "categories", "epoch", "iteration") if k in data}
     payload.update(model=model, exported_from=str(src), half=bool(half), **extra)

@@ -35,6 +35,8 @@ __all__ = [
 ]
 
 DATA_SOURCES = ("folder", "synthetic", "factory")
+OPTIMIZERS = ("sgd", "adamw")  # pomona.engine.solver
+SCHEDULES = ("step", "cosine")
 AMP_MODES = ("none", "bf16", "fp16")
 
 _DATA_SPLIT = {
@@ -84,6 +86,12 @@ DEFAULTS: Dict[str, Any] = {
         "warmup_factor": 0.001,
         "clip_grad_norm": None,
         "amp": "none",
+        "optimizer": "sgd",  # sgd | adamw (momentum is AdamW's beta1)
+        "schedule": "step",  # step (milestones x gamma) | cosine (to min_lr_factor at the end)
+        "min_lr_factor": 0.01,
+        "backbone_lr_factor": 1.0,  # lr of the backbone's parameters = base_lr x this
+        "ema_decay": 0.0,  # > 0: keep an EMA of the weights (evaluation and export use it)
+        "ema_tau": 2000.0,  # EMA warm-up in updates: decay x (1 - exp(-updates / tau))
     },
     "train": {
         "log_every": 20,
@@ -281,6 +289,12 @@ def _validate_values(cfg: Mapping[str, Any], source: Any) -> None:
          "must be a list of epoch numbers")
     need(list(solver["milestones"]) == sorted(solver["milestones"]), "solver.milestones", "must be increasing")
     need(solver["clip_grad_norm"] is None or solver["clip_grad_norm"] > 0, "solver.clip_grad_norm", "must be > 0")
+    need(solver["optimizer"] in OPTIMIZERS, "solver.optimizer", f"must be one of {', '.join(OPTIMIZERS)}")
+    need(solver["schedule"] in SCHEDULES, "solver.schedule", f"must be one of {', '.join(SCHEDULES)}")
+    need(0.0 <= solver["min_lr_factor"] <= 1.0, "solver.min_lr_factor", "must be in [0, 1]")
+    need(solver["backbone_lr_factor"] >= 0.0, "solver.backbone_lr_factor", "must be >= 0")
+    need(0.0 <= solver["ema_decay"] < 1.0, "solver.ema_decay", "must be in [0, 1) (0 = no EMA)")
+    need(solver["ema_tau"] >= 0.0, "solver.ema_tau", "must be >= 0")
     need(0.0 <= aug["hflip_prob"] <= 1.0, "augment.hflip_prob", "must be in [0, 1]")
     rng = aug["scale_range"]
     need(len(rng) == 2 and all(isinstance(v, (int, float)) and v > 0 for v in rng) and rng[0] <= rng[1],

@@ -24,6 +24,8 @@ __all__ = [
     "ShardedBatchSampler",
     "dataset_categories",
     "take_first",
+    "training_box_sizes",
+    "derived_scale_ranges",
 ]
 
 
@@ -229,3 +231,56 @@ def dataset_categories(dataset: Any, num_classes: Optional[int] = None) -> List[
     if cats:
         return [c if isinstance(c, str) else str(c.get("name", c)) if isinstance(c, dict) else str(c) for c in cats]
     return [f"class{i + 1}" for i in range(num_classes or 1)]
+
+
+def _records_of(dataset: Any) -> Optional[List[Mapping[str, Any]]]:
+    """Annotation records (boxes, width, height) without decoding images, where the dataset has them."""
+    records = getattr(dataset, "records", None)
+    if records is not None:
+        return list(records)
+    parts = getattr(dataset, "datasets", None)  # a mixture of datasets
+    if parts is not None:
+        out: List[Mapping[str, Any]] = []
+        for part in parts:
+            sub = _records_of(part)
+            if sub is None:
+                return None
+            out.extend(sub)
+        return out
+    return None
+
+
+def training_box_sizes(dataset: Sequence[Sample], min_size: Any, max_size: float, sample_limit: int = 64) -> np.ndarray:
+    """``sqrt(w * h)`` of the training boxes after the model's resize (``min_size`` may be a tuple of
+    multi-scale choices: their mean is used).
+
+    Annotation records are read without decoding images; a dataset without them (the synthetic
+    generator) is sampled: its first ``sample_limit`` items.
+    """
+    from pomona.ops.levels import resize_scale
+
+    short = float(np.mean(min_size)) if isinstance(min_size, (list, tuple)) else float(min_size)
+    records = _records_of(dataset)
+    if records is None:
+        records = []
+        for i in range(min(len(dataset), sample_limit)):
+            s = dataset[i]
+            records.append({"boxes": s.instances.boxes, "width": s.width, "height": s.height})
+    sizes = []
+    for r in records:
+        b = np.asarray(r["boxes"], np.float64).reshape(-1, 4)
+        if len(b):
+            scale = resize_scale(float(r["height"]), float(r["width"]), short, float(max_size))
+            sizes.append(np.sqrt(np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)) * scale)
+    return np.concatenate(sizes) if sizes else np.zeros(0)
+
+
+def derived_scale_ranges(model: Any, dataset: Sequence[Sample]) -> List[Tuple[float, float]]:
+    """Scale ranges for a SOLOv2 from its training data (:func:`pomona.ops.levels.derive_scale_ranges`)."""
+    from pomona.ops.levels import derive_scale_ranges
+
+    transform = model.transform
+    sizes = training_box_sizes(dataset, transform.min_size, transform.max_size)
+    if len(sizes) == 0:
+        raise EmptyDatasetError("scale_ranges: auto found no boxes in the training data", "model.kwargs.scale_ranges")
+    return derive_scale_ranges(sizes, len(model.scale_ranges))

@@ -14,7 +14,9 @@ process), and a resumed run repeats the uninterrupted one bit for bit on the sam
 from __future__ import annotations
 
 import contextlib
+import copy
 import importlib
+import logging
 import random
 import signal
 import time
@@ -32,8 +34,9 @@ from pomona.engine import checkpoint as ckpt
 from pomona.engine import distributed as D
 from pomona.engine.config import dump_config
 from pomona.engine.data import (AugmentedDataset, ShardedBatchSampler, build_dataset, collate, dataset_categories,
-                                take_first)
+                                derived_scale_ranges, take_first)
 from pomona.engine.logging import MetricLogger
+from pomona.engine.solver import ModelEMA, build_optimizer, build_scheduler, lr_factor
 from pomona.errors import CheckpointError, ConfigError, EmptyDatasetError, ModelError
 from pomona.utils.io import atomic_write_text
 
@@ -41,6 +44,7 @@ __all__ = ["train", "lr_factor", "build_model_from_config", "build_optimizer", "
            "import_config_modules", "LAST_CHECKPOINT"]
 
 LAST_CHECKPOINT = "checkpoint_last.pt"
+logger = logging.getLogger("pomona.engine")
 
 
 def import_config_modules(config: Mapping[str, Any]) -> None:
@@ -52,50 +56,40 @@ def import_config_modules(config: Mapping[str, Any]) -> None:
             raise ConfigError(f"cannot import module {module!r} listed in imports ({exc})", "imports") from None
 
 
-def build_model_from_config(config: Mapping[str, Any]) -> nn.Module:
-    """Build ``model.name`` with ``num_classes`` and ``model.kwargs``; record the identity for checkpoints."""
+def build_model_from_config(config: Mapping[str, Any], train_dataset: Optional[Sequence[Sample]] = None) -> nn.Module:
+    """Build ``model.name`` with ``num_classes`` and ``model.kwargs``; record the identity for checkpoints.
+
+    ``model.kwargs.scale_ranges: auto`` derives a SOLOv2's scale ranges from the box sizes of
+    ``train_dataset`` at the model's input size (:func:`pomona.engine.data.derived_scale_ranges`); the
+    identity stored in checkpoints holds the derived numbers, so the model rebuilds without the data.
+    """
     from pomona.models import build_model
 
     spec = config["model"]
     if not spec.get("name"):
         raise ConfigError("model.name is not set", "model.name")
     kwargs = {"num_classes": int(spec["num_classes"]), **dict(spec.get("kwargs") or {})}
+    auto_ranges = kwargs.get("scale_ranges") == "auto"
+    if auto_ranges:
+        if train_dataset is None:
+            raise ConfigError("scale_ranges: auto needs the training data to derive them from",
+                              "model.kwargs.scale_ranges")
+        kwargs.pop("scale_ranges")
     try:
         model = build_model(spec["name"], **kwargs)
     except TypeError as exc:
         raise ConfigError(f"bad arguments for model {spec['name']!r}: {exc}", "model.kwargs") from None
+    if auto_ranges:
+        if not hasattr(model, "scale_ranges"):
+            raise ConfigError(f"model {spec['name']!r} has no scale ranges to derive", "model.kwargs.scale_ranges")
+        model.scale_ranges = derived_scale_ranges(model, train_dataset)
+        kwargs["scale_ranges"] = [list(r) for r in model.scale_ranges]
+        logger.info("scale ranges derived from the training boxes: %s", kwargs["scale_ranges"])
     ckpt.attach_identity(model, spec["name"], kwargs)
     if spec.get("weights"):
         state = ckpt.load_checkpoint(spec["weights"])
-        ckpt.load_state_into(model, state["model"], spec["weights"])
+        ckpt.load_state_into(model, ckpt.inference_state(state), spec["weights"])
     return model
-
-
-def build_optimizer(model: nn.Module, solver: Mapping[str, Any]) -> torch.optim.Optimizer:
-    params = [p for p in model.parameters() if p.requires_grad]
-    return torch.optim.SGD(params, lr=solver["base_lr"], momentum=solver["momentum"],
-                           weight_decay=solver["weight_decay"])
-
-
-def lr_factor(iteration: int, iters_per_epoch: int, solver: Mapping[str, Any]) -> float:
-    """Multiplier of ``base_lr`` at a (0-based) iteration: linear warmup x step decay at epoch milestones.
-
-    Warmup rises linearly from ``warmup_factor`` at iteration 0 to 1 at ``warmup_iters``; the lr is
-    multiplied by ``gamma`` once for every milestone epoch already reached.
-    """
-    epoch = iteration // max(1, iters_per_epoch)
-    decay = solver["gamma"] ** sum(1 for m in solver["milestones"] if epoch >= m)
-    warmup_iters = solver["warmup_iters"]
-    if iteration >= warmup_iters or warmup_iters == 0:
-        return decay
-    alpha = iteration / warmup_iters
-    return decay * (solver["warmup_factor"] * (1 - alpha) + alpha)
-
-
-def build_scheduler(optimizer: torch.optim.Optimizer, iters_per_epoch: int, solver: Mapping[str, Any]):
-    """A per-iteration ``LambdaLR`` following :func:`lr_factor`."""
-    solver = dict(solver)
-    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda it: lr_factor(it, iters_per_epoch, solver))
 
 
 def _seed_everything(seed: int) -> None:
@@ -148,7 +142,7 @@ class _Trainer:
         _autocast(self.solver["amp"], self.device)  # reject an AMP mode the device lacks before building
         seed = int(config["seed"])
         _seed_everything(seed)  # identical initial weights on every process
-        self.model = build_model_from_config(config).to(self.device)
+        self.model = build_model_from_config(config, train_dataset).to(self.device)
         self.identity = ckpt.model_identity(self.model)
         self.sampler = ShardedBatchSampler(len(train_dataset), self.solver["batch_size"], info.rank,
                                            info.world_size, seed=seed, shuffle=True)
@@ -161,6 +155,8 @@ class _Trainer:
         self.optimizer = build_optimizer(self.model, self.solver)
         self.scheduler = build_scheduler(self.optimizer, self.iters_per_epoch, self.solver)
         self.scaler = torch.amp.GradScaler("cuda") if self.solver["amp"] == "fp16" else None
+        self.ema = ModelEMA(self.model, self.solver["ema_decay"], self.solver["ema_tau"]) \
+            if self.solver["ema_decay"] > 0 else None
         self.epoch, self.epoch_iter, self.iteration = 0, 0, 0
         torch.manual_seed(seed + info.rank)  # per-process stream for model randomness (sampling, dropout)
         if resume:
@@ -187,6 +183,11 @@ class _Trainer:
         self.scheduler.load_state_dict(data["scheduler"])
         if self.scaler is not None and data.get("scaler"):
             self.scaler.load_state_dict(data["scaler"])
+        if self.ema is not None:
+            if "ema" not in data:
+                raise CheckpointError("the config keeps a weight EMA (solver.ema_decay > 0) but the checkpoint has "
+                                      "none to resume", path)
+            self.ema.load_state_dict(data["ema"], data["ema_updates"])
         if data.get("iters_per_epoch") != self.iters_per_epoch:
             raise CheckpointError(f"the checkpoint has {data.get('iters_per_epoch')} iterations per epoch, this run "
                                   f"{self.iters_per_epoch} (dataset or batch size changed)", path)
@@ -205,6 +206,7 @@ class _Trainer:
             self.out_dir / name, self.model, self.optimizer, self.scheduler,
             model_name=self.identity[0], model_kwargs=self.identity[1],
             scaler=self.scaler.state_dict() if self.scaler is not None else None,
+            **({"ema": self.ema.state_dict(), "ema_updates": self.ema.updates} if self.ema is not None else {}),
             epoch=self.epoch, epoch_iter=self.epoch_iter, iteration=self.iteration,
             iters_per_epoch=self.iters_per_epoch, world_size=self.info.world_size,
             rng=rng, config=self.config, categories=self.categories,
@@ -238,6 +240,8 @@ class _Trainer:
         else:
             self.optimizer.step()
         self.scheduler.step()
+        if self.ema is not None:
+            self.ema.update(self.model)
         out = {k: float(v.detach()) for k, v in losses.items()}
         out["loss"] = float(total.detach())
         out["lr"] = lr
@@ -385,7 +389,11 @@ def _final_evaluation(config: Dict[str, Any], trainer: _Trainer, val_dataset, ou
     from pomona.engine.evaluate import evaluate
 
     ev = config["eval"]
-    metrics = evaluate(trainer.model, val, device=trainer.device, categories=trainer.categories,
+    model = trainer.model
+    if trainer.ema is not None:  # evaluate what prediction will use: the averaged weights
+        model = copy.deepcopy(trainer.model)
+        model.load_state_dict(trainer.ema.state_dict())
+    metrics = evaluate(model, val, device=trainer.device, categories=trainer.categories,
                        iou_threshold=ev["iou_threshold"], score_threshold=ev["score_threshold"],
                        mask_threshold=ev["mask_threshold"], batch_size=ev["batch_size"], out_dir=out / "eval",
                        max_overlays=ev["max_overlays"], flops=ev["flops"], fps_warmup=ev["fps_warmup"])

@@ -12,7 +12,11 @@ from torch import Tensor
 
 from pomona.errors import ModelError
 from pomona.models.attention import ConvGNReLU, conv_block
+from pomona.models.solov2.losses import PRIOR_TERMS
 from pomona.models.solov2.neck import coordinate_channels
+
+#: Initial (1, dx, dy, dx^2, dy^2, dx dy) weights of the position prior.
+PRIOR_INIT = (2.0, 0.0, 0.0, -1.0, -1.0, 0.0)
 
 __all__ = ["SOLOv2Head", "resize_level_features"]
 
@@ -51,6 +55,10 @@ class SOLOv2Head(nn.Module):
         attention: the paper's Att-Block (regular conv + strip attention) in the kernel tower.
         attention_kernel_size: K of the strip attention (default: whole column/row at max(S)).
         prior_prob: initial foreground probability of the category output.
+        position_prior: predict 6 more kernel entries per cell, the weights of a quadratic in the
+            offset from the cell centre that is added to the mask logits
+            (:func:`~pomona.models.solov2.losses.dynamic_masks`); they start as a disc of radius
+            ``sqrt(2)`` cells, so masks are local from the first iteration.
 
     ``forward(level feats) -> (cate_logits: list [B, C, S, S], kernels: list [B, E, S, S])``.
     """
@@ -69,6 +77,7 @@ class SOLOv2Head(nn.Module):
         attention_mid_channels: int = 1,
         num_groups: int = 32,
         prior_prob: float = 0.01,
+        position_prior: bool = False,
     ):
         super().__init__()
         if num_classes < 1:
@@ -86,7 +95,9 @@ class SOLOv2Head(nn.Module):
             cate_tower.append(ConvGNReLU(cin, feat_channels, 3, num_groups))
         self.kernel_tower = nn.Sequential(*kernel_tower)
         self.cate_tower = nn.Sequential(*cate_tower)
-        self.kernel_out = nn.Conv2d(feat_channels, kernel_channels, 3, padding=1)
+        self.position_prior = bool(position_prior)
+        self.kernel_out = nn.Conv2d(feat_channels, kernel_channels + (PRIOR_TERMS if position_prior else 0), 3,
+                                    padding=1)
         self.cate_out = nn.Conv2d(feat_channels, num_classes, 3, padding=1)
         self._init_weights(prior_prob)
 
@@ -97,6 +108,9 @@ class SOLOv2Head(nn.Module):
                 if module.bias is not None:
                     nn.init.zeros_(module.bias)
         nn.init.constant_(self.cate_out.bias, -math.log((1 - prior_prob) / prior_prob))
+        if self.position_prior:  # logit 2 - dx^2 - dy^2: on within sqrt(2) cells of the centre
+            with torch.no_grad():
+                self.kernel_out.bias[-PRIOR_TERMS:] = torch.tensor(PRIOR_INIT)
 
     def forward(self, feats: Sequence[Tensor]) -> Tuple[List[Tensor], List[Tensor]]:
         if len(feats) != len(self.num_grids):

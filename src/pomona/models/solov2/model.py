@@ -140,6 +140,7 @@ def build_solov2(
     kernel_attention_kernel: Optional[int] = None,
     attention_mid_channels: int = 1,
     num_groups: int = 32,
+    position_prior: bool = False,
     min_size=800,
     max_size: int = 1333,
     image_mean: Optional[Sequence[float]] = None,
@@ -155,6 +156,8 @@ def build_solov2(
         min_size, max_size: resize (shorter side, cap on the longer side), int or tuple of ints
             for multi-scale training.
         image_mean, image_std: override the backbone's normalisation.
+        position_prior: add the quadratic position prior to every dynamic mask (see
+            :class:`~pomona.models.solov2.head.SOLOv2Head`); not part of SOLOv2 or the paper.
         **kwargs: :class:`SOLOv2` options (scale_ranges, pos_scale, test_cfg, loss weights).
     """
     if attention not in ATTENTION_PLACES:
@@ -173,7 +176,7 @@ def build_solov2(
         fpn_channels, num_classes, mask_branch.out_channels, num_grids, feat_channels=head_channels,
         num_convs=head_convs, attention=attention in ("kernel", "both"),
         attention_kernel_size=kernel_attention_kernel, attention_mid_channels=attention_mid_channels,
-        num_groups=num_groups,
+        num_groups=num_groups, position_prior=position_prior,
     )
     for module in mask_branch.modules():
         if isinstance(module, nn.Conv2d):

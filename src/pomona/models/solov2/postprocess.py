@@ -14,7 +14,7 @@ import torch.nn.functional as F
 from torch import Tensor
 from torchvision.ops import masks_to_boxes
 
-from pomona.models.solov2.losses import dynamic_masks
+from pomona.models.solov2.losses import cell_centres, dynamic_masks
 from pomona.ops.matrix_nms import matrix_nms
 
 __all__ = ["PostprocessConfig", "point_nms", "predict_image", "predict_batch", "paste_masks", "paste_masks_in_boxes",
@@ -80,7 +80,7 @@ def predict_image(
 
     Args:
         cate_scores: per level float[C, S, S] sigmoid scores after :func:`point_nms`.
-        kernels: per level float[E, S, S].
+        kernels: per level float[E, S, S] (float[E + 6, S, S] with the position prior).
         mask_feats: float[E, h, w] at 1/4 of ``input_size``.
         strides: the strides the heads see, per level (a mask must cover more pixels than this).
         input_size: (H, W) of the padded network input; image_size: (H, W) of the resized image in
@@ -103,6 +103,7 @@ def predict_image(
     cell_strides = torch.cat(
         [torch.full((lvl.shape[-2] * lvl.shape[-1],), float(s), device=scores.device) for lvl, s in zip(kernels, strides)]
     )
+    prior = flat_kernels.shape[1] != mask_feats.shape[0]  # kernels carry the position prior's terms
     cells, classes = (scores > cfg.score_thr).nonzero(as_tuple=True)
     if len(cells) == 0:
         return empty_result(original_size, mask_feats.device)
@@ -112,7 +113,8 @@ def predict_image(
         top = cell_scores.topk(cfg.nms_pre).indices
         cells, classes, cell_scores = cells[top], classes[top], cell_scores[top]
 
-    mask_probs = dynamic_masks(flat_kernels[cells], mask_feats).sigmoid_()
+    centres = torch.cat([cell_centres(lvl.shape[-1], scores.device) for lvl in kernels])[cells] if prior else None
+    mask_probs = dynamic_masks(flat_kernels[cells], mask_feats, centres).sigmoid_()
     binary = mask_probs > cfg.mask_thr
     area = binary.flatten(1).sum(1).float()
     keep = area > cell_strides[cells]
