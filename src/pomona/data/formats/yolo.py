@@ -40,7 +40,7 @@ from pomona.data.formats._common import (
 from pomona.data.sample import AnnotatedDataset
 from pomona.errors import AnnotationError, ConfigError, DataError, EmptyDatasetError
 
-__all__ = ["read_yolo", "read_yolo_yaml"]
+__all__ = ["read_yolo", "read_yolo_yaml", "write_yolo", "write_yolo_yaml", "mask_polygon"]
 
 
 def read_yolo(
@@ -218,3 +218,91 @@ def _parse_line(tokens: List[str], n: int, width: int, height: int, label_path: 
     raise AnnotationError(
         f"line {n}: expected 'cls cx cy w h' or 'cls x1 y1 x2 y2 x3 y3 ...', got {len(tokens)} values", label_path
     )
+
+
+def mask_polygon(mask: np.ndarray) -> Optional[np.ndarray]:
+    """The outline of a mask's largest connected part as ``float64[K, 2]`` (x, y) pixel corners, or
+    None for an empty mask. Ultralytics stores one polygon per instance; a mask in several parts
+    keeps its largest part (what Ultralytics' own converters do)."""
+    import cv2
+
+    contours, _ = cv2.findContours(np.ascontiguousarray(mask, np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        return None
+    largest = max(contours, key=cv2.contourArea).reshape(-1, 2).astype(np.float64)
+    if len(largest) < 3:  # a line or a point: its box corners
+        x0, y0 = largest.min(0)
+        x1, y1 = largest.max(0) + 1
+        return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], np.float64)
+    return largest + 0.5  # pixel centres of the boundary pixels
+
+
+def write_yolo(samples: Sequence[Any], root: Union[str, "os.PathLike[str]"], split: str, *,
+               segments: bool = True, link_images: bool = True) -> Dict[str, int]:
+    """Write samples in the Ultralytics layout ``root/images/<split>/`` + ``root/labels/<split>/``.
+
+    Each instance becomes ``cls x1 y1 x2 y2 ...`` (its mask's outline, :func:`mask_polygon`) when
+    ``segments`` and it has a mask, else ``cls cx cy w h``; coordinates normalised to 0..1. Images
+    are linked (or copied with ``link_images=False``) under a name made unique by the image id.
+    Label files are written atomically. Returns counts of images, instances and polygons.
+    """
+    import shutil
+
+    from pomona.utils.io import atomic_write_text
+
+    root = Path(root)
+    images_dir, labels_dir = root / "images" / split, root / "labels" / split
+    images_dir.mkdir(parents=True, exist_ok=True)
+    labels_dir.mkdir(parents=True, exist_ok=True)
+    counts = {"images": 0, "instances": 0, "polygons": 0}
+    records = getattr(samples, "records", None)
+    for index in range(len(samples)):
+        sample = samples[index]
+        src = Path(records[index]["image_path"]) if records is not None else None
+        stem = f"{int(sample.image_id):06d}_{Path(sample.file_name or f'image{index}').stem}"
+        lines = []
+        height, width = sample.height, sample.width
+        inst = sample.instances
+        for i in range(len(inst)):
+            cls = int(inst.labels[i])
+            polygon = mask_polygon(inst.masks[i]) if segments and inst.masks is not None else None
+            if polygon is not None:
+                xy = np.clip(polygon / [width, height], 0.0, 1.0).reshape(-1)
+                lines.append(" ".join([str(cls)] + [f"{v:.6f}" for v in xy]))
+                counts["polygons"] += 1
+            else:
+                x0, y0, x1, y1 = (float(v) for v in inst.boxes[i])
+                lines.append(f"{cls} {(x0 + x1) / 2 / width:.6f} {(y0 + y1) / 2 / height:.6f} "
+                             f"{(x1 - x0) / width:.6f} {(y1 - y0) / height:.6f}")
+            counts["instances"] += 1
+        if src is not None and src.is_file():
+            dst = images_dir / f"{stem}{src.suffix.lower()}"
+            if not dst.exists():
+                if link_images:
+                    os.symlink(src.resolve(), dst)
+                else:
+                    shutil.copyfile(src, dst)
+        else:  # a sample without a file (synthetic): write its pixels
+            import cv2
+
+            dst = images_dir / f"{stem}.png"
+            ok, buf = cv2.imencode(".png", np.ascontiguousarray(sample.image[:, :, ::-1]))
+            if not ok:
+                raise DataError("cannot encode the image as PNG", dst)
+            from pomona.utils.io import atomic_write_bytes
+
+            atomic_write_bytes(dst, buf.tobytes())
+        atomic_write_text(labels_dir / f"{dst.stem}.txt", "\n".join(lines) + ("\n" if lines else ""))
+        counts["images"] += 1
+    return counts
+
+
+def write_yolo_yaml(root: Union[str, "os.PathLike[str]"], categories: Sequence[str], splits: Sequence[str]) -> Path:
+    """``root/data.yaml`` naming the splits written by :func:`write_yolo` and the class names."""
+    from pomona.utils.io import atomic_write_text
+
+    root = Path(root)
+    data = {"path": str(root.resolve()), **{s: f"images/{s}" for s in splits},
+            "names": {i: str(n) for i, n in enumerate(categories)}}
+    atomic_write_text(root / "data.yaml", yaml.safe_dump(data, sort_keys=False))
+    return root / "data.yaml"
