@@ -131,10 +131,14 @@ def _aggregate(frames: Sequence[Dict[str, Any]]) -> Dict[str, Any]:
 
 
 def _report(summary: Dict[str, Any], settings: Dict[str, Any]) -> str:
+    from pomona.engine.input_size import describe_input_size
+
     lines = ["# pomona demo report", "",
              f"Model: `{settings['model']}` — localization: `{settings['method']}` — "
              f"{summary['frames']} synthetic scenes (seed {settings['seed']}, camera {settings['camera']}, "
-             f"{settings['size'][0]}x{settings['size'][1]}).", "",
+             f"{settings['size'][0]}x{settings['size'][1]})"
+             + (f"; the model resizes to: {describe_input_size(settings['input_size'])}"
+                if settings.get("input_size") else "") + ".", "",
              "| quantity | value |", "|---|---|",
              f"| apples in the truth (visible, incl. next row) | {summary['truth_apples']} |",
              f"| apples predicted | {summary['predicted_apples']} |",
@@ -171,6 +175,7 @@ def run_demo(
     method: str = "robust",
     score_threshold: Optional[float] = None,
     progress: bool = False,
+    input_size: Optional[Tuple[int, int]] = None,
 ) -> Dict[str, Any]:
     """Run the whole pipeline on ``num`` synthetic scenes and write results under ``out_dir``.
 
@@ -180,6 +185,7 @@ def run_demo(
         method: ``"paper"`` (single centre pixel) or ``"robust"`` localization.
         score_threshold: detections below it are dropped (default: the checkpoint's stored
             ``score_threshold``, chosen on validation data, else 0.5).
+        input_size: ``(min_size, max_size)`` to run the model at (default: the size it was trained at).
 
     Returns:
         The summary dict that is also written to ``summary.json``.
@@ -195,7 +201,8 @@ def run_demo(
         model_name = "masks:ground-truth"
     else:
         ckpt = Path(checkpoint) if checkpoint is not None else demo_checkpoint_path()
-        predictor = load_predictor(ckpt, localize_config=config, score_threshold=score_threshold)
+        predictor = load_predictor(ckpt, localize_config=config, score_threshold=score_threshold,
+                                   input_size=input_size, input_size_source="--input-size" if input_size else None)
         score_threshold = predictor.score_threshold
         model_name = predictor.model_name
     frames: List[Dict[str, Any]] = []
@@ -223,7 +230,8 @@ def run_demo(
         frames.append(record)
     summary = _aggregate(frames)
     settings = {"model": model_name, "method": method, "seed": seed, "camera": camera, "size": list(size),
-                "num": int(num), "score_threshold": score_threshold}
+                "num": int(num), "score_threshold": score_threshold,
+                "input_size": predictor.input_size if predictor is not None else None}
     summary["settings"] = settings
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     atomic_write_text(out / "report.md", _report(summary, settings))

@@ -60,20 +60,28 @@ SCHEMA = "pomona.picking/1"
 PathLike = Union[str, "os.PathLike[str]"]
 
 
-def load_predictor(checkpoint: PathLike, device: str = "cpu", **kwargs: Any) -> "Predictor":
+def load_predictor(checkpoint: PathLike, device: str = "cpu", input_size: Optional[Tuple[int, int]] = None,
+                   **kwargs: Any) -> "Predictor":
     """A :class:`Predictor` for a checkpoint written by ``pomona train`` (the one place models load).
 
     ``score_threshold=None`` (or absent) takes the threshold stored with the weights (chosen on
     validation data, e.g. by ``scripts/make_demo_model.py``), else 0.5. ``inference`` (an
     :class:`~pomona.inference.InferenceConfig`; default: the fast CPU path) says how the model
-    runs; pass :data:`pomona.inference.REFERENCE` for plain fp32 eager.
+    runs; pass :data:`pomona.inference.REFERENCE` for plain fp32 eager. ``input_size``
+    ``(min_size, max_size)`` runs the model at another input size than the one it was trained at
+    (see :mod:`pomona.engine.input_size`); ``predictor.input_size`` says which size it runs at.
     """
     from pomona.engine.checkpoint import load_checkpoint, model_from_checkpoint
+    from pomona.engine.input_size import set_input_size
 
     data = load_checkpoint(checkpoint)
     if kwargs.get("score_threshold") is None:
         kwargs["score_threshold"] = float(data.get("score_threshold", 0.5))
     model = model_from_checkpoint(data, checkpoint, device=device, eval_mode=True)
+    if input_size is not None:
+        set_input_size(model, *input_size)
+    if kwargs.get("input_size_source") is None:
+        kwargs["input_size_source"] = "input_size" if input_size is not None else "the checkpoint"
     kwargs.setdefault("model_name", getattr(model, "pomona_name", None) or type(model).__name__)
     if "inference" not in kwargs:
         from pomona.inference import InferenceConfig
@@ -93,6 +101,7 @@ class Predictor:
         mask_threshold: soft masks are binarised at it.
         localize_config: :class:`LocalizeConfig` (default: robust).
         model_name: written into the JSON.
+        input_size_source: where the model's input size came from, for :attr:`input_size`.
         inference: an :class:`~pomona.inference.InferenceConfig`: run the model on that path
             (:func:`~pomona.inference.prepare_inference`, with ``score_floor`` = ``score_threshold``
             so discarded detections are never pasted back); None: call ``model`` as given.
@@ -110,7 +119,10 @@ class Predictor:
         localize_config: Optional[LocalizeConfig] = None,
         model_name: Optional[str] = None,
         inference: Optional[Any] = None,
+        input_size_source: Optional[str] = None,
     ):
+        from pomona.engine.input_size import input_size_of
+
         self.device = device
         self.score_threshold = float(score_threshold)
         self.inference: Optional[Dict[str, Any]] = None
@@ -121,6 +133,8 @@ class Predictor:
             model = prepare_inference(model, dataclasses.replace(inference, score_floor=self.score_threshold), device)
             self.inference = model.describe()
         self.model = model
+        size = input_size_of(model)  # of the model that runs (a prepared copy has its own transform)
+        self.input_size: Optional[Dict[str, Any]] = None if size is None else {**size, "source": input_size_source}
         self.mask_threshold = float(mask_threshold)
         self.localize_config = localize_config or LocalizeConfig()
         self.model_name = model_name or getattr(model, "pomona_name", None) or type(model).__name__

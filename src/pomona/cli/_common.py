@@ -1,4 +1,4 @@
-"""Helpers shared by the verbs: JSON output, number formatting."""
+"""Helpers shared by the verbs: JSON output, number formatting, the inference and input-size flags."""
 
 from __future__ import annotations
 
@@ -32,6 +32,15 @@ def emit(args: argparse.Namespace, data: Any, text: Optional[Callable[[Any], str
         sys.stdout.write(to_json(data) + "\n")
     else:
         sys.stdout.write(text(data).rstrip("\n") + "\n")
+
+
+INPUT_SIZE_HELP = ("N: shorter side N, longer side at most N (square N tiles, a 640x480 frame at 640); "
+                   "WxH: shorter side min(W,H), longer side at most max(W,H)")
+
+
+def add_input_size_flag(parser: argparse.ArgumentParser, what: str) -> None:
+    """``--input-size N|WxH`` (parsed by :func:`pomona.engine.input_size.parse_input_size`)."""
+    parser.add_argument("--input-size", metavar="N|WxH", default=None, help=f"{what}. {INPUT_SIZE_HELP}")
 
 
 def add_inference_flags(parser: argparse.ArgumentParser, default: str = "fast") -> None:

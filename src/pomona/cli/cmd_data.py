@@ -1,12 +1,21 @@
-"""`pomona data info|convert`: see what a dataset holds; convert any supported format to COCO."""
+"""`pomona data info|convert`: see what a dataset holds; convert any supported format to COCO.
+
+``pomona data info PATH --input-size 320 [--model NAME|CKPT]`` also reports the box sizes at that
+network input size and which SOLOv2 level (scale range, grid S) each object trains, for the
+standard ranges and for those ``scale_ranges: auto`` would derive.
+"""
 
 from __future__ import annotations
 
 import argparse
 import functools
 from pathlib import Path
+from typing import Any, Dict
 
-from pomona.cli._common import add_json_flag, emit
+import numpy as np
+
+from pomona.cli._common import add_input_size_flag, add_json_flag, emit
+from pomona.errors import ConfigError
 
 ORDER = 20
 
@@ -25,6 +34,11 @@ def register(subparsers) -> None:
     info.add_argument("path", help="annotation file or dataset folder")
     _add_reader_options(info)
     info.add_argument("--plot", metavar="OUT.png", help="also write histograms to this PNG")
+    add_input_size_flag(info, "also report box sizes and SOLOv2 levels at this network input size "
+                              "(default with --model: the model's)")
+    info.add_argument("--model", metavar="NAME|CKPT",
+                      help="a SOLOv2 model name or checkpoint whose grids, scale ranges (and input size) to use "
+                           "(default: the standard grids 40, 36, 24, 16, 12)")
     add_json_flag(info)
     info.set_defaults(func=run_info)
 
@@ -60,13 +74,69 @@ def _load(args: argparse.Namespace, path: str):
 def run_info(args: argparse.Namespace) -> int:
     from pomona.data.info import dataset_info, format_info, plot_info
 
+    if args.input_size is not None:
+        from pomona.engine.input_size import parse_input_size
+
+        parse_input_size(args.input_size)  # a bad size fails before the dataset is read
     dataset = _load(args, args.path)
     info = dataset_info(dataset)
+    level_sizes = _add_levels(args, dataset, info) if args.input_size is not None or args.model else None
     if args.plot:
-        plot_info(dataset, args.plot, info)
+        plot_info(dataset, args.plot, info, level_sizes)
         info["plot"] = args.plot
     emit(args, info, lambda d: format_info(d) + (f"\nplot         {d['plot']}" if d.get("plot") else ""))
     return 0
+
+
+def _is_checkpoint(spec: str) -> bool:
+    return Path(spec).suffix.lower() in (".pt", ".pth", ".ckpt")
+
+
+def _solov2(spec: str):
+    """(grids, scale ranges, model) of a SOLOv2 model name or checkpoint."""
+    from pomona.engine.checkpoint import load_model
+    from pomona.models import build_model
+
+    model = load_model(spec) if _is_checkpoint(spec) else build_model(spec)
+    head = getattr(getattr(model, "network", None), "head", None)
+    if head is None or not hasattr(head, "num_grids") or not hasattr(model, "scale_ranges"):
+        raise ConfigError(f"{spec!r} is not a SOLOv2 model (it has no grids and scale ranges)", "--model")
+    return [int(g) for g in head.num_grids], [tuple(float(v) for v in r) for r in model.scale_ranges], model
+
+
+def _add_levels(args: argparse.Namespace, dataset, info: Dict[str, Any]) -> np.ndarray:
+    """Add ``input_size``, ``resize_scale``, ``model`` and ``levels`` to ``info``; return the box sizes
+    at the input size."""
+    from pomona.data.info import SOLOV2_SCALE_RANGES, level_info
+    from pomona.engine.data import training_box_sizes
+    from pomona.engine.input_size import input_size_of, parse_input_size
+    from pomona.models.solov2.model import DEFAULT_GRIDS
+    from pomona.ops.levels import resize_scale
+
+    grids, model_ranges, size = list(DEFAULT_GRIDS), None, None
+    if args.model:
+        grids, ranges, model = _solov2(args.model)
+        if ranges != [tuple(map(float, r)) for r in SOLOV2_SCALE_RANGES]:
+            model_ranges = ranges
+        size = input_size_of(model)
+        if size is not None:
+            size["source"] = "the checkpoint" if _is_checkpoint(args.model) else "the model's defaults"
+    if args.input_size is not None:
+        min_size, max_size = parse_input_size(args.input_size)
+        size = {"min_size": min_size, "max_size": max_size, "source": "--input-size"}
+    if size is None:
+        raise ConfigError(f"model {args.model!r} has no resize transform; give --input-size", "--model")
+    # the resize the engine's `scale_ranges: auto` measures at (multi-scale: the mean shorter side)
+    min_sizes = size.get("train_min_sizes") or size["min_size"]
+    sizes = training_box_sizes(dataset, min_sizes, size["max_size"])
+    short = float(np.mean(min_sizes))
+    scales = [resize_scale(float(r["height"]), float(r["width"]), short, float(size["max_size"]))
+              for r in dataset.records]
+    info["input_size"] = size
+    info["resize_scale"] = {"min": float(min(scales)), "max": float(max(scales))}
+    info["model"] = args.model
+    info["levels"] = level_info(sizes, grids, model_ranges)
+    return sizes
 
 
 def run_convert(args: argparse.Namespace) -> int:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from pomona.cli._common import add_json_flag, emit
+from pomona.cli._common import add_input_size_flag, add_json_flag, emit
 from pomona.errors import ConfigError
 
 ORDER = 0
@@ -26,6 +26,7 @@ def register(subparsers) -> None:
     p.add_argument("--masks", choices=["gt"], default=None, help="'gt': localize the ground-truth masks, no model")
     p.add_argument("--method", choices=["paper", "robust"], default="robust", help="localization method")
     p.add_argument("--score-threshold", type=float, default=None, help="drop detections below this score")
+    add_input_size_flag(p, "run the model at this network input size (default: the size it was trained at)")
     add_json_flag(p)
     p.set_defaults(func=run)
 
@@ -33,13 +34,17 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from pomona.data.synthetic import parse_size
     from pomona.demo import _report, run_demo
+    from pomona.engine.input_size import parse_input_size
 
     if args.num < 1:
         raise ConfigError(f"--num must be >= 1, got {args.num}")
+    if args.input_size is not None and args.masks == "gt":
+        raise ConfigError("--input-size is the input size of the model; --masks gt runs none", "--input-size")
+    input_size = None if args.input_size is None else parse_input_size(args.input_size)
     summary = run_demo(
         args.out, num=args.num, seed=args.seed, camera=args.camera, size=parse_size(args.size), checkpoint=args.model,
         use_truth_masks=args.masks == "gt", method=args.method, score_threshold=args.score_threshold,
-        progress=not args.json,
+        progress=not args.json, input_size=input_size,
     )
     emit(args, summary, lambda s: _report(s, s["settings"]) + f"\nwritten to {args.out}/")
     return 0

@@ -1,4 +1,4 @@
-"""`pomona model list` / `pomona model info NAME`: what a model is and what it costs.
+"""`pomona model list` / `pomona model info NAME|CKPT [--input-size N|WxH]`: what a model is and what it costs.
 
 FLOPs are counted with ``torch.utils.flop_counter.FlopCounterMode`` for every model alike. It
 counts convolutions and matrix products as 2 x multiply-adds (FLOPs, not MACs) and ignores
@@ -11,18 +11,20 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
-from typing import Dict, List, Tuple
+from pathlib import Path
+from typing import Dict, List, Optional, Tuple
 
 import torch
 import torch.nn as nn
 from torch.utils.flop_counter import FlopCounterMode
 
-from pomona.cli._common import add_json_flag, emit
+from pomona.cli._common import add_input_size_flag, add_json_flag, emit
 from pomona.errors import ConfigError
 
 ORDER = 60
 
-__all__ = ["register", "run", "parse_size", "count_params", "count_flops", "measure_latency", "model_info"]
+__all__ = ["register", "run", "parse_size", "count_params", "count_flops", "measure_latency", "model_info",
+           "resized_size"]
 
 
 def parse_size(text: str) -> Tuple[int, int]:
@@ -54,34 +56,47 @@ def _padded(size: Tuple[int, int], divisor: int) -> Tuple[int, int]:
     return tuple(-(-v // divisor) * divisor for v in size)  # type: ignore[return-value]
 
 
-def _forward_fn(model: nn.Module, size: Tuple[int, int]):
-    """A no-argument callable running the model's network once at ``size`` (H, W)."""
+def _forward_fn(model: nn.Module, size: Tuple[int, int], resize: bool = False):
+    """A no-argument callable running the model's network once at ``size`` (H, W); ``resize``:
+    ``size`` is the frame, resized by the model's transform first (its input size)."""
     network = getattr(model, "network", None)
     if network is not None:  # SOLOv2: the exportable network on the padded input, no post-processing
+        if resize:
+            size = resized_size(model, size)
         x = torch.zeros(1, 3, *_padded(size, network.backbone.size_divisibility))
         return lambda: network(x)
     # Other detectors (torchvision R-CNNs): the whole eval forward on one image of that size,
-    # with the transform's resize set so that the image keeps its size.
+    # with the transform's resize set so that the image keeps its size (unless ``resize``).
     transform = getattr(model, "transform", None)
-    if transform is not None and hasattr(transform, "min_size"):
+    if transform is not None and hasattr(transform, "min_size") and not resize:
         transform.min_size, transform.max_size = (min(size),), max(size)
     image = [torch.rand(3, *size)]
     return lambda: model(image)
 
 
-def count_flops(model: nn.Module, size: Tuple[int, int]) -> int:
-    """FLOPs (2 x MACs of convs/matmuls) of one forward at ``size`` (H, W)."""
+def resized_size(model: nn.Module, size: Tuple[int, int]) -> Tuple[int, int]:
+    """(H, W) the model's transform resizes a ``size`` frame to (before padding)."""
     model.eval()
-    fn = _forward_fn(model, size)
+    with torch.no_grad():
+        image_list, _ = model.transform([torch.zeros(3, *size)])
+    return tuple(int(v) for v in image_list.image_sizes[0])  # type: ignore[return-value]
+
+
+def count_flops(model: nn.Module, size: Tuple[int, int], resize: bool = False) -> int:
+    """FLOPs (2 x MACs of convs/matmuls) of one forward at ``size`` (H, W) (``resize``: of a ``size``
+    frame resized by the model's transform)."""
+    model.eval()
+    fn = _forward_fn(model, size, resize)
     with torch.no_grad(), FlopCounterMode(display=False) as counter:
         fn()
     return int(counter.get_total_flops())
 
 
-def measure_latency(model: nn.Module, size: Tuple[int, int], *, repeats: int = 5, warmup: int = 2) -> List[float]:
+def measure_latency(model: nn.Module, size: Tuple[int, int], *, repeats: int = 5, warmup: int = 2,
+                    resize: bool = False) -> List[float]:
     """Seconds per forward (after ``warmup`` runs), one entry per repeat."""
     model.eval()
-    fn = _forward_fn(model, size)
+    fn = _forward_fn(model, size, resize)
     times = []
     with torch.no_grad():
         for index in range(warmup + repeats):
@@ -92,17 +107,43 @@ def measure_latency(model: nn.Module, size: Tuple[int, int], *, repeats: int = 5
     return times
 
 
+def _is_checkpoint(name: str) -> bool:
+    return Path(name).suffix.lower() in (".pt", ".pth", ".ckpt")
+
+
 def model_info(name: str, size: Tuple[int, int], *, num_classes: int = 1, latency: bool = True,
-               repeats: int = 5, threads: int = 2) -> dict:
+               repeats: int = 5, threads: int = 2, input_size: Optional[Tuple[int, int]] = None) -> dict:
+    """Parameters, FLOPs and latency of a registered model, or of the model in a checkpoint file.
+
+    Without ``input_size`` and for a model name, ``size`` (H, W) is the network input; with
+    ``input_size`` ``(min_size, max_size)`` or a checkpoint, ``size`` is a frame, resized as the
+    model resizes it (at its input size: the flag's, else the checkpoint's).
+    """
+    from pomona.engine.checkpoint import load_checkpoint, model_from_checkpoint
+    from pomona.engine.input_size import input_size_of, set_input_size
     from pomona.models import build_model
 
     torch.set_num_threads(threads)
-    model = build_model(name, num_classes=num_classes)
-    flops = count_flops(model, size)
+    if _is_checkpoint(name):
+        data = load_checkpoint(name)
+        model = model_from_checkpoint(data, name)
+        model_name, source = data.get("model_name"), "the checkpoint"
+        num_classes = int((data.get("model_kwargs") or {}).get("num_classes", num_classes))
+    else:
+        model = build_model(name, num_classes=num_classes)
+        model_name, source = name, "the model's defaults"
+    if input_size is not None:
+        set_input_size(model, *input_size)
+        source = "--input-size"
+    resize = source != "the model's defaults"
+    runs_at = input_size_of(model)
+    flops = count_flops(model, size, resize)
     info = {
-        "model": name,
+        "model": model_name,
+        **({"checkpoint": name} if _is_checkpoint(name) else {}),
         "num_classes": num_classes,
         "input": {"width": size[1], "height": size[0]},
+        "input_size": None if runs_at is None else {**runs_at, "source": source},
         "params": count_params(model),
         "flops": flops,
         "gflops": round(flops / 1e9, 2),
@@ -111,13 +152,13 @@ def model_info(name: str, size: Tuple[int, int], *, num_classes: int = 1, latenc
     }
     network = getattr(model, "network", None)
     if network is not None:
-        padded = _padded(size, network.backbone.size_divisibility)
+        padded = _padded(resized_size(model, size) if resize else size, network.backbone.size_divisibility)
         info["network_input"] = {"width": padded[1], "height": padded[0]}
         info["measured"] = "network forward (backbone, neck, heads), no pre/post-processing"
     else:
         info["measured"] = "full eval forward (transform, network, post-processing; random weights)"
     if latency:
-        times = measure_latency(model, size, repeats=repeats)
+        times = measure_latency(model, size, repeats=repeats, resize=resize)
         info["latency_s"] = {"median": round(statistics.median(times), 4), "min": round(min(times), 4),
                              "repeats": repeats, "warmup": 2, "threads": threads}
     return info
@@ -132,6 +173,12 @@ def _text(info: dict) -> str:
     for key, value in params.items():
         if key not in ("total", "trainable"):
             lines.append(f"    {key:<22} {value / 1e6:.3f}M")
+    if info.get("input_size"):
+        from pomona.engine.input_size import describe_input_size
+
+        note = "" if info["input_size"]["source"] != "the model's defaults" else \
+            "; not applied below: --input is the network input (give --input-size to resize it)"
+        lines.append(f"  input size {describe_input_size(info['input_size'])}{note}")
     size = info.get("network_input", info["input"])
     lines.append(f"  FLOPs      {info['gflops']:.2f} G ({info['gmacs']:.2f} GMACs) at {size['width']}x{size['height']}"
                  f" [{info['measured']}]")
@@ -148,9 +195,13 @@ def register(subparsers) -> None:
     lister = sub.add_parser("list", help="list the models that can be built by name")
     add_json_flag(lister)
     lister.set_defaults(func=run)
-    info = sub.add_parser("info", help="parameters, FLOPs and forward latency of a model")
-    info.add_argument("name", help="model name (see `pomona model list`)")
-    info.add_argument("--input", default="640x480", help="input size WIDTHxHEIGHT (default 640x480)")
+    info = sub.add_parser("info", help="parameters, FLOPs and forward latency of a model or checkpoint")
+    info.add_argument("name", help="model name (see `pomona model list`) or a checkpoint (.pt)")
+    info.add_argument("--input", default="640x480",
+                      help="frame size WIDTHxHEIGHT (default 640x480): the network input of a model name, or, "
+                           "with --input-size or a checkpoint, the frame the model resizes to its input size")
+    add_input_size_flag(info, "the model's network input size (default: a checkpoint's trained size, "
+                              "a model name's builder default)")
     info.add_argument("--num-classes", type=int, default=1, help="foreground classes (default 1)")
     info.add_argument("--repeats", type=int, default=5, help="timed forwards after 2 warm-up runs (default 5)")
     info.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
@@ -174,7 +225,10 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--num-classes must be at least 1, got {args.num_classes}", "--num-classes")
     if args.repeats < 1:
         raise ConfigError(f"--repeats must be at least 1, got {args.repeats}", "--repeats")
+    from pomona.engine.input_size import parse_input_size
+
+    input_size = None if args.input_size is None else parse_input_size(args.input_size)
     info = model_info(args.name, parse_size(args.input), num_classes=args.num_classes,
-                      latency=not args.no_latency, repeats=args.repeats, threads=args.threads)
+                      latency=not args.no_latency, repeats=args.repeats, threads=args.threads, input_size=input_size)
     emit(args, info, _text)
     return 0

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 from typing import Any, Dict, List
 
-from pomona.cli._common import add_inference_flags, add_json_flag, emit, inference_config
+from pomona.cli._common import add_inference_flags, add_input_size_flag, add_json_flag, emit, inference_config
 from pomona.errors import ConfigError
 
 ORDER = 60
@@ -73,6 +73,7 @@ def register(subparsers) -> None:
     p.add_argument("--score-threshold", type=float, default=None,
                    help="model detections below are dropped (default: the checkpoint's stored threshold, else 0.5)")
     p.add_argument("--device", default="cpu", help="torch device for --model")
+    add_input_size_flag(p, "run --model at this network input size (default: the size it was trained at)")
     p.add_argument("--no-overlay", action="store_true", help="write only the JSON")
     add_inference_flags(p)
     add_json_flag(p)
@@ -81,11 +82,17 @@ def register(subparsers) -> None:
 
 def _predictor_or_masks(args: argparse.Namespace, config):
     """(predictor, None) for --model on the inference path the flags ask for, else (None, external masks)."""
+    from pomona.engine.input_size import parse_input_size
     from pomona.predict import ExternalMasks, load_predictor
 
     if args.model:
+        size = None if args.input_size is None else parse_input_size(args.input_size)
         return load_predictor(args.model, device=args.device, score_threshold=args.score_threshold,
-                              localize_config=config, inference=inference_config(args)), None
+                              localize_config=config, inference=inference_config(args), input_size=size,
+                              input_size_source="--input-size" if size else "the checkpoint"), None
+    if args.input_size is not None:
+        raise ConfigError("--input-size is the input size of --model; given masks (--masks) are used as they are",
+                          "--input-size")
     return None, ExternalMasks(args.masks)
 
 
@@ -146,7 +153,8 @@ def run(args: argparse.Namespace) -> int:
             write_overlay(frame, apples, overlay_path, tinted)
             entry["overlay"] = os.fspath(overlay_path)
         summary.append(entry)
-    emit(args, {"out": os.fspath(out), "frames": summary}, _text)
+    emit(args, {"out": os.fspath(out), "input_size": predictor.input_size if predictor else None, "frames": summary},
+         _text)
     return 0
 
 
@@ -176,7 +184,8 @@ def _run_stream(args: argparse.Namespace, config: Any) -> int:
             source, writer, predictor, external, config, overlay_dir=args.overlay_dir,
             progress=False if args.no_progress or args.json else None,
         )
-        report.update({"source": source.name, "spec": os.fspath(args.source), "jsonl": os.fspath(args.jsonl)})
+        report.update({"source": source.name, "spec": os.fspath(args.source), "jsonl": os.fspath(args.jsonl),
+                       "input_size": predictor.input_size if predictor else None})
         for warning in source.stats.warnings[:5]:
             print(f"warning: {warning}", file=sys.stderr)
     emit(args, report, _stream_text)
@@ -186,6 +195,7 @@ def _run_stream(args: argparse.Namespace, config: Any) -> int:
 def _stream_text(data: Dict[str, Any]) -> str:
     t, per = data["time_s"], data["per_frame_ms"]
     lines = [f"{data['frames']} frame(s) from {data['source']} {data['spec']} -> {data['jsonl']}"]
+    lines += _input_size_lines(data)
     if data["chosen"]:
         lines.append("using " + ", ".join(f"{k} {v}" for k, v in data["chosen"].items()))
     if data["skipped"]:
@@ -205,8 +215,16 @@ def _unique_stem(name: str, used: Dict[str, int]) -> str:
     return stem if count == 0 else f"{stem}_{count}"
 
 
+def _input_size_lines(data: Dict[str, Any]) -> List[str]:
+    if not data.get("input_size"):
+        return []
+    from pomona.engine.input_size import describe_input_size
+
+    return [f"input size: {describe_input_size(data['input_size'])}"]
+
+
 def _text(data: Dict[str, Any]) -> str:
-    lines = []
+    lines = _input_size_lines(data)
     for f in data["frames"]:
         t = f["timings_ms"]
         lines.append(

@@ -1,4 +1,9 @@
-"""`pomona val CONFIG_OR_CKPT [key=value ...] [--data PATH] [--json] [--out DIR]`."""
+"""`pomona val CONFIG_OR_CKPT [key=value ...] [--data PATH] [--input-size N|WxH] [--json] [--out DIR]`.
+
+The model is the checkpoint's, rebuilt from its ``model_name`` and ``model_kwargs`` at the input
+size it was trained at. ``--input-size`` (or ``model.kwargs.min_size=/max_size=``) runs it at
+another size; any other ``model.*`` override is refused rather than ignored.
+"""
 
 from __future__ import annotations
 
@@ -6,7 +11,8 @@ import argparse
 from pathlib import Path
 from typing import Any, Dict, List
 
-from pomona.cli._common import add_inference_flags, add_json_flag, emit, inference_config
+from pomona.cli._common import (add_inference_flags, add_input_size_flag, add_json_flag, emit, inference_config,
+                                to_json)
 from pomona.errors import CheckpointError, ConfigError
 
 ORDER = 41
@@ -23,7 +29,7 @@ def register(subparsers) -> None:
     )
     parser.add_argument("target", metavar="CONFIG_OR_CKPT", help="checkpoint file or YAML config")
     parser.add_argument("overrides", nargs=argparse.REMAINDER, metavar="key=value",
-                        help="config overrides (eval.*, data.val.*)")
+                        help="config overrides (eval.*, data.val.*; of model.* only model.kwargs.min_size/max_size)")
     _add_options(parser)
     parser.set_defaults(func=run)
 
@@ -32,6 +38,7 @@ def _add_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", metavar="PATH", help="dataset to evaluate on (any format pomona reads)")
     parser.add_argument("--out", metavar="DIR", help="where to write metrics.json, predictions.json, plots")
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: the config's train.device)")
+    add_input_size_flag(parser, "evaluate at this network input size (default: the size the checkpoint was trained at)")
     add_inference_flags(parser, default="reference")
     add_json_flag(parser)
 
@@ -46,6 +53,10 @@ def summary_lines(m: Dict[str, Any]) -> List[str]:
     """Human-readable lines of an :func:`pomona.engine.evaluate.evaluate` result."""
     paper = m["paper"]
     lines = [f"images {m['num_images']}, ground truth {m['num_gt']}, predictions {m['num_predictions']}"]
+    if m.get("input_size"):
+        from pomona.engine.input_size import describe_input_size
+
+        lines.append(f"input size: {describe_input_size(m['input_size'])}")
     if m.get("inference"):
         path = m["inference"]
         lines.append(f"inference path: {path['precision']} {path['backend']}"
@@ -101,12 +112,15 @@ def run(args: argparse.Namespace) -> int:
     from pomona.engine.checkpoint import model_from_checkpoint
     from pomona.engine.data import build_dataset, take_first
     from pomona.engine.evaluate import evaluate
+    from pomona.engine.input_size import input_size_of, input_size_overrides, set_input_size
     from pomona.engine.train import import_config_modules
     from pomona.inference import prepare_inference
 
     from pomona.cli.cmd_train import split_overrides
 
     split_overrides(args, _add_options)
+    # The model comes from the checkpoint: a model.* override must take effect or be refused.
+    size_request, size_source, args.overrides = input_size_overrides(args.overrides, args.input_size)
     config, ckpt_path, ckpt_data = _resolve(args)
     import_config_modules(config)
     if args.data:
@@ -122,8 +136,11 @@ def run(args: argparse.Namespace) -> int:
 
         device = "cuda" if torch.cuda.is_available() else "cpu"
     model = model_from_checkpoint(ckpt_data, ckpt_path, device=device)
+    if size_request is not None:
+        set_input_size(model, *size_request)
     # Always through an inference path, so metrics.json says which one produced the AP.
     model = prepare_inference(model, inference_config(args), device)
+    input_size = input_size_of(model)  # read off the model that runs, not off the request
     categories = ckpt_data.get("categories")
     ev = config["eval"]
     out_dir = Path(args.out) if args.out else ckpt_path.parent / "eval"
@@ -132,5 +149,11 @@ def run(args: argparse.Namespace) -> int:
                        batch_size=ev["batch_size"], out_dir=out_dir, max_overlays=ev["max_overlays"],
                        flops=ev["flops"], fps_warmup=ev["fps_warmup"])
     metrics["checkpoint"] = str(ckpt_path)
+    if input_size is not None:
+        metrics["input_size"] = {**input_size, "source": size_source or "the checkpoint"}
+    if metrics.get("files"):  # metrics.json, too, says which checkpoint at which size gave these numbers
+        from pomona.utils.io import atomic_write_text
+
+        atomic_write_text(metrics["files"]["metrics"], to_json(metrics) + "\n")
     emit(args, metrics, lambda m: "\n".join(summary_lines(m)))
     return 0

@@ -2,8 +2,10 @@
 
 Box size is ``sqrt(w * h)`` in pixels of the stored images. SOLOv2 assigns an instance to the FPN levels
 whose scale range contains that size (both ends inclusive, as in mmdetection), measured in the *resized*
-training image; the counts here are at the dataset's native resolution, which is what the model sees
-when it trains without resizing.
+training image; the counts of :func:`dataset_info` are at the dataset's native resolution, which is what
+the model sees when it trains without resizing. :func:`level_info` counts them at a network input
+size (``pomona data info --input-size``): per level its scale range, grid S and the objects that
+train it, for the standard ranges and for those ``scale_ranges: auto`` derives.
 """
 
 from __future__ import annotations
@@ -17,9 +19,10 @@ import numpy as np
 
 from pomona.data.sample import AnnotatedDataset
 from pomona.errors import EmptyDatasetError
+from pomona.ops.levels import DEFAULT_OVERLAP, derive_scale_ranges, level_counts
 from pomona.utils.io import atomic_write_bytes
 
-__all__ = ["SOLOV2_SCALE_RANGES", "dataset_info", "box_sizes", "format_info", "plot_info"]
+__all__ = ["SOLOV2_SCALE_RANGES", "dataset_info", "box_sizes", "level_info", "format_info", "plot_info"]
 
 SOLOV2_SCALE_RANGES: Tuple[Tuple[int, int], ...] = ((1, 96), (48, 192), (96, 384), (192, 768), (384, 2048))
 PERCENTILES = (0, 5, 25, 50, 75, 95, 100)
@@ -89,6 +92,43 @@ def dataset_info(dataset: AnnotatedDataset) -> Dict[str, Any]:
     }
 
 
+def _size_summary(sizes: np.ndarray) -> Dict[str, Any]:
+    return {"percentiles": {f"p{p}": float(np.percentile(sizes, p)) for p in PERCENTILES} if len(sizes) else {},
+            "mean": float(sizes.mean()) if len(sizes) else None}
+
+
+def level_info(sizes: Sequence[float], grids: Sequence[int],
+               model_ranges: Optional[Sequence[Tuple[float, float]]] = None) -> Dict[str, Any]:
+    """Which SOLOv2 levels the instances train, from their box sizes at the network input size.
+
+    Args:
+        sizes: ``sqrt(w * h)`` of every box after the model's resize
+            (:func:`pomona.engine.data.training_box_sizes`).
+        grids: the grid S of each level, fine to coarse (the model's ``num_grids``).
+        model_ranges: a model's own scale ranges, when they are not the standard ones.
+
+    Returns:
+        ``{"measure", "grids", "box_size" {percentiles, mean}, "standard", "auto", "model"}``;
+        each of the last three is ``None`` or :func:`pomona.ops.levels.level_counts`'s
+        ``{"levels" [{level, range, grid, count}], "outside", "levels_per_instance"}`` (``auto``
+        also has ``overlap``). ``standard`` applies to five levels only; ``auto`` needs boxes.
+    """
+    sizes = np.asarray(sizes, np.float64).reshape(-1)
+    grids = [int(g) for g in grids]
+    standard = level_counts(sizes, SOLOV2_SCALE_RANGES, grids) if len(grids) == len(SOLOV2_SCALE_RANGES) else None
+    auto = None
+    if len(sizes):
+        auto = {**level_counts(sizes, derive_scale_ranges(sizes, len(grids)), grids), "overlap": DEFAULT_OVERLAP}
+    return {
+        "measure": "sqrt(w*h) px at the input size",
+        "grids": grids,
+        "box_size": _size_summary(sizes),
+        "standard": standard,
+        "auto": auto,
+        "model": None if model_ranges is None else level_counts(sizes, [tuple(r) for r in model_ranges], grids),
+    }
+
+
 def _mask_state(dataset: AnnotatedDataset) -> str:
     if dataset.masks_derived:
         return f"derived:{dataset.masks_derived}"
@@ -122,6 +162,7 @@ def format_info(info: Dict[str, Any]) -> str:
             "SOLOv2 levels " + ", ".join(f"{r['range'][0]}-{r['range'][1]}: {r['count']}" for r in bs["solov2_scale_ranges"])
             + f"; outside all: {bs['outside_scale_ranges']}"
         )
+    lines += _level_lines(info)
     hist = ipi["histogram"]
     lines.append("per image    " + " ".join(f"{k}:{n}" for k, n in enumerate(hist) if n))
     if info["images_with_depth"] or info["images_with_intrinsics"]:
@@ -131,17 +172,53 @@ def format_info(info: Dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _num(value: float) -> str:
+    return f"{value:g}"
+
+
+def _level_lines(info: Dict[str, Any]) -> list:
+    """The ``--input-size`` lines (none without it)."""
+    levels = info.get("levels")
+    if not levels:
+        return []
+    size, scale = info["input_size"], info.get("resize_scale") or {}
+    text = f"shorter side {size['min_size']}, longer side at most {size['max_size']} (from {size['source']})"
+    if scale:
+        text += (f"; images resized x{scale['min']:.3g}" if scale["min"] == scale["max"]
+                 else f"; images resized x{scale['min']:.3g}..x{scale['max']:.3g}")
+    lines = [f"input size   {text}"]
+    p = levels["box_size"]["percentiles"]
+    if p:
+        lines.append(f"input boxes  sqrt(w*h) px: p5 {p['p5']:.1f}, p25 {p['p25']:.1f}, median {p['p50']:.1f}, "
+                     f"p75 {p['p75']:.1f}, p95 {p['p95']:.1f} (min {p['p0']:.1f}, max {p['p100']:.1f})")
+    for key, label in (("standard", "levels std  "), ("auto", "levels auto "), ("model", "levels model")):
+        counts = levels.get(key)
+        if counts is None:
+            continue
+        lines.append(f"{label} " + ", ".join(
+            f"L{r['level']} S{r['grid']} {_num(r['range'][0])}-{_num(r['range'][1])}: {r['count']}"
+            for r in counts["levels"])
+            + f"; outside all: {counts['outside']}; levels per object {counts['levels_per_instance']:.2f}")
+    return lines
+
+
 def plot_info(dataset: AnnotatedDataset, out_path: Union[str, "os.PathLike[str]"],
-              info: Optional[Dict[str, Any]] = None) -> None:
+              info: Optional[Dict[str, Any]] = None, level_sizes: Optional[Sequence[float]] = None) -> None:
     """Write a PNG with the instances-per-image histogram, box-size histogram (SOLOv2 ranges marked)
-    and the class counts. Written atomically."""
+    and the class counts. Written atomically.
+
+    With ``level_sizes`` (the sizes at the input size) and ``info["levels"]`` (:func:`level_info`)
+    the box-size histogram is at the input size, with the standard ranges shaded and every
+    level's range (standard, auto, the model's) drawn as a labelled bar above it.
+    """
     import matplotlib
 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
     info = info or dataset_info(dataset)
-    sizes = box_sizes(dataset.records)
+    levels = info.get("levels") if level_sizes is not None else None
+    sizes = np.asarray(level_sizes, np.float64) if levels else box_sizes(dataset.records)
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
     hist = info["instances_per_image"]["histogram"]
     axes[0].bar(range(len(hist)), hist, color="tab:green")
@@ -152,8 +229,14 @@ def plot_info(dataset: AnnotatedDataset, out_path: Union[str, "os.PathLike[str]"
         for k, (lo, hi) in enumerate(SOLOV2_SCALE_RANGES):
             if lo < bins[-1]:
                 axes[1].axvspan(lo, min(hi, bins[-1]), alpha=0.08 + 0.04 * k, color="tab:blue", zorder=0)
-    axes[1].set(xlabel="box size sqrt(w*h) [px] (shaded: SOLOv2 level ranges)", ylabel="instances",
-                title=f"{info['instances']} instances")
+    if levels and len(sizes):
+        _mark_levels(axes[1], levels, bins[-1])
+        size = info["input_size"]
+        axes[1].set(xlabel=f"box size sqrt(w*h) [px] at input size {size['min_size']}/{size['max_size']} "
+                           "(shaded: standard ranges)", ylabel="instances", title=f"{info['instances']} instances")
+    else:
+        axes[1].set(xlabel="box size sqrt(w*h) [px] (shaded: SOLOv2 level ranges)", ylabel="instances",
+                    title=f"{info['instances']} instances")
     names = [c["name"] for c in info["classes"]]
     axes[2].bar(names, [c["instances"] for c in info["classes"]], color="tab:orange")
     axes[2].set(ylabel="instances", title=f"classes; masks: {info['masks']}")
@@ -163,3 +246,26 @@ def plot_info(dataset: AnnotatedDataset, out_path: Union[str, "os.PathLike[str]"
     fig.savefig(buf, format="png", dpi=100)
     plt.close(fig)
     atomic_write_bytes(out_path, buf.getvalue())
+
+
+def _mark_levels(ax, levels: Dict[str, Any], right: float) -> None:
+    """One row of bars per range set above the histogram: level L, grid S and its object count."""
+    import matplotlib.transforms as mtransforms
+
+    sets = [(key, levels[key]) for key in ("standard", "auto", "model") if levels.get(key)]
+    ax.set_ylim(0, ax.get_ylim()[1] * (1.2 + 0.25 * len(sets)))
+    blend = mtransforms.blended_transform_factory(ax.transData, ax.transAxes)
+    colours = ("tab:blue", "tab:purple", "tab:green", "tab:olive", "tab:cyan", "tab:brown")
+    for row, (key, counts) in enumerate(sets):
+        y = 0.92 - 0.15 * row
+        ax.text(0.005, y + 0.045, f"{key} ranges", transform=ax.transAxes, ha="left", va="bottom", fontsize=7,
+                style="italic")
+        for r in counts["levels"]:
+            lo, hi = r["range"]
+            if lo >= right:
+                continue
+            offset = 0.02 * (r["level"] % 2)  # neighbouring ranges overlap: alternate heights
+            ax.plot([lo, min(hi, right)], [y - offset] * 2, transform=blend, lw=3, solid_capstyle="butt",
+                    color=colours[r["level"] % len(colours)], alpha=0.8)
+            ax.text((lo + min(hi, right)) / 2, y - offset + 0.012, f"L{r['level']} S{r['grid']}: {r['count']}",
+                    transform=blend, ha="center", va="bottom", fontsize=6)

@@ -7,6 +7,8 @@ Plain functions for runners and tests:
 * :func:`pomona.engine.evaluate.evaluate` — ``model, samples -> metrics dict``.
 * :mod:`pomona.engine.checkpoint` — ``save_checkpoint``, ``load_checkpoint``, ``load_model``,
   ``export_weights`` (weights-only copy for shipping a model).
+* :mod:`pomona.engine.input_size` — ``parse_input_size``, ``input_size_of``, ``set_input_size``: the
+  network input size a model runs at (recorded in checkpoints).
 
 Submodules are imported lazily so that ``import pomona.engine`` stays light.
 """

@@ -3,7 +3,9 @@
 Files are written atomically and read with ``torch.load(weights_only=True)``, so they hold only
 tensors and primitive containers (RNG states are stored as tensors / lists / tuples). A
 checkpoint names the model it holds (``model_name`` + ``model_kwargs``) so that
-:func:`load_model` can rebuild it through :func:`pomona.models.build_model`.
+:func:`load_model` can rebuild it through :func:`pomona.models.build_model`, and the input size it
+was trained at (``input_size``: ``{"min_size", "max_size"}`` of its resize transform, see
+:mod:`pomona.engine.input_size`), which the rebuilt model runs at.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+from pomona.engine.input_size import input_size_of, set_input_size
 from pomona.errors import CheckpointError, PomonaError
 from pomona.utils.io import atomic_write_bytes
 
@@ -129,6 +132,9 @@ def save_checkpoint(
         "model_kwargs": state.pop("model_kwargs", kwargs),
         "model": {k: v.detach().cpu() for k, v in module.state_dict().items()},
     }
+    input_size = input_size_of(module)
+    if input_size is not None:
+        payload["input_size"] = input_size
     if optimizer is not None:
         payload["optimizer"] = optimizer.state_dict()
     if scheduler is not None:
@@ -224,6 +230,10 @@ def model_from_checkpoint(data: Mapping[str, Any], source: Any = None, device: A
         raise CheckpointError(f"cannot rebuild model {name!r} with {kwargs}: {exc}", source) from None
     load_state_into(model, inference_state(data), source)
     attach_identity(model, name, kwargs)
+    stored = data.get("input_size")
+    if isinstance(stored, Mapping) and stored.get("min_size") and input_size_of(model) not in (None, dict(stored)):
+        # the size it was trained at, even where model_kwargs left it to a builder default that has changed
+        set_input_size(model, stored.get("train_min_sizes") or stored["min_size"], stored.get("max_size"))
     model.to(device)
     if eval_mode:
         model.eval()
@@ -240,8 +250,8 @@ def export_weights(src: PathLike, dst: PathLike, half: bool = False, **extra: An
     """
     data = load_checkpoint(src)
     model = {k: (v.half() if half and v.is_floating_point() else v) for k, v in inference_state(data).items()}
-    payload: Dict[str, Any] = {k: data[k] for k in ("format", "version", "model_name", "model_kwargs", "config",
-                                                    "categories", "epoch", "iteration") if k in data}
+    payload: Dict[str, Any] = {k: data[k] for k in ("format", "version", "model_name", "model_kwargs", "input_size",
+                                                    "config", "categories", "epoch", "iteration") if k in data}
     payload.update(model=model, exported_from=str(src), half=bool(half), **extra)
     _check_primitive({k: v for k, v in payload.items() if k != "model"}, "checkpoint")
     buffer = io.BytesIO()
