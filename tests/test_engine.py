@@ -289,13 +289,18 @@ def test_real_models_train_on_streamed_synthetic_scenes_and_evaluate(tmp_path, m
 def test_every_config_in_the_repo_is_valid():
     from pathlib import Path
 
+    from pomona.engine.config import _read_yaml
     from pomona.models import list_models
 
     configs = sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.yaml"))
     assert len(configs) >= 5
     known = set(list_models())
     for path in configs:
-        cfg = load_config(path, ["data.train.path=train.json", "data.val.path=val.json"])
+        # Folder splits left to the command line get a path; a mixed split names its parts' own paths.
+        raw = _read_yaml(path.resolve(), [])
+        overrides = [f"data.{split}.path={split}.json" for split in ("train", "val")
+                     if ((raw.get("data") or {}).get(split) or {}).get("source") != "mixed"]
+        cfg = load_config(path, overrides)
         assert cfg["model"]["name"] in known, path.name
     base = load_config(configs[0].parent / "base.yaml", ["data.train.path=a", "data.val.path=b"])["solver"]
     assert (base["base_lr"], base["batch_size"], base["epochs"], base["milestones"]) == (0.01, 4, 40, [16, 32])

@@ -8,12 +8,36 @@ constructor). Overrides on the command line work like detectron2's, attribute by
     pomona train configs/solov2_r50.yaml solver.base_lr=0.005 solver.milestones=[8,16] data.train.limit=100
 
 Values of overrides are parsed as YAML (``0.01`` -> float, ``[8,16]`` -> list, ``null`` -> None).
+
+Mixed training data: ``data.train.source: mixed`` draws each epoch's images from several datasets
+with sampling weights (:class:`pomona.engine.data.MixedDataset`)::
+
+    data:
+      train:
+        source: mixed
+        epoch_size: 2000     # images per epoch (default: the sum of the parts' lengths)
+        datasets:            # each entry: a folder / synthetic / factory spec with its own path, kwargs,
+                             # limit, subset_seed, plus weight (> 0, default 1; only the ratios matter)
+          - {source: folder, path: applebbch81/train.json, kwargs: {box_to_mask: ellipse}, weight: 1.0}
+          - {source: synthetic, kwargs: {num: 2000, seed: 0, size: [640, 480]}, weight: 0.3}
+
+Every index of an epoch draws a part with probability weight / (sum of the weights), and the draws
+of a part take its items without replacement within the epoch; the draw depends only on the run's
+``seed`` and the epoch, so resuming repeats it. The parts must share category names. A mixed
+``data.val`` is its parts one after another (each image evaluated once; no ``epoch_size``, weights
+ignored). A child config (``_base_``) replaces the whole ``datasets`` list; on the command line an
+entry is addressed by its index, and the index one past the end appends an entry::
+
+    pomona train mixed.yaml 'data.train.datasets[1].weight=0.5' data.train.epoch_size=3000
+    pomona train mixed.yaml 'data.train.datasets[2]={source: synthetic, kwargs: {num: 500}}'
 """
 
 from __future__ import annotations
 
 import copy
+import math
 import os
+import re
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Union
 
@@ -26,6 +50,8 @@ PathLike = Union[str, "os.PathLike[str]"]
 __all__ = [
     "DEFAULTS",
     "DATA_SOURCES",
+    "SPLIT_SOURCES",
+    "DATA_PART",
     "AMP_MODES",
     "load_config",
     "apply_overrides",
@@ -34,12 +60,13 @@ __all__ = [
     "dump_config",
 ]
 
-DATA_SOURCES = ("folder", "synthetic", "factory")
+DATA_SOURCES = ("folder", "synthetic", "factory")  # one dataset
+SPLIT_SOURCES = (*DATA_SOURCES, "mixed")  # data.train / data.val: one dataset, or several (`datasets`)
 OPTIMIZERS = ("sgd", "adamw")  # pomona.engine.solver
 SCHEDULES = ("step", "cosine")
 AMP_MODES = ("none", "bf16", "fp16")
 
-_DATA_SPLIT = {
+_DATASET = {
     # folder: pomona.data.formats.load_dataset(path, **kwargs); synthetic: the on-the-fly generator
     # (kwargs go to its constructor); factory: a "module:function" returning a Sequence[Sample].
     "source": None,
@@ -48,6 +75,16 @@ _DATA_SPLIT = {
     "limit": None,  # keep only the first `limit` images (after an optional seeded shuffle)
     "subset_seed": None,  # shuffle with this seed before `limit` (learning-curve repeats)
     "kwargs": {},
+}
+_DATA_SPLIT = {
+    **copy.deepcopy(_DATASET),
+    "datasets": [],  # source: mixed: the parts, each a DATA_PART
+    "epoch_size": None,  # source: mixed: images drawn per epoch (default: the sum of the parts' lengths)
+}
+#: The schema of one entry of ``data.<split>.datasets`` (``source: mixed``).
+DATA_PART: Dict[str, Any] = {
+    **copy.deepcopy(_DATASET),
+    "weight": 1.0,  # sampling weight (> 0): a part's expected share of an epoch is weight / sum of weights
 }
 
 DEFAULTS: Dict[str, Any] = {
@@ -65,13 +102,32 @@ DEFAULTS: Dict[str, Any] = {
         "val": copy.deepcopy(_DATA_SPLIT),
         "num_workers": 0,
     },
+    # pomona.data.transforms.TrainAugmentation (per image) and MosaicCopyPaste (across images).
+    # Everything but the flip is off by default; [low, high] ranges are sampled uniformly.
     "augment": {
         "hflip_prob": 0.5,
         "scale_range": [1.0, 1.0],  # uniform image scale factor range
-        "brightness": 0.0,
+        "brightness": 0.0,  # colour jitter: factors in [1 - x, 1 + x]
         "contrast": 0.0,
         "saturation": 0.0,
-        "hue": 0.0,
+        "hue": 0.0,  # a hue shift in [-hue, hue] turns over the whole image
+        # -- robustness to other orchards and cameras
+        "fruit_hue_prob": 0.0,  # rotate the hue inside the instance masks only (other fruit varieties)
+        "fruit_hue_range": [0.08, 0.33],  # its range in turns: red -> orange (0.08) .. green (0.33)
+        "gamma": [1.0, 1.0],  # gamma exponent range (255 (x/255)^g): < 1 brightens (overcast), > 1 darkens (flash)
+        "grayscale_prob": 0.0,
+        "blur_prob": 0.0,  # Gaussian blur (other optics, motion, focus)
+        "blur_sigma": [0.5, 1.5],  # its sigma range in pixels
+        "noise_std": 0.0,  # Gaussian sensor noise, 0..255 units; each image's std is drawn in [0, noise_std]
+        "jpeg_prob": 0.0,  # JPEG compression artefacts
+        "jpeg_quality": [40, 95],  # its quality range (1..100)
+        # -- geometry
+        "crop_prob": 0.0,  # random crop, same aspect ratio; cut instances keep their clipped masks
+        "crop_scale": [0.6, 1.0],  # its side as a fraction of the image's sides
+        "mosaic_prob": 0.0,  # YOLO-style 2x2 mosaic with 3 other training images (decodes 4 images)
+        "mosaic_min_visible": 0.25,  # drop mosaic instances with less of their area visible
+        "mosaic_size": None,  # [width, height] of the mosaic; null = the first image's size
+        "copy_paste_prob": 0.0,  # paste a random half of another image's instances (masks needed)
     },
     # The segmentation paper's Table 1 schedule.
     "solver": {
@@ -119,6 +175,9 @@ DEFAULTS: Dict[str, Any] = {
 
 # Keys whose value may be any mapping (free-form keyword arguments).
 _FREE_FORM = {"kwargs"}
+# Lists whose entries follow DATA_PART (addressed as ``data.train.datasets[1].weight``).
+_PART_LISTS = {"data.train.datasets", "data.val.datasets"}
+_INDEXED = re.compile(r"^([A-Za-z_]\w*)\[(\d+)\]$")
 # Keys whose default is None but which accept only certain types.
 _TYPED_NONE = {
     "model.name": (str,),
@@ -136,6 +195,7 @@ for _split in ("train", "val"):
         f"data.{_split}.factory": (str,),
         f"data.{_split}.limit": (int,),
         f"data.{_split}.subset_seed": (int,),
+        f"data.{_split}.epoch_size": (int,),
     })
 
 
@@ -198,23 +258,57 @@ def apply_overrides(config: Mapping[str, Any], overrides: Sequence[str]) -> Dict
         parts, value = _parse_override(item)
         node: Any = out
         schema: Any = DEFAULTS
+        path = ""  # the schema's dotted path of `node`
         free = False  # inside a free-form ``kwargs`` mapping: any key goes
         for i, part in enumerate(parts):
             dotted = ".".join(parts[: i + 1])
-            if not free and (not isinstance(schema, dict) or part not in schema):
-                raise ConfigError(f"unknown key {dotted!r}{_suggest(schema, part)}", "command line")
-            if i == len(parts) - 1:
-                node[part] = value
+            last = i == len(parts) - 1
+            indexed = None if free else _INDEXED.match(part)
+            name, index = (indexed.group(1), int(indexed.group(2))) if indexed else (part, None)
+            if not free and (not isinstance(schema, dict) or name not in schema):
+                raise ConfigError(f"unknown key {dotted!r}{_suggest(schema, name)}", "command line")
+            if index is not None:
+                node, schema, path = _enter_entry(node, name, index, path, dotted, value if last else None), \
+                    DATA_PART, f"{path}{name}[]."
+                if last:
+                    break
+                continue
+            if last:
+                node[name] = value
                 break
-            if not isinstance(node.get(part), dict):
-                if node.get(part) is not None:
+            if not isinstance(node.get(name), dict):
+                if node.get(name) is not None:
                     raise ConfigError(f"{dotted!r} is not a section", "command line")
-                node[part] = {}
-            node = node[part]
+                node[name] = {}
+            node = node[name]
             if not free:
-                free = part in _FREE_FORM
-                schema = None if free else schema[part]
+                free = name in _FREE_FORM
+                schema = None if free else schema[name]
+                path = f"{path}{name}."
     return out
+
+
+def _enter_entry(node: Dict[str, Any], name: str, index: int, path: str, dotted: str, value: Any) -> Any:
+    """Entry ``index`` of the list ``node[name]`` (one past the end appends); a non-None ``value``
+    replaces it."""
+    if f"{path}{name}" not in _PART_LISTS:
+        raise ConfigError(f"{dotted!r}: only {' and '.join(sorted(_PART_LISTS))} have entries to index",
+                          "command line")
+    entries = node.get(name)
+    if entries is None:
+        entries = node[name] = []
+    if not isinstance(entries, list):
+        raise ConfigError(f"{path}{name} is not a list", "command line")
+    if index > len(entries):
+        raise ConfigError(f"{dotted!r} does not exist: {path}{name} has {len(entries)} entries (index "
+                          f"{len(entries)} appends one)", "command line")
+    if index == len(entries):
+        entries.append({})
+    if value is not None:
+        entries[index] = value
+    elif not isinstance(entries[index], dict):
+        raise ConfigError(f"{dotted.rsplit('.', 1)[0]!r} is not a section", "command line")
+    return entries[index]
 
 
 def _suggest(schema: Any, part: str) -> str:
@@ -226,11 +320,12 @@ def _suggest(schema: Any, part: str) -> str:
     return f" (did you mean {close[0]!r}?)" if close else f"; known keys here: {', '.join(schema)}"
 
 
-def _check_type(dotted: str, value: Any, default: Any, source: Any) -> None:
+def _check_type(dotted: str, value: Any, default: Any, source: Any, schema_key: Optional[str] = None) -> None:
     if value is None:
         return  # None always means "not set"
-    if dotted in _TYPED_NONE:
-        allowed = _TYPED_NONE[dotted]
+    schema_key = dotted if schema_key is None else schema_key
+    if schema_key in _TYPED_NONE:
+        allowed = _TYPED_NONE[schema_key]
     elif isinstance(default, bool):
         allowed = (bool,)
     elif isinstance(default, float):
@@ -252,7 +347,11 @@ def _check_type(dotted: str, value: Any, default: Any, source: Any) -> None:
         raise ConfigError(f"{dotted} must be {names}, got {value!r}", source)
 
 
-def _validate_tree(config: Mapping[str, Any], schema: Mapping[str, Any], prefix: str, source: Any) -> None:
+def _validate_tree(config: Mapping[str, Any], schema: Mapping[str, Any], prefix: str, source: Any,
+                   schema_prefix: Optional[str] = None) -> None:
+    """Unknown keys and wrong types; ``schema_prefix`` is ``prefix`` without list indices (the
+    entries of ``data.train.datasets[j]`` share the types of ``data.train``'s keys)."""
+    schema_prefix = prefix if schema_prefix is None else schema_prefix
     for key, value in config.items():
         dotted = f"{prefix}{key}"
         if key not in schema:
@@ -267,9 +366,15 @@ def _validate_tree(config: Mapping[str, Any], schema: Mapping[str, Any], prefix:
                 continue
             if not isinstance(value, Mapping):
                 raise ConfigError(f"{dotted} must be a section (mapping), got {value!r}", source)
-            _validate_tree(value, default, dotted + ".", source)
+            _validate_tree(value, default, dotted + ".", source, f"{schema_prefix}{key}.")
         else:
-            _check_type(dotted, value, default, source)
+            _check_type(dotted, value, default, source, f"{schema_prefix}{key}")
+            if f"{schema_prefix}{key}" in _PART_LISTS and value is not None:
+                for j, entry in enumerate(value):
+                    if not isinstance(entry, Mapping):
+                        raise ConfigError(f"{dotted}[{j}] must be a dataset spec (a mapping with source, path, "
+                                          f"kwargs, weight, ...), got {entry!r}", source)
+                    _validate_tree(entry, DATA_PART, f"{dotted}[{j}].", source, schema_prefix)
 
 
 def _validate_values(cfg: Mapping[str, Any], source: Any) -> None:
@@ -302,6 +407,29 @@ def _validate_values(cfg: Mapping[str, Any], source: Any) -> None:
     for key in ("brightness", "contrast", "saturation"):
         need(0.0 <= aug[key] < 1.0, f"augment.{key}", "must be in [0, 1)")
     need(0.0 <= aug["hue"] <= 0.5, "augment.hue", "must be in [0, 0.5]")
+    for key in ("fruit_hue_prob", "grayscale_prob", "blur_prob", "jpeg_prob", "crop_prob", "mosaic_prob",
+                "copy_paste_prob"):
+        need(0.0 <= aug[key] <= 1.0, f"augment.{key}", "must be in [0, 1]")
+
+    def span(key: str, lo: float, hi: float, what: str, integers: bool = False) -> None:
+        value = aug[key]
+        kinds = (int,) if integers else (int, float)
+        ok = (isinstance(value, list) and len(value) == 2
+              and all(isinstance(v, kinds) and not isinstance(v, bool) for v in value)
+              and lo <= value[0] <= value[1] <= hi)
+        need(ok, f"augment.{key}", f"must be [low, high] with {what}")
+
+    span("fruit_hue_range", 0.0, 1.0, "0 <= low <= high <= 1 (turns)")
+    span("gamma", 1e-3, 10.0, "0 < low <= high <= 10")
+    span("blur_sigma", 0.0, 50.0, "0 <= low <= high <= 50 (pixels)")
+    span("jpeg_quality", 1, 100, "integers 1 <= low <= high <= 100", integers=True)
+    span("crop_scale", 1e-3, 1.0, "0 < low <= high <= 1")
+    need(0.0 <= aug["noise_std"] <= 255.0, "augment.noise_std", "must be in [0, 255]")
+    need(0.0 <= aug["mosaic_min_visible"] <= 1.0, "augment.mosaic_min_visible", "must be in [0, 1]")
+    size = aug["mosaic_size"]
+    need(size is None or (isinstance(size, list) and len(size) == 2
+                          and all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in size)),
+         "augment.mosaic_size", "must be null or [width, height] in pixels")
     need(cfg["model"]["num_classes"] >= 1, "model.num_classes", "must be >= 1")
     need(0 < cfg["eval"]["iou_threshold"] < 1, "eval.iou_threshold", "must be in (0, 1)")
     need(0 < cfg["eval"]["mask_threshold"] < 1, "eval.mask_threshold", "must be in (0, 1)")
@@ -309,16 +437,45 @@ def _validate_values(cfg: Mapping[str, Any], source: Any) -> None:
     need(cfg["train"]["log_every"] >= 1, "train.log_every", "must be >= 1")
     need(cfg["data"]["num_workers"] >= 0, "data.num_workers", "must be >= 0")
     for split in ("train", "val"):
-        spec = cfg["data"][split]
+        spec, key = cfg["data"][split], f"data.{split}"
         if spec is None or spec.get("source") is None:
             continue
-        need(spec["source"] in DATA_SOURCES, f"data.{split}.source", f"must be one of {', '.join(DATA_SOURCES)}")
-        if spec["source"] == "folder":
-            need(spec.get("path") is not None, f"data.{split}.path", "is required when the source is 'folder'")
-        if spec["source"] == "factory":
-            need(isinstance(spec.get("factory"), str) and ":" in spec["factory"], f"data.{split}.factory",
-                 "must be 'module:function' when the source is 'factory'")
-        need(spec.get("limit") is None or spec["limit"] >= 1, f"data.{split}.limit", "must be >= 1")
+        need(spec["source"] in SPLIT_SOURCES, f"{key}.source", f"must be one of {', '.join(SPLIT_SOURCES)}")
+        if spec["source"] == "mixed":
+            _validate_mixed(spec, key, split == "val", need)
+        else:
+            _validate_dataset(spec, key, need)
+            need(not spec.get("datasets"), f"{key}.datasets", "is read only when the source is 'mixed'")
+            need(spec.get("epoch_size") is None, f"{key}.epoch_size", "applies only when the source is 'mixed'")
+
+
+def _validate_dataset(spec: Mapping[str, Any], key: str, need: Any) -> None:
+    if spec["source"] == "folder":
+        need(spec.get("path") is not None, f"{key}.path", "is required when the source is 'folder'")
+    if spec["source"] == "factory":
+        need(isinstance(spec.get("factory"), str) and ":" in spec["factory"], f"{key}.factory",
+             "must be 'module:function' when the source is 'factory'")
+    need(spec.get("limit") is None or spec["limit"] >= 1, f"{key}.limit", "must be >= 1")
+
+
+def _validate_mixed(spec: Mapping[str, Any], key: str, is_val: bool, need: Any) -> None:
+    for name in ("path", "factory", "limit", "subset_seed", "kwargs"):
+        need(spec.get(name) is None or (name == "kwargs" and not spec[name]), f"{key}.{name}",
+             f"is not read when the source is 'mixed': set it per part under {key}.datasets "
+             f"(null clears an inherited value)")
+    need(bool(spec.get("datasets")), f"{key}.datasets", "must list at least one dataset when the source is 'mixed'")
+    for j, part in enumerate(spec["datasets"]):
+        part_key = f"{key}.datasets[{j}]"
+        need(part.get("source") is not None, f"{part_key}.source", "is required")
+        need(part["source"] in DATA_SOURCES, f"{part_key}.source",
+             f"must be one of {', '.join(DATA_SOURCES)} (a part is one dataset, not a mixture)")
+        _validate_dataset(part, part_key, need)
+        need(part["weight"] > 0 and math.isfinite(part["weight"]), f"{part_key}.weight", "must be a number > 0")
+    if is_val:
+        need(spec.get("epoch_size") is None, f"{key}.epoch_size",
+             "does not apply to evaluation (a mixed validation split is its parts one after another)")
+    else:
+        need(spec.get("epoch_size") is None or spec["epoch_size"] >= 1, f"{key}.epoch_size", "must be >= 1")
 
 
 def validate_config(config: Mapping[str, Any], source: Any = None) -> Dict[str, Any]:
@@ -331,6 +488,10 @@ def validate_config(config: Mapping[str, Any], source: Any = None) -> Dict[str, 
         raise ConfigError("a config must be a mapping", source)
     _validate_tree(config, DEFAULTS, "", source)
     full = _deep_merge(DEFAULTS, config)
+    for split in ("train", "val"):  # the entries of a mixture, completed like the sections
+        spec = full["data"][split]
+        if isinstance(spec, dict) and spec.get("datasets"):
+            spec["datasets"] = [_deep_merge(DATA_PART, part) for part in spec["datasets"]]
     if not isinstance(full["imports"], list) or not all(isinstance(m, str) for m in full["imports"]):
         raise ConfigError("imports must be a list of module names", source)
     _validate_values(full, source)

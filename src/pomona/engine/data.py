@@ -1,12 +1,16 @@
 """Samples -> model inputs: the (tensor, target) adapter, collate, dataset building, sampling.
 
 The engine trains on any ``Sequence[Sample]``: a dataset read by a format reader, the synthetic
-generator streamed on the fly, or anything a ``factory`` returns.
+generator streamed on the fly, anything a ``factory`` returns, or a weighted mixture of those
+(:class:`MixedDataset`, ``source: mixed``).
 """
 
 from __future__ import annotations
 
+import bisect
 import importlib
+import math
+import operator
 from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
@@ -21,6 +25,9 @@ __all__ = [
     "collate",
     "build_dataset",
     "AugmentedDataset",
+    "MixedDataset",
+    "ConcatenatedDataset",
+    "format_mixture_summary",
     "ShardedBatchSampler",
     "dataset_categories",
     "take_first",
@@ -33,8 +40,9 @@ def sample_to_tensors(sample: Sample, min_box_size: float = 1.0) -> Tuple[torch.
     """One sample -> (image ``float32[3, H, W]`` in 0..1, target dict of the model contract).
 
     Target: ``boxes float32[N, 4]``, ``labels int64[N]`` (1-based), ``masks uint8[N, H, W]`` (when the
-    sample has masks), ``image_id int64[]``. Instances with a box thinner than ``min_box_size``
-    pixels are dropped (torchvision's detectors reject degenerate boxes).
+    sample has masks), ``mask_derived bool[N]`` (the instance's mask was made from its box:
+    ``attributes["mask_derived"]``), ``image_id int64[]``. Instances with a box thinner than
+    ``min_box_size`` pixels are dropped (torchvision's detectors reject degenerate boxes).
     """
     image = torch.from_numpy(np.ascontiguousarray(sample.image)).permute(2, 0, 1).float().div_(255.0)
     inst = sample.instances
@@ -45,6 +53,8 @@ def sample_to_tensors(sample: Sample, min_box_size: float = 1.0) -> Tuple[torch.
         "labels": torch.from_numpy(np.asarray(inst.labels, np.int64)[keep] + 1),
         "image_id": torch.tensor(int(sample.image_id), dtype=torch.int64),
     }
+    derived = np.array([bool(a.get("mask_derived", False)) for a in inst.attributes], bool).reshape(-1)
+    target["mask_derived"] = torch.from_numpy(derived[keep].copy())
     if inst.masks is not None:
         target["masks"] = torch.from_numpy(np.ascontiguousarray(inst.masks[keep]).astype(np.uint8))
     return image, target
@@ -72,7 +82,12 @@ class AugmentedDataset(Dataset):
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
+        """Select the epoch's augmentation streams, and the epoch of ``samples`` where it has one
+        (a :class:`MixedDataset` draws a new mixture each epoch)."""
         self.epoch = int(epoch)
+        samples_set_epoch = getattr(self.samples, "set_epoch", None)
+        if callable(samples_set_epoch):
+            samples_set_epoch(self.epoch)
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -169,11 +184,21 @@ def _synthetic_dataset(kwargs: Mapping[str, Any], key: str) -> Sequence[Sample]:
     raise ConfigError("pomona.data.synthetic has no on-the-fly dataset class", key)
 
 
-def build_dataset(spec: Optional[Mapping[str, Any]], key: str = "data.train") -> Optional[Sequence[Sample]]:
-    """Build the dataset a ``data.train`` / ``data.val`` config section describes (None if unset)."""
+def build_dataset(spec: Optional[Mapping[str, Any]], key: str = "data.train", *, seed: int = 0,
+                  concat: Optional[bool] = None) -> Optional[Sequence[Sample]]:
+    """Build the dataset a ``data.train`` / ``data.val`` config section describes (None if unset).
+
+    ``source: mixed`` builds every entry of ``datasets`` like a section of its own (key
+    ``<key>.datasets[j]``) and returns their :class:`MixedDataset` (``weight`` per part,
+    ``epoch_size``, drawn with ``seed``: pass the run's seed) or, with ``concat`` (default: when
+    ``key`` is ``"data.val"``), their :class:`ConcatenatedDataset`: evaluation sees every part once,
+    in order, and ``epoch_size`` / ``weight`` do not apply.
+    """
     if spec is None or spec.get("source") is None:
         return None
     source = spec["source"]
+    if source == "mixed":
+        return _mixed_dataset(spec, key, seed, key == "data.val" if concat is None else concat)
     kwargs = dict(spec.get("kwargs") or {})
     if source == "folder":
         try:
@@ -223,6 +248,220 @@ class _Subset(Sequence):
 
     def __getitem__(self, i):
         return self.dataset[self.indices[i]]
+
+
+# ----------------------------------------------------------------------------- mixtures of datasets
+
+#: Last word of the mixture's seed, so its stream never equals an augmentation stream ``(seed, epoch, index)``.
+_MIXTURE_STREAM = 0x4D495844
+
+
+def _mixed_dataset(spec: Mapping[str, Any], key: str, seed: int, concat: bool) -> Sequence[Sample]:
+    entries = spec.get("datasets") or []
+    if not isinstance(entries, (list, tuple)) or not entries:
+        raise ConfigError("source: mixed needs a non-empty list of datasets", f"{key}.datasets")
+    parts, names, weights = [], [], []
+    for j, entry in enumerate(entries):
+        part_key = f"{key}.datasets[{j}]"
+        if not isinstance(entry, Mapping) or entry.get("source") in (None, "mixed"):
+            raise ConfigError("each part of a mixture must be a folder / synthetic / factory dataset spec", part_key)
+        parts.append(build_dataset(entry, part_key))
+        names.append(f"{part_key} ({_describe_spec(entry)})")
+        weights.append(entry.get("weight", 1.0))
+    if concat:
+        return ConcatenatedDataset(parts, names)
+    return MixedDataset(parts, weights, spec.get("epoch_size"), seed, names)
+
+
+def _describe_spec(spec: Mapping[str, Any]) -> str:
+    source = spec["source"]
+    words = [source]
+    if source == "folder":
+        words.append(str(spec.get("path")))
+    elif source == "factory":
+        words.append(str(spec.get("factory")))
+    words += [f"{k}={v}" for k, v in dict(spec.get("kwargs") or {}).items()]
+    words += [f"{k}={spec[k]}" for k in ("limit", "subset_seed") if spec.get(k) is not None]
+    return " ".join(words)
+
+
+def _part_names(count: int, names: Optional[Sequence[str]]) -> List[str]:
+    if names is None:
+        return [f"part {k}" for k in range(count)]
+    if len(names) != count:
+        raise ConfigError(f"{len(names)} names for {count} datasets", "names")
+    return [str(n) for n in names]
+
+
+def _agreed_categories(parts: Sequence[Any], names: Sequence[str]) -> List[str]:
+    """The category names of the parts that declare them, which must agree (labels index them)."""
+    first: Optional[Tuple[str, List[str]]] = None
+    for name, part in zip(names, parts):
+        if not getattr(part, "categories", None):
+            continue
+        cats = dataset_categories(part)
+        if first is None:
+            first = (name, cats)
+        elif cats != first[1]:
+            raise ConfigError(f"the parts of a mixture must have the same category names in the same order: "
+                              f"{first[0]} has {first[1]}, {name} has {cats}", "datasets")
+    return [] if first is None else list(first[1])
+
+
+def _combined_masks_derived(per_part: Sequence[Optional[str]]) -> Optional[str]:
+    derived = [m for m in per_part if m]
+    if not derived:
+        return None
+    methods = "+".join(sorted(set(derived)))
+    return methods if len(derived) == len(per_part) else f"{methods} ({len(derived)} of {len(per_part)} parts)"
+
+
+class _Parts(Sequence):
+    """What a mixture and a concatenation share: parts, names, lengths, agreed categories, masks info."""
+
+    def __init__(self, datasets: Sequence[Sequence[Sample]], names: Optional[Sequence[str]]):
+        self.datasets = list(datasets)
+        if not self.datasets:
+            raise ConfigError("a mixture needs at least one dataset", "datasets")
+        self.names = _part_names(len(self.datasets), names)
+        self.lengths = [len(d) for d in self.datasets]
+        for name, length in zip(self.names, self.lengths):
+            if length == 0:
+                raise EmptyDatasetError("the dataset holds no images", name)
+        self.categories = _agreed_categories(self.datasets, self.names)
+        self.part_masks_derived: List[Optional[str]] = [getattr(d, "masks_derived", None) for d in self.datasets]
+        self.masks_derived = _combined_masks_derived(self.part_masks_derived)
+
+    def locate(self, index: int) -> Tuple[int, int]:
+        """``(part, item)``: item ``index`` is ``self.datasets[part][item]``."""
+        raise NotImplementedError
+
+    def __getitem__(self, index):  # type: ignore[override]
+        if isinstance(index, slice):
+            return [self[i] for i in range(*index.indices(len(self)))]
+        part, item = self.locate(operator.index(index))
+        return self.datasets[part][item]
+
+
+class MixedDataset(_Parts):
+    """Several datasets sampled with weights: ``epoch_size`` items per epoch, drawn anew each epoch.
+
+    :meth:`set_epoch` draws, from a generator seeded by ``(seed, epoch)``, the part of every index
+    (independently: part ``k`` with probability ``weights[k] / sum(weights)``) and a permutation of
+    every part; the indices that drew part ``k`` take its items in that order, so a part is drawn
+    without replacement within an epoch, and cycles through the same permutation again only when
+    the epoch draws it more often than it has items. Item ``i`` of epoch ``e`` is therefore a pure
+    function of ``(seed, e, i)``: a resumed run, every process of a DDP run and every DataLoader
+    worker (which gets a copy of the dataset made after ``set_epoch``) see the same items.
+
+    Args:
+        datasets: the parts, each a non-empty ``Sequence[Sample]``.
+        weights: one per part, > 0 (default: all 1); only their ratios matter.
+        epoch_size: items per epoch (default: the sum of the parts' lengths).
+        seed: base seed (>= 0; the trainer passes the run's seed).
+        names: a label per part for messages and :meth:`summary`.
+
+    Attributes:
+        datasets, names, lengths, weights, epoch_size, seed, epoch.
+        categories: the category names every part that declares some agrees on (ConfigError otherwise).
+        part_masks_derived: per part, how its masks were derived from boxes (``"ellipse"``) or None;
+        masks_derived: those combined into one description, None when no part derives masks.
+    """
+
+    def __init__(self, datasets: Sequence[Sequence[Sample]], weights: Optional[Sequence[float]] = None,
+                 epoch_size: Optional[int] = None, seed: int = 0, names: Optional[Sequence[str]] = None):
+        super().__init__(datasets, names)
+        weights = [1.0] * len(self.datasets) if weights is None else [float(w) for w in weights]
+        if len(weights) != len(self.datasets):
+            raise ConfigError(f"{len(weights)} weights for {len(self.datasets)} datasets", "weights")
+        for name, weight in zip(self.names, weights):
+            if not (math.isfinite(weight) and weight > 0):
+                raise ConfigError(f"the sampling weight must be > 0, got {weight}", name)
+        self.weights = weights
+        self.epoch_size = sum(self.lengths) if epoch_size is None else int(epoch_size)
+        if self.epoch_size < 1:
+            raise ConfigError(f"epoch_size must be >= 1, got {epoch_size}", "epoch_size")
+        self.seed = int(seed)
+        if self.seed < 0:
+            raise ConfigError(f"the mixture's seed must be >= 0, got {seed}", "seed")
+        self.set_epoch(0)
+
+    @property
+    def probabilities(self) -> List[float]:
+        """Per part, the probability that an index draws it (the weights normalised)."""
+        total = sum(self.weights)
+        return [w / total for w in self.weights]
+
+    def epoch_mapping(self, epoch: int) -> Tuple[np.ndarray, np.ndarray]:
+        """``(part int64[epoch_size], item int64[epoch_size])``: index ``i`` of ``epoch`` is item
+        ``item[i]`` of part ``part[i]``."""
+        rng = np.random.default_rng([self.seed, int(epoch), 0, _MIXTURE_STREAM])
+        part = rng.choice(len(self.datasets), size=self.epoch_size, p=self.probabilities).astype(np.int64)
+        item = np.empty(self.epoch_size, np.int64)
+        for k, length in enumerate(self.lengths):
+            where = np.flatnonzero(part == k)
+            item[where] = rng.permutation(length)[np.arange(len(where)) % length]
+        return part, item
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+        self._part, self._item = self.epoch_mapping(self.epoch)
+
+    def __len__(self) -> int:
+        return self.epoch_size
+
+    def locate(self, index: int) -> Tuple[int, int]:
+        if not -self.epoch_size <= index < self.epoch_size:
+            raise IndexError(f"index {index} out of range for a mixture of {self.epoch_size} items per epoch")
+        return int(self._part[index]), int(self._item[index])
+
+    def summary(self) -> Dict[str, Any]:
+        """The mixture in numbers (JSON-ready, for logs and model cards): per part its name, length,
+        weight, expected share of an epoch, expected draws per epoch and passes over the part."""
+        parts = []
+        for name, length, weight, p, derived in zip(self.names, self.lengths, self.weights, self.probabilities,
+                                                    self.part_masks_derived):
+            parts.append({"name": name, "length": length, "weight": weight, "share": p,
+                          "expected_per_epoch": p * self.epoch_size, "expected_passes": p * self.epoch_size / length,
+                          "masks_derived": derived})
+        return {"kind": "mixed", "epoch_size": self.epoch_size, "seed": self.seed, "categories": self.categories,
+                "parts": parts}
+
+
+class ConcatenatedDataset(_Parts):
+    """The parts one after another (a ``mixed`` validation split: every part evaluated once, in order)."""
+
+    def __init__(self, datasets: Sequence[Sequence[Sample]], names: Optional[Sequence[str]] = None):
+        super().__init__(datasets, names)
+        self._ends = np.cumsum(self.lengths).tolist()
+
+    def __len__(self) -> int:
+        return self._ends[-1]
+
+    def locate(self, index: int) -> Tuple[int, int]:
+        total = len(self)
+        if not -total <= index < total:
+            raise IndexError(f"index {index} out of range for {total} images")
+        index %= total
+        part = bisect.bisect_right(self._ends, index)
+        return part, index - (self._ends[part - 1] if part else 0)
+
+    def summary(self) -> Dict[str, Any]:
+        parts = [{"name": n, "length": length, "masks_derived": m}
+                 for n, length, m in zip(self.names, self.lengths, self.part_masks_derived)]
+        return {"kind": "concatenated", "length": len(self), "categories": self.categories, "parts": parts}
+
+
+def format_mixture_summary(summary: Mapping[str, Any]) -> str:
+    """:meth:`MixedDataset.summary` as text (one line per part), e.g. for a log or a model card."""
+    lines = [f"a mixture of {len(summary['parts'])} datasets, {summary['epoch_size']} images per epoch "
+             f"(seed {summary['seed']}):"]
+    for part in summary["parts"]:
+        derived = f", masks derived from boxes ({part['masks_derived']})" if part.get("masks_derived") else ""
+        lines.append(f"  {part['name']}: {part['length']} images, weight {part['weight']:g}, "
+                     f"{100 * part['share']:.1f}% of each epoch (~{part['expected_per_epoch']:.0f} images, "
+                     f"{part['expected_passes']:.2f} passes){derived}")
+    return "\n".join(lines)
 
 
 def dataset_categories(dataset: Any, num_classes: Optional[int] = None) -> List[str]:

@@ -9,6 +9,9 @@ the data loader gets its own generator so it never draws from the global RNG. A 
 therefore needs only the model, optimizer, scheduler (and AMP scaler) states, the position
 ``(epoch, iteration within the epoch)`` and the global python / numpy / torch RNG states (one per
 process), and a resumed run repeats the uninterrupted one bit for bit on the same hardware.
+Mixed training data (:class:`pomona.engine.data.MixedDataset`) keeps this: which part and item
+index ``i`` of epoch ``e`` maps to is a pure function of ``(seed, e, i)``, set through
+``AugmentedDataset.set_epoch`` before each epoch's loader iterator (and so its workers) is created.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import importlib
+import json
 import logging
 import random
 import signal
@@ -33,8 +37,8 @@ from pomona.data.transforms import TrainAugmentation
 from pomona.engine import checkpoint as ckpt
 from pomona.engine import distributed as D
 from pomona.engine.config import dump_config
-from pomona.engine.data import (AugmentedDataset, ShardedBatchSampler, build_dataset, collate, dataset_categories,
-                                derived_scale_ranges, take_first)
+from pomona.engine.data import (AugmentedDataset, MixedDataset, ShardedBatchSampler, build_dataset, collate,
+                                dataset_categories, derived_scale_ranges, format_mixture_summary, take_first)
 from pomona.engine.logging import MetricLogger
 from pomona.engine.solver import ModelEMA, build_optimizer, build_scheduler, lr_factor
 from pomona.errors import CheckpointError, ConfigError, EmptyDatasetError, ModelError
@@ -146,7 +150,9 @@ class _Trainer:
         self.identity = ckpt.model_identity(self.model)
         self.sampler = ShardedBatchSampler(len(train_dataset), self.solver["batch_size"], info.rank,
                                            info.world_size, seed=seed, shuffle=True)
-        self.dataset = AugmentedDataset(train_dataset, TrainAugmentation.from_config(config["augment"]), seed)
+        self.data_mixture = train_dataset.summary() if isinstance(train_dataset, MixedDataset) else None
+        augment = TrainAugmentation.for_dataset(config["augment"], train_dataset)  # + mosaic / copy-paste when on
+        self.dataset = AugmentedDataset(train_dataset, augment, seed)
         self.loader = DataLoader(self.dataset, batch_sampler=self.sampler, collate_fn=collate,
                                  num_workers=config["data"]["num_workers"],
                                  generator=torch.Generator().manual_seed(seed))
@@ -191,6 +197,10 @@ class _Trainer:
         if data.get("iters_per_epoch") != self.iters_per_epoch:
             raise CheckpointError(f"the checkpoint has {data.get('iters_per_epoch')} iterations per epoch, this run "
                                   f"{self.iters_per_epoch} (dataset or batch size changed)", path)
+        saved_mixture = data.get("data_mixture")
+        if saved_mixture is not None and _mixture_identity(saved_mixture) != _mixture_identity(self.data_mixture):
+            raise CheckpointError("the training data mixture differs from the checkpoint's (part lengths, weights, "
+                                  "epoch_size or seed): the resumed run would not repeat the interrupted one", path)
         self.epoch, self.epoch_iter, self.iteration = data["epoch"], data["epoch_iter"], data["iteration"]
         rng_states = data.get("rng") or []
         if len(rng_states) == self.info.world_size:
@@ -210,6 +220,7 @@ class _Trainer:
             epoch=self.epoch, epoch_iter=self.epoch_iter, iteration=self.iteration,
             iters_per_epoch=self.iters_per_epoch, world_size=self.info.world_size,
             rng=rng, config=self.config, categories=self.categories,
+            **({"data_mixture": self.data_mixture} if self.data_mixture is not None else {}),
         )
 
     # -- one step ------------------------------------------------------------------------------
@@ -246,6 +257,13 @@ class _Trainer:
         out["loss"] = float(total.detach())
         out["lr"] = lr
         return out
+
+
+def _mixture_identity(summary: Optional[Mapping[str, Any]]) -> Any:
+    """What must not change for a mixture to resume exactly (not the names: paths may move)."""
+    if summary is None:
+        return None
+    return (summary["epoch_size"], summary["seed"], [(p["length"], p["weight"]) for p in summary["parts"]])
 
 
 def _progress(trainer: _Trainer):
@@ -295,6 +313,8 @@ def _run_epochs(trainer: _Trainer, logger: MetricLogger, stop: _StopFlag) -> Dic
     try:
         while trainer.epoch < trainer.solver["epochs"] and not stopped:
             trainer.sampler.set_epoch(trainer.epoch, trainer.epoch_iter)
+            # Before `iter(loader)`: workers (not persistent) get a copy of the dataset with this epoch
+            # set, its augmentation streams and a mixture's draw included.
             trainer.dataset.set_epoch(trainer.epoch)
             trainer.model.train()
             for images, targets in trainer.loader:
@@ -345,15 +365,18 @@ def train(
 
     Returns:
         ``output_dir``, ``checkpoint`` (last), ``epoch``, ``iteration``, ``total_iterations``,
-        ``stopped_early``, ``train_time_s``, ``images_per_s``, ``last_losses``, ``world_size`` and
-        ``metrics`` (evaluation on the validation set, or None).
+        ``stopped_early``, ``train_time_s``, ``images_per_s``, ``last_losses``, ``world_size``,
+        ``data_mixture`` (:meth:`MixedDataset.summary` of mixed training data, also written to
+        ``<out_dir>/data_mixture.json`` and stored in the checkpoints; else None) and ``metrics``
+        (evaluation on the validation set, or None).
     """
     import_config_modules(config)
     info = D.init_distributed(config["train"]["device"])
     out = Path(out_dir if out_dir is not None else config["output_dir"])
     if resume and not (out / LAST_CHECKPOINT).is_file():
         raise CheckpointError("--resume: no checkpoint to resume from", out / LAST_CHECKPOINT)
-    train_dataset = train_dataset if train_dataset is not None else build_dataset(config["data"]["train"])
+    if train_dataset is None:
+        train_dataset = build_dataset(config["data"]["train"], seed=int(config["seed"]))
     if train_dataset is None:
         raise ConfigError("no training data: set data.train.source", "data.train")
     if len(train_dataset) == 0:
@@ -364,6 +387,8 @@ def train(
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_text(out / "config.yaml", dump_config(config))
     trainer = _Trainer(config, info, out, train_dataset, resume)
+    if info.is_main and trainer.data_mixture is not None:
+        _record_mixture(trainer.data_mixture, out)
     logger = MetricLogger(out, enabled=info.is_main, tensorboard=config["train"]["tensorboard"],
                           resume_iteration=trainer.iteration if resume else None)
     try:
@@ -373,12 +398,18 @@ def train(
         logger.close()
     result = {"output_dir": str(out), "checkpoint": str(trainer.checkpoint_path()), "epoch": trainer.epoch,
               "iteration": trainer.iteration, "total_iterations": trainer.total_iters,
-              "world_size": info.world_size, "metrics": None, **summary}
+              "world_size": info.world_size, "data_mixture": trainer.data_mixture, "metrics": None, **summary}
     finished = trainer.iteration >= trainer.total_iters
     if finished and config["train"]["evaluate"]:
         result["metrics"] = _final_evaluation(config, trainer, val_dataset, out)
     D.barrier()
     return result
+
+
+def _record_mixture(mixture: Mapping[str, Any], out: Path) -> None:
+    """Log the mixture once and keep it beside the run's config (for a model card)."""
+    logger.info("training data: %s", format_mixture_summary(mixture))
+    atomic_write_text(out / "data_mixture.json", json.dumps(mixture, indent=2) + "\n")
 
 
 def _final_evaluation(config: Dict[str, Any], trainer: _Trainer, val_dataset, out: Path):

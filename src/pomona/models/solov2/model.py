@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Dict, List, Optional, Sequence, Tuple
 
+import torch
 import torch.nn as nn
 from torch import Tensor
 from torchvision.models.detection.transform import GeneralizedRCNNTransform
@@ -11,7 +12,7 @@ from torchvision.models.detection.transform import GeneralizedRCNNTransform
 from pomona.errors import ModelError
 from pomona.models.backbones import Backbone
 from pomona.models.solov2.head import SOLOv2Head, head_strides
-from pomona.models.solov2.losses import solov2_losses
+from pomona.models.solov2.losses import MASK_LOSSES, color_similarity, downsampled_lab, solov2_losses
 from pomona.models.solov2.neck import FPNNeck, MaskFeatureBranch
 from pomona.models.solov2.postprocess import PostprocessConfig, predict_batch
 from pomona.models.solov2.targets import build_targets
@@ -57,10 +58,23 @@ class SOLOv2(nn.Module):
         pos_scale: centre-region scale for positive cells.
         test_cfg: inference thresholds.
         dice_weight, focal_weight, focal_alpha, focal_gamma: loss settings.
+        mask_loss: ``"dice"`` (SOLOv2) or ``"boxinst"``: instances whose target says
+            ``mask_derived`` (a mask made from the box, e.g. an inscribed ellipse) train with
+            BoxInst's projection and pairwise colour-affinity terms instead of Dice against that
+            mask (:func:`~pomona.models.solov2.losses.solov2_losses`); the others keep Dice.
+        boxinst_projection_weight, boxinst_pairwise_weight: weights of the two BoxInst terms (both
+            also times ``dice_weight``, like the Dice they replace).
+        boxinst_theta, boxinst_tau, boxinst_dilation: colour similarity
+            ``exp(-||lab_i - lab_j|| / theta)`` of a pixel and its 8 neighbours at ``dilation`` on
+            the mask-feature grid; pairs below ``tau`` are left out.
+        boxinst_warmup_iters: the pairwise term ramps in linearly over this many training
+            iterations (BoxInst: 10k); the model counts its training forwards in the buffer
+            ``boxinst_iter`` (in the state dict, so a resumed run continues the ramp).
 
     ``forward(images: list[Tensor[3, H, W]] in 0..1, targets=None)``: losses ``loss_ins`` and
-    ``loss_cate`` in training, else one dict per image (boxes, labels 1-based, scores, masks
-    float32[N, 1, H, W]) at the original image size.
+    ``loss_cate`` (with ``boxinst`` also ``loss_box_proj`` and ``loss_box_pair``) in training,
+    else one dict per image (boxes, labels 1-based, scores, masks float32[N, 1, H, W]) at the
+    original image size.
     """
 
     def __init__(
@@ -75,6 +89,13 @@ class SOLOv2(nn.Module):
         focal_weight: float = 1.0,
         focal_alpha: float = 0.25,
         focal_gamma: float = 2.0,
+        mask_loss: str = "dice",
+        boxinst_projection_weight: float = 1.0,
+        boxinst_pairwise_weight: float = 1.0,
+        boxinst_theta: float = 2.0,
+        boxinst_tau: float = 0.3,
+        boxinst_dilation: int = 2,
+        boxinst_warmup_iters: int = 500,
     ):
         super().__init__()
         self.network = network
@@ -86,6 +107,17 @@ class SOLOv2(nn.Module):
         self.test_cfg = test_cfg or PostprocessConfig()
         self.loss_cfg = dict(dice_weight=dice_weight, focal_weight=focal_weight, focal_alpha=focal_alpha,
                              focal_gamma=focal_gamma)
+        _check_mask_loss(mask_loss, boxinst_projection_weight, boxinst_pairwise_weight, boxinst_theta,
+                         boxinst_tau, boxinst_dilation, boxinst_warmup_iters)
+        self.mask_loss = mask_loss
+        if mask_loss == "boxinst":
+            self.loss_cfg.update(mask_loss=mask_loss, boxinst_projection_weight=float(boxinst_projection_weight),
+                                 boxinst_pairwise_weight=float(boxinst_pairwise_weight),
+                                 boxinst_tau=float(boxinst_tau), boxinst_dilation=int(boxinst_dilation))
+            self.boxinst_theta = float(boxinst_theta)
+            self.boxinst_warmup_iters = int(boxinst_warmup_iters)
+            # Only this loss has the buffer: state dicts of Dice models stay as they were.
+            self.register_buffer("boxinst_iter", torch.zeros((), dtype=torch.int64))
         self.strides = head_strides([spec.stride for spec in network.neck.output_shape().values()])
 
     @property
@@ -103,12 +135,28 @@ class SOLOv2(nn.Module):
                 targets, num_grids=self.network.head.num_grids, scale_ranges=self.scale_ranges,
                 input_size=input_size, pos_scale=self.pos_scale, num_classes=self.num_classes,
             )
+            extra = self._boxinst_inputs(image_list, targets, mask_feats) if self.mask_loss == "boxinst" else {}
             return solov2_losses(cate_logits, kernels, mask_feats, level_targets, targets, input_size,
-                                 num_classes=self.num_classes, **self.loss_cfg)
+                                 num_classes=self.num_classes, **self.loss_cfg, **extra)
         return predict_batch(
             cate_logits, kernels, mask_feats, strides=self.strides, input_size=input_size,
             image_sizes=image_list.image_sizes, original_sizes=original_sizes, cfg=self.test_cfg,
         )
+
+    def _boxinst_inputs(self, image_list, targets, mask_feats: Tensor) -> dict:
+        """Counts this training iteration; the pairwise warm-up factor and, when a target has a
+        derived mask, the colour similarity of the input at the mask-feature size."""
+        with torch.no_grad():
+            self.boxinst_iter += 1
+            warmup = self.boxinst_warmup_iters
+            factor = (self.boxinst_iter.float() / warmup).clamp(max=1.0) if warmup > 0 else 1.0
+            similarity = None
+            if any(bool(t["mask_derived"].any()) for t in targets if "mask_derived" in t):
+                lab, valid = downsampled_lab(image_list.tensors, image_list.image_sizes, self.transform.image_mean,
+                                             self.transform.image_std, tuple(mask_feats.shape[-2:]))
+                similarity = color_similarity(lab, valid, dilation=self.loss_cfg["boxinst_dilation"],
+                                              theta=self.boxinst_theta)
+        return {"color_similarity": similarity, "pairwise_factor": factor}
 
     def _check_inputs(self, images, targets) -> None:
         if not isinstance(images, (list, tuple)) or not images:
@@ -123,6 +171,32 @@ class SOLOv2(nn.Module):
                 missing = {"boxes", "labels", "masks"} - set(target)
                 if missing:
                     raise ModelError(f"SOLOv2 targets need boxes, labels and masks; missing {sorted(missing)}")
+                derived = target.get("mask_derived")
+                if derived is not None and (not isinstance(derived, Tensor) or derived.numel() != len(target["boxes"])):
+                    raise ModelError(f"target mask_derived must be a bool tensor with one entry per box "
+                                     f"({len(target['boxes'])}), got {getattr(derived, 'shape', type(derived))}")
+
+
+def _check_mask_loss(mask_loss, projection_weight, pairwise_weight, theta, tau, dilation, warmup_iters) -> None:
+    if mask_loss not in MASK_LOSSES:
+        raise ModelError(f"mask_loss must be one of {', '.join(MASK_LOSSES)}, got {mask_loss!r}")
+    numbers = dict(boxinst_projection_weight=projection_weight, boxinst_pairwise_weight=pairwise_weight,
+                   boxinst_theta=theta, boxinst_tau=tau, boxinst_dilation=dilation,
+                   boxinst_warmup_iters=warmup_iters)
+    for name, value in numbers.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ModelError(f"{name} must be a number, got {value!r}")
+    if projection_weight < 0 or pairwise_weight < 0:
+        raise ModelError(f"boxinst weights must be >= 0, got projection {projection_weight}, "
+                         f"pairwise {pairwise_weight}")
+    if not theta > 0:
+        raise ModelError(f"boxinst_theta must be > 0, got {theta}")
+    if not 0 < tau <= 1:
+        raise ModelError(f"boxinst_tau must be in (0, 1] (it thresholds a colour similarity), got {tau}")
+    if int(dilation) != dilation or dilation < 1:
+        raise ModelError(f"boxinst_dilation must be a positive integer, got {dilation}")
+    if int(warmup_iters) != warmup_iters or warmup_iters < 0:
+        raise ModelError(f"boxinst_warmup_iters must be an integer >= 0, got {warmup_iters}")
 
 
 def build_solov2(
@@ -158,7 +232,8 @@ def build_solov2(
         image_mean, image_std: override the backbone's normalisation.
         position_prior: add the quadratic position prior to every dynamic mask (see
             :class:`~pomona.models.solov2.head.SOLOv2Head`); not part of SOLOv2 or the paper.
-        **kwargs: :class:`SOLOv2` options (scale_ranges, pos_scale, test_cfg, loss weights).
+        **kwargs: :class:`SOLOv2` options (scale_ranges, pos_scale, test_cfg, loss weights, mask_loss
+            and the ``boxinst_*`` settings).
     """
     if attention not in ATTENTION_PLACES:
         raise ModelError(f"attention must be one of {', '.join(ATTENTION_PLACES)}, got {attention!r}")
