@@ -21,7 +21,7 @@ from pomona.data.synthetic import (
     write_synthetic,
 )
 from pomona.errors import CameraError, ConfigError
-from pomona.ops.masks import rle_to_mask
+from pomona.ops.masks import masks_to_boxes, rle_to_mask
 
 # pycocotools' annToMask trips numpy 2's copy-keyword deprecation; not ours to fix.
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
@@ -378,3 +378,94 @@ def test_written_set_reads_back_with_the_dataset_readers(tmp_path):
     np.testing.assert_array_equal(sample.instances.masks, original.instances.masks)
     assert [a["pickable"] for a in sample.instances.attributes] == [a["pickable"] for a in
                                                                    original.instances.attributes]
+
+
+# ------------------------------------------------------------------------------------------- look-alikes
+@pytest.fixture(scope="module")
+def lookalike_pairs():
+    """The same scenes without and with round look-alikes (hard negatives), exact depth."""
+    plain = [generate_scene(i, seed=3, size=SIZE, sensor=SensorModel.ideal()) for i in range(4)]
+    busy = [generate_scene(i, seed=3, size=SIZE, sensor=SensorModel.ideal(), distractor_density=25.0)
+            for i in range(4)]
+    return list(zip(plain, busy))
+
+
+def test_lookalikes_are_in_colour_and_depth_but_never_instances(lookalike_pairs):
+    kinds = set()
+    for plain, busy in lookalike_pairs:
+        shown = busy.meta["distractor_mask"]
+        records = busy.meta["distractors"]
+        assert shown.any() and sum(r["visible_area"] for r in records) == shown.sum()
+        kinds.update(r["kind"] for r in records if r["visible_area"])
+        # Their depth is the nearest analytic ray-ellipsoid hit among them.
+        vs, us = np.nonzero(shown)
+        nearest = np.full(len(vs), np.inf)
+        for r in records:
+            z, disc = _ray_ellipsoid_z(busy.intrinsics, us, vs, r["centre_m"], r["semi_axes_m"], r["axes"])
+            nearest = np.where(disc >= 0, np.minimum(nearest, z), nearest)
+        assert np.abs(busy.depth[vs, us] - nearest).max() < 2e-5
+        # No instance covers a look-alike pixel; away from them, nothing changes.
+        assert not (busy.instances.masks & shown[None]).any()
+        np.testing.assert_array_equal(busy.depth[~shown], plain.depth[~shown])
+        near = cv2.dilate(shown.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)  # the optical blur
+        np.testing.assert_array_equal(busy.image[~near], plain.image[~near])
+        assert (busy.image[shown] != plain.image[shown]).any(axis=1).mean() > 0.9
+        assert busy.meta["scene"]["num_distractors"] == len(records)
+        assert {k: v for k, v in busy.meta["scene"].items() if k != "num_distractors"} == plain.meta["scene"]
+    assert kinds == {"ball", "peach", "plum", "leaf-clump"}
+
+
+def test_apples_hidden_by_lookalikes_lose_exactly_those_pixels(lookalike_pairs):
+    hidden_total = vanished = 0
+    for plain, busy in lookalike_pairs:
+        shown = busy.meta["distractor_mask"]
+        after = {a["apple_index"]: k for k, a in enumerate(busy.instances.attributes)}
+        for k, attrs in enumerate(plain.instances.attributes):
+            before = plain.instances.masks[k]
+            expected = before & ~shown
+            if not expected.any():
+                assert attrs["apple_index"] not in after  # hidden completely: no instance
+                vanished += 1
+                continue
+            j = after.pop(attrs["apple_index"])
+            np.testing.assert_array_equal(busy.instances.masks[j], expected)
+            busy_attrs = busy.instances.attributes[j]
+            assert tuple(busy.instances.boxes[j]) == tuple(masks_to_boxes(expected[None])[0])
+            amodal = busy_attrs["amodal_mask"]
+            np.testing.assert_array_equal(amodal, attrs["amodal_mask"])
+            assert busy_attrs["occluder_pixels"].get("distractor", 0) == (amodal & shown).sum()
+            assert sum(busy_attrs["occluder_pixels"].values()) == (amodal & ~busy.instances.masks[j]).sum()
+            # Each lost pixel is one where a look-alike's surface lies in front of the apple's.
+            vs, us = np.nonzero(before & shown)
+            if len(vs):
+                z, _ = _ray_ellipsoid_z(busy.intrinsics, us, vs, attrs["centre_m"], attrs["semi_axes_m"], attrs["axes"])
+                assert (busy.depth[vs, us] < z).all()
+                hidden_total += len(vs)
+        assert not after, "look-alikes never add apples"
+    assert hidden_total > 0
+
+
+def test_lookalikes_off_is_the_plain_generator_and_bad_knobs_raise():
+    from pomona.data.synthetic import SyntheticOrchard
+    from pomona.data.synthetic.render import cast_scene
+    from pomona.data.synthetic.shading import hedge_visible
+
+    default = generate_scene(2, seed=1, size=(160, 120))
+    off = generate_scene(2, seed=1, size=(160, 120), distractor_density=0.0)
+    np.testing.assert_array_equal(default.image, off.image)
+    np.testing.assert_array_equal(default.depth, off.depth)
+    assert default.meta == off.meta and "distractors" not in default.meta
+    assert "num_distractors" not in default.meta["scene"]
+    with pytest.raises(ConfigError, match="distractor_density"):
+        generate_scene(0, size=(64, 48), distractor_density=-1.0)
+    with pytest.raises(ConfigError, match="distractor_weights"):
+        generate_scene(0, size=(64, 48), distractor_density=1.0, distractor_weights=(1.0, 0.0))
+    # Culling the next row behind the near row stays exact with look-alikes in the near row.
+    orchard = SyntheticOrchard(size=(240, 180), knobs={"distractor_density": 25.0})
+    scene = orchard.scene(0, seed=3)
+    assert len(scene.distractors) > 0
+    culled = cast_scene(scene, orchard.intrinsics, orchard.rays, hedge_visible(scene, orchard.rays))
+    full = cast_scene(scene, orchard.intrinsics, orchard.rays, hedge_visible(scene, orchard.rays),
+                      cull_hidden=False, leaf_spans=False)
+    np.testing.assert_array_equal(culled.object_id, full.object_id)
+    np.testing.assert_array_equal(culled.depth, full.depth)

@@ -13,11 +13,17 @@ Ground truth per apple (``Sample.instances.attributes[k]``, copied into the COCO
 columns of ``axes`` are the local axes), ``diameter_mm``, ``variety``, ``visible_area``,
 ``amodal_area``, ``visible_fraction`` (= visible / amodal pixels inside the image), ``truncated``
 (cut by the image border), ``occluder_types`` / ``occluder_pixels`` (``leaf``, ``branch`` (trunks
-too), ``wire``, ``fruit``: what is seen in the amodal pixels where the apple is not; the next row's
-foliage wall counts as ``leaf``), ``picking_point_m`` (first surface point on the ray through the
+too), ``wire``, ``fruit``, ``distractor``: what is seen in the amodal pixels where the apple is not;
+the next row's foliage wall counts as ``leaf``), ``picking_point_m`` (first surface point on the ray through the
 centre), ``picking_point_px``, ``picking_point_visible``, ``pickable`` / ``enclosing_circle`` /
 ``circle_iou`` (the segmentation paper's rule, :func:`paper_pickable`, on the true visible mask),
 ``background_row`` and ``amodal_mask`` (``bool[H, W]``; RLE in the COCO file).
+
+Hard negatives: the ``distractor_density`` knob (look-alikes per square metre of the near wall;
+0 by default) adds round objects that are not apples (:data:`DISTRACTOR_KINDS`: reflective
+bird-scare balls and tags, peach-like and plum-like fruit, clumps of dark red leaves). They are ray
+cast like everything else, so they appear in colour and depth and hide apples behind them, but they
+are never instances; ``meta["distractors"]`` / ``meta["distractor_mask"]`` say where they are.
 
 Decisions: every apple with at least one visible pixel is an instance, the next row's too
 (``background_row: true``, centres beyond 1.2 m; near-row centres are closer than 1.18 m), so users
@@ -39,7 +45,7 @@ from pomona.data.synthetic.dataset import (
     generate_scene,
     write_synthetic,
 )
-from pomona.data.synthetic.scene import SCENE_PRESETS, SceneConfig, scene_config
+from pomona.data.synthetic.scene import DISTRACTOR_KINDS, SCENE_PRESETS, SceneConfig, scene_config
 from pomona.data.synthetic.sensor import SensorModel
 from pomona.data.synthetic.truth import OCCLUDER_TYPES, paper_pickable
 
@@ -55,6 +61,7 @@ __all__ = [
     "generate_scene",
     "write_synthetic",
     "SCENE_PRESETS",
+    "DISTRACTOR_KINDS",
     "SceneConfig",
     "scene_config",
     "SensorModel",

@@ -23,7 +23,7 @@ from pomona.data.synthetic.render import RayTable, cast_scene, pixel_rays
 from pomona.data.synthetic.scene import Scene, SceneConfig, sample_scene, scene_config
 from pomona.data.synthetic.sensor import SensorModel, apply_sensor
 from pomona.data.synthetic.shading import hedge_visible, shade_scene, to_srgb8
-from pomona.data.synthetic.truth import apple_truths
+from pomona.data.synthetic.truth import apple_truths, distractor_truths
 from pomona.errors import ConfigError, DataError
 
 __all__ = ["SyntheticConfig", "SyntheticOrchard", "generate_scene", "SyntheticDataset", "write_synthetic",
@@ -97,7 +97,11 @@ class SyntheticOrchard:
             :class:`Sample` with ``image uint8[H, W, 3]``, ``depth float32[H, W]`` (metres, 0 = none),
             the intrinsics and :class:`Instances` (visible masks, boxes from them, label 0 = apple,
             per-apple truth in ``attributes``; see :func:`~pomona.data.synthetic.truth.apple_truths`).
-            ``meta`` holds ``scene`` (sampled parameters), ``exact_depth`` is not kept.
+            ``meta`` holds ``scene`` (sampled parameters), ``exact_depth`` is not kept. With the
+            ``distractor_density`` knob on, look-alikes appear in colour and depth but never as
+            instances (they may hide apples); ``meta["distractors"]`` lists them and
+            ``meta["distractor_mask"]`` (``bool[H, W]``) marks their pixels
+            (:func:`~pomona.data.synthetic.truth.distractor_truths`).
         """
         scene_rng, sensor_rng, image_rng = _seed_streams(seed, index)
         scene = sample_scene(scene_rng, self.intrinsics, self.scene_config)
@@ -121,6 +125,8 @@ class SyntheticOrchard:
             "intrinsics": self.intrinsics.to_dict(),
             "num_background_row": int(sum(a["background_row"] for a in attributes)),
         }
+        if self.scene_config.distractor_density > 0:
+            meta["distractor_mask"], meta["distractors"] = distractor_truths(scene, geometry)
         return Sample(image, instances, depth, self.intrinsics, image_id=int(index) + 1,
                       file_name=f"rgb/{name}.png", meta=meta)
 

@@ -260,8 +260,9 @@ class Geometry:
     Attributes:
         depth: ``float32[H, W]`` z of the nearest hit (``inf`` for sky).
         object_id: ``int32[H, W]``: apples ``0..Na-1``, leaves ``leaf_base..``, capsules
-            ``capsule_base..``; :data:`SKY`, :data:`GROUND`, ``HEDGE - k``.
-        leaf_base, capsule_base: id offsets.
+            ``capsule_base..``, look-alikes (:class:`~pomona.data.synthetic.scene.Distractors`)
+            ``distractor_base..``; :data:`SKY`, :data:`GROUND`, ``HEDGE - k``.
+        leaf_base, capsule_base, distractor_base: id offsets.
         apple_rects: ``int64[Na, 4]`` inclusive pixel rectangles (``apple_valid`` false = culled).
         apple_amodal: per apple ``bool[h, w]`` crop of the pixels its surface covers (``None`` if culled).
         leaf_local: ``float32[H, W, 2]`` leaf coordinates ``(s, w)`` where a leaf is visible.
@@ -275,6 +276,7 @@ class Geometry:
     apple_valid: np.ndarray
     apple_amodal: List[np.ndarray | None]
     leaf_local: np.ndarray
+    distractor_base: int
 
 
 def _background(scene: Scene, rays: RayTable, hedge_visible, depth: np.ndarray, ids: np.ndarray) -> None:
@@ -302,7 +304,8 @@ def _background(scene: Scene, rays: RayTable, hedge_visible, depth: np.ndarray, 
 
 
 def _apple_fragments(apples, sel: np.ndarray, intrinsics: Intrinsics, rays: RayTable):
-    """Hits of the apples ``sel``: (pix, t, ids, rects, valid, start, t_all) with ``t_all`` per fragment."""
+    """Hits of the apples ``sel`` (or of any ellipsoids with ``centres``, ``semi_axes`` and ``world_to_local``):
+    (pix, t, ids, rects, valid, start, t_all) with ``t_all`` per fragment."""
     r = apples.semi_axes[sel].max(1)[:, None]
     centres = apples.centres[sel]
     rects, valid = bounding_rects(centres - r, centres + r, intrinsics)
@@ -409,9 +412,9 @@ def cast_scene(scene: Scene, intrinsics: Intrinsics, rays: RayTable | None = Non
                cull_hidden: bool = True, leaf_spans: bool = True) -> Geometry:
     """Cast every pixel's ray into the scene.
 
-    The near row is cast first; next-row objects whose pixel rectangle the near row already covers
-    completely (at a nearer depth than :data:`_FAR_ROW_MIN_Z`) are skipped, which halves the work behind a dense
-    canopy without changing any pixel.
+    The near row (look-alikes included) is cast first; next-row objects whose pixel rectangle the
+    near row already covers completely (at a nearer depth than :data:`_FAR_ROW_MIN_Z`) are skipped,
+    which halves the work behind a dense canopy without changing any pixel.
 
     Args:
         scene: the scene (camera frame).
@@ -436,6 +439,7 @@ def cast_scene(scene: Scene, intrinsics: Intrinsics, rays: RayTable | None = Non
     ids = np.full(h * w, SKY, np.int32)
     apples, leaves, caps = scene.apples, scene.leaves, scene.capsules
     leaf_base, capsule_base = len(apples), len(apples) + len(leaves)
+    distractor_base = capsule_base + len(caps)
     pieces: List[Tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     leaf_hits: List[Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
     apple_passes = []
@@ -468,6 +472,9 @@ def cast_scene(scene: Scene, intrinsics: Intrinsics, rays: RayTable | None = Non
         stage_pieces.append((pix, t, obj + leaf_base))
         pix, t, obj = _capsule_fragments(caps, sel_caps, intrinsics, rays)
         stage_pieces.append((pix, t, obj + capsule_base))
+        if stage == "near" and len(scene.distractors):
+            pix, t, obj = _apple_fragments(scene.distractors, np.arange(len(scene.distractors)), intrinsics, rays)[:3]
+            stage_pieces.append((pix, t, obj + distractor_base))
         for pix, t, _ in stage_pieces:
             np.minimum.at(depth, pix, t)
         pieces.extend(stage_pieces)
@@ -491,4 +498,4 @@ def cast_scene(scene: Scene, intrinsics: Intrinsics, rays: RayTable | None = Non
         leaf_local[pix[on_top], 0] = s[on_top]
         leaf_local[pix[on_top], 1] = lw[on_top]
     return Geometry(depth.reshape(h, w), ids.reshape(h, w), leaf_base, capsule_base, rects_all, valid_all, amodal,
-                    leaf_local.reshape(h, w, 2))
+                    leaf_local.reshape(h, w, 2), distractor_base)

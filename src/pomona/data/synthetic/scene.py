@@ -1,10 +1,11 @@
 """Sampling the description of one synthetic orchard scene from a random generator.
 
 A scene is a fruiting-wall row seen from 0.4-1.2 m (trunks, branches, trellis wires, apples and
-leaves), the next row 2-3.5 m away (leaves, apples, trunks and a foliage wall with gaps), a far
-tree line, ground and sky, and a lighting condition. Everything is sampled in a world frame
-(X right along the row, Y up, Z away from the camera, origin at the camera centre) and stored in
-the camera frame (x right, y down, z along the optical axis), so the renderer never transforms.
+leaves, and optionally round look-alikes that are not apples), the next row 2-3.5 m away (leaves,
+apples, trunks and a foliage wall with gaps), a far tree line, ground and sky, and a lighting
+condition. Everything is sampled in a world frame (X right along the row, Y up, Z away from the
+camera, origin at the camera centre) and stored in the camera frame (x right, y down, z along the
+optical axis), so the renderer never transforms.
 
 The scene is a pure function of the generator and the camera's field of view: the same generator
 state gives the same scene at any image size of the same camera.
@@ -28,9 +29,11 @@ __all__ = [
     "Apples",
     "Leaves",
     "Capsules",
+    "Distractors",
     "Hedge",
     "Lighting",
     "VARIETIES",
+    "DISTRACTOR_KINDS",
     "LIGHTINGS",
     "BRANCH",
     "WIRE",
@@ -40,6 +43,10 @@ __all__ = [
 
 #: Apple colour types; the index is what :attr:`Apples.variety` stores.
 VARIETIES = ("red", "green", "bicolour", "blushed")
+#: Round look-alikes that are not apples (hard negatives); the index is what :attr:`Distractors.kind`
+#: stores: reflective bird-scare balls and tags, peach-like fuzzy fruit, plum-like dark fruit with a
+#: bloom, and round clumps of dark red foliage.
+DISTRACTOR_KINDS = ("ball", "peach", "plum", "leaf-clump")
 #: Lighting conditions.
 LIGHTINGS = ("sun", "overcast", "night-flash")
 #: Near-row fruit centres lie closer than this (camera z, metres); the next row's lie beyond 2 m.
@@ -65,6 +72,11 @@ class SceneConfig:
         lighting_weights: probabilities of ``sun``, ``overcast``, ``night-flash``.
         variety_weights: probabilities of ``red``, ``green``, ``bicolour``, ``blushed``
             (one variety dominates a scene, as in a real block).
+        distractor_density: round non-apple look-alikes per square metre of the near wall (hard
+            negatives: rendered into colour and depth, never annotated; 0 = none, and then the
+            scene is exactly the one without this knob). They are sampled after everything else,
+            so the rest of a scene does not change with this knob.
+        distractor_weights: probabilities of the :data:`DISTRACTOR_KINDS`.
     """
 
     apple_density: float = 45.0
@@ -77,6 +89,8 @@ class SceneConfig:
     next_row_distance: Tuple[float, float] | None = (2.3, 3.4)
     lighting_weights: Tuple[float, float, float] = (0.5, 0.35, 0.15)
     variety_weights: Tuple[float, float, float, float] = (0.3, 0.2, 0.3, 0.2)
+    distractor_density: float = 0.0
+    distractor_weights: Tuple[float, float, float, float] = (0.35, 0.25, 0.2, 0.2)
 
     def __post_init__(self) -> None:
         def positive(name: str, allow_zero: bool = True) -> None:
@@ -84,7 +98,7 @@ class SceneConfig:
             if not np.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
                 raise ConfigError(f"synthetic scene knob {name} must be >= 0, got {value!r}")
 
-        for name in ("apple_density", "leaf_density", "ellipsoid"):
+        for name in ("apple_density", "leaf_density", "ellipsoid", "distractor_density"):
             positive(name)
         if not 0.0 <= self.overlap_rate <= 1.0:
             raise ConfigError(f"synthetic scene knob overlap_rate must be in [0, 1], got {self.overlap_rate!r}")
@@ -102,7 +116,7 @@ class SceneConfig:
             if not 2.0 <= lo <= hi <= 10.0:
                 raise ConfigError(f"synthetic scene knob next_row_distance must lie in [2, 10] m, got "
                                   f"{self.next_row_distance}")
-        for name, n in (("lighting_weights", 3), ("variety_weights", 4)):
+        for name, n in (("lighting_weights", 3), ("variety_weights", 4), ("distractor_weights", 4)):
             weights = np.asarray(getattr(self, name), float)
             if weights.shape != (n,) or (weights < 0).any() or weights.sum() <= 0:
                 raise ConfigError(f"synthetic scene knob {name} needs {n} non-negative weights, got {weights}")
@@ -223,6 +237,41 @@ class Capsules:
 
 
 @dataclasses.dataclass
+class Distractors:
+    """Round objects that are not apples (hard negatives): ellipsoids like :class:`Apples`, all in
+    the near row, rendered into colour and depth but never annotated.
+
+    Attributes:
+        centres: ``float32[N, 3]`` metres.
+        semi_axes: ``float32[N, 3]`` metres along the local axes.
+        rotations: ``float32[N, 3, 3]``; column k is local axis k in the camera frame.
+        kind: ``int64[N]`` index into :data:`DISTRACTOR_KINDS`.
+        colour: ``float32[N, 3]`` base albedo (linear RGB).
+        texture_offset: ``float32[N, 2]``.
+    """
+
+    centres: np.ndarray
+    semi_axes: np.ndarray
+    rotations: np.ndarray
+    kind: np.ndarray
+    colour: np.ndarray
+    texture_offset: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.centres)
+
+    @classmethod
+    def empty(cls) -> "Distractors":
+        return cls(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32), np.zeros((0, 3, 3), np.float32),
+                   np.zeros(0, np.int64), np.zeros((0, 3), np.float32), np.zeros((0, 2), np.float32))
+
+    @property
+    def world_to_local(self) -> np.ndarray:
+        """``float32[N, 3, 3]`` M with ``M (p - c)`` on the unit sphere for surface points p."""
+        return (np.transpose(self.rotations, (0, 2, 1)) / self.semi_axes[:, :, None]).astype(np.float32)
+
+
+@dataclasses.dataclass
 class Hedge:
     """A vertical foliage wall ``world Z = distance`` up to a ragged top, with gaps.
 
@@ -257,6 +306,7 @@ class Scene:
 
     Attributes:
         apples, leaves, capsules: the objects.
+        distractors: round look-alikes that are not apples (none unless ``distractor_density > 0``).
         hedges: foliage walls, nearest first (the next row, then the far tree line).
         world_to_camera: ``float32[3, 3]``; columns are world X (along the row), Y (up), Z (away).
         camera_height: metres above the ground.
@@ -274,6 +324,7 @@ class Scene:
     lighting: Lighting
     row_distance: float
     params: Dict[str, Any]
+    distractors: Distractors = dataclasses.field(default_factory=Distractors.empty)
 
     @property
     def up(self) -> np.ndarray:
@@ -578,6 +629,11 @@ def sample_scene(rng: np.random.Generator, intrinsics: Intrinsics, config: Scene
     )
     _add_stalks(rng, near, apples, len(a_centres), rot)
     capsules = _make_capsules(rng, near, far, rot)
+    # Last, so that the rest of the scene is the same with and without look-alikes.
+    distractors = Distractors.empty()
+    if config.distractor_density > 0:
+        distractors = _sample_distractors(rng, config, spurs, x_range, y_range, row_z, wall_area, a_centres,
+                                          a_radii * (1.0 + config.ellipsoid), rot)
     params = {
         "camera_height_m": round(float(cam_h), 4),
         "row_distance_m": round(float(row_z), 4),
@@ -589,8 +645,10 @@ def sample_scene(rng: np.random.Generator, intrinsics: Intrinsics, config: Scene
         "num_leaves": int(keep.sum()) + n_far_leaves,
         "num_capsules": int(len(capsules)),
     }
+    if config.distractor_density > 0:
+        params["num_distractors"] = len(distractors)
     return Scene(apples, leaf_objs, capsules, hedges, rot.astype(np.float32), float(cam_h), lighting, float(row_z),
-                 params)
+                 params, distractors)
 
 
 def _sample_lighting(rng: np.random.Generator, config: SceneConfig, rot: np.ndarray) -> Lighting:
@@ -665,4 +723,65 @@ def _make_capsules(rng: np.random.Generator, near: _Row, far: _Row, rot: np.ndar
         shade=shade.astype(np.float32),
         texture_offset=rng.uniform(0, 512, (n, 2)).astype(np.float32),
         background_row=np.arange(n) >= len(near.caps_start),
+    )
+
+
+# Per look-alike kind: diameter range (mm), semi-axis stretch (local x, y, z = up), base colours (linear RGB).
+_DISTRACTOR_SHAPES = {
+    "ball": ((60.0, 110.0), (1.0, 1.0, 1.0)),
+    "peach": ((55.0, 85.0), (1.0, 0.97, 0.92)),
+    "plum": ((35.0, 60.0), (0.9, 0.9, 1.12)),
+    "leaf-clump": ((70.0, 150.0), (1.0, 0.75, 0.6)),
+}
+_DISTRACTOR_COLOURS = {
+    "ball": ((0.50, 0.02, 0.02), (0.62, 0.16, 0.01), (0.55, 0.03, 0.10)),  # red, orange, pink-red
+    "peach": ((0.62, 0.30, 0.05), (0.58, 0.36, 0.08), (0.66, 0.26, 0.04)),  # the blush comes from the material
+    "plum": ((0.10, 0.015, 0.05), (0.16, 0.02, 0.03), (0.07, 0.02, 0.06)),
+    "leaf-clump": ((0.10, 0.015, 0.02), (0.16, 0.03, 0.02), (0.12, 0.02, 0.035)),
+}
+
+
+def _sample_distractors(
+    rng: np.random.Generator, config: SceneConfig, spurs: np.ndarray, x_range: Tuple[float, float],
+    y_range: Tuple[float, float], plane_z: float, wall_area: float, apple_centres: np.ndarray,
+    apple_radii: np.ndarray, rot: np.ndarray,
+) -> Distractors:
+    """Look-alikes in the near wall (world frame in, camera frame out): half hanging below spurs, half
+    free; none inside an apple (``apple_radii`` bound the fruit) or another look-alike."""
+    n = int(rng.poisson(config.distractor_density * wall_area))
+    weights = np.asarray(config.distractor_weights, float)
+    kind = rng.choice(len(DISTRACTOR_KINDS), size=n, p=weights / weights.sum())
+    sizes = np.array([_DISTRACTOR_SHAPES[k][0] for k in DISTRACTOR_KINDS])[kind]
+    stretch = np.array([_DISTRACTOR_SHAPES[k][1] for k in DISTRACTOR_KINDS])[kind]
+    radius = rng.uniform(sizes[:, 0], sizes[:, 1]) / 2000.0
+    semi_axes = radius[:, None] * stretch * (1.0 + rng.uniform(-0.04, 0.04, (n, 3)))
+    free = np.stack([rng.uniform(*x_range, n), rng.uniform(*y_range, n), plane_z + rng.uniform(-0.08, 0.12, n)], 1)
+    hanging = np.zeros((n, 3))
+    if len(spurs):
+        hanging = spurs[rng.integers(len(spurs), size=n)] + np.stack(
+            [rng.normal(0, 0.04, n), -radius - rng.uniform(0.005, 0.04, n), rng.uniform(-0.1, 0.02, n)], 1)
+    near_spur = rng.random(n) < (0.5 if len(spurs) else 0.0)
+    centres = np.where(near_spur[:, None], hanging, free)
+    rotations = rot[None] @ _random_rotations(rng, n, tilt=0.5)
+    palette = np.array([_DISTRACTOR_COLOURS[k] for k in DISTRACTOR_KINDS])  # [kinds, 3 choices, 3]
+    colour = palette[kind, rng.integers(0, palette.shape[1], n)] * np.exp(0.1 * rng.normal(0, 1, (n, 3)))
+    texture_offset = rng.uniform(0, 512, (n, 2))
+    # Keep those within reach of the robot (like the near row's fruit), clear of apples and of each other.
+    bound = semi_axes.max(1)
+    cam_z = centres @ rot[2]
+    keep = (cam_z > 0.3) & (cam_z < NEAR_ROW_MAX_Z)
+    if len(apple_centres):
+        gap = np.linalg.norm(centres[:, None] - apple_centres[None], axis=2) - bound[:, None] - apple_radii[None]
+        keep &= gap.min(1) > 0.002
+    for i in np.flatnonzero(keep):
+        earlier = np.flatnonzero(keep[:i])
+        if len(earlier) and (np.linalg.norm(centres[earlier] - centres[i], axis=1) < bound[earlier] + bound[i]).any():
+            keep[i] = False
+    return Distractors(
+        centres=(centres[keep] @ rot.T).astype(np.float32),
+        semi_axes=semi_axes[keep].astype(np.float32),
+        rotations=rotations[keep].astype(np.float32),
+        kind=kind[keep].astype(np.int64),
+        colour=np.clip(colour[keep], 0.005, 1.0).astype(np.float32),
+        texture_offset=texture_offset[keep].astype(np.float32),
     )

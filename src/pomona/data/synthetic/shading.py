@@ -13,7 +13,7 @@ from typing import Dict, Tuple
 import numpy as np
 
 from pomona.data.synthetic.render import GROUND, HEDGE, SKY, Geometry, RayTable
-from pomona.data.synthetic.scene import BRANCH, Hedge, Scene
+from pomona.data.synthetic.scene import BRANCH, DISTRACTOR_KINDS, Hedge, Scene
 
 __all__ = ["noise_texture", "sample_texture", "hedge_visible", "shade_scene", "to_srgb8"]
 
@@ -153,6 +153,47 @@ def _apple_material(scene: Scene, obj: np.ndarray, points: np.ndarray):
     cavity = (_smoothstep(0.9, 0.99, lat) + _smoothstep(-0.93, -0.99, lat))[:, None]
     albedo = albedo * (1 - 0.7 * cavity) + _rgb([0.08, 0.07, 0.02]) * 0.7 * cavity
     spec = np.full(len(obj), 0.6, np.float32)  # waxy skin: a clear, small highlight
+    return albedo.astype(np.float32), normal.astype(np.float32), spec, 64
+
+
+def _distractor_material(scene: Scene, obj: np.ndarray, points: np.ndarray):
+    """Albedo, normal, specular strength and shininess on visible look-alike pixels (see DISTRACTOR_KINDS)."""
+    ds = scene.distractors
+    local = np.einsum("nij,nj->ni", ds.world_to_local[obj], points - ds.centres[obj])
+    normal = _normalize(np.einsum("nij,nj->ni", ds.rotations[obj], local / ds.semi_axes[obj]))
+    q = _normalize(local)
+    lon = np.arctan2(q[:, 1], q[:, 0])
+    lat = q[:, 2]
+    off = ds.texture_offset[obj]
+    coarse = sample_texture("coarse", lon * 12 + off[:, 0], lat * 12 + off[:, 1])
+    fine = sample_texture("fine", lon * 200 + off[:, 0], lat * 200 + off[:, 1])
+    kind = ds.kind[obj]
+    albedo = ds.colour[obj].copy()
+    spec = np.zeros(len(obj), np.float32)
+    for k, name in enumerate(DISTRACTOR_KINDS):
+        sel = kind == k
+        if not sel.any():
+            continue
+        if name == "ball":  # smooth plastic or foil: even colour, a sharp bright highlight
+            albedo[sel] *= (0.95 + 0.1 * coarse[sel])[:, None]
+            spec[sel] = 1.0
+        elif name == "peach":  # fuzzy skin: matte, a red blush over a yellow-orange ground
+            blush = _smoothstep(0.35, 0.65, coarse[sel] + 0.25 * q[sel, 0])[:, None]
+            albedo[sel] = albedo[sel] * (1 - blush) + _rgb([0.42, 0.06, 0.03]) * blush
+            albedo[sel] *= (0.9 + 0.2 * fine[sel])[:, None]
+            spec[sel] = 0.04
+        elif name == "plum":  # dark skin under a grey-blue bloom
+            bloom = (0.12 + 0.25 * fine[sel])[:, None]
+            albedo[sel] = albedo[sel] * (1 - bloom) + _rgb([0.12, 0.12, 0.16]) * bloom
+            spec[sel] = 0.2
+        else:  # a clump of small leaves: deep light / dark texture and bumpy normals
+            idx = np.flatnonzero(sel)
+            leaves = sample_texture("coarse", lon[idx] * 45 + off[idx, 0], lat[idx] * 45 + off[idx, 1])
+            albedo[idx] *= (0.3 + 1.4 * leaves)[:, None]
+            bumps = np.stack([sample_texture("fine", lon[idx] * 60 + off[idx, 0] + 97 * j, lat[idx] * 60 + off[idx, 1])
+                              for j in range(3)], 1) - 0.5
+            normal[idx] = _normalize(normal[idx] + 1.5 * bumps)
+            spec[sel] = 0.08
     return albedo.astype(np.float32), normal.astype(np.float32), spec, 64
 
 
@@ -304,7 +345,8 @@ def shade_scene(scene: Scene, geometry: Geometry, rays: RayTable) -> Dict[str, n
     groups = {
         "apple": np.flatnonzero((ids >= 0) & (ids < leaf_base)),
         "leaf": np.flatnonzero((ids >= leaf_base) & (ids < cap_base)),
-        "capsule": np.flatnonzero(ids >= cap_base),
+        "capsule": np.flatnonzero((ids >= cap_base) & (ids < geometry.distractor_base)),
+        "distractor": np.flatnonzero(ids >= geometry.distractor_base),
         "ground": np.flatnonzero(ids == GROUND),
     }
     for k, hedge in enumerate(scene.hedges):
@@ -324,6 +366,8 @@ def shade_scene(scene: Scene, geometry: Geometry, rays: RayTable) -> Dict[str, n
                                                              geometry.leaf_local.reshape(-1, 2)[idx], view)
         elif name == "capsule":
             albedo, normal, spec, shininess = _capsule_material(scene, ids[idx] - cap_base, points)
+        elif name == "distractor":
+            albedo, normal, spec, shininess = _distractor_material(scene, ids[idx] - geometry.distractor_base, points)
         elif name == "ground":
             albedo, normal, spec, shininess = _ground_material(scene, points)
             canopy[:] = False

@@ -14,12 +14,12 @@ import numpy as np
 
 from pomona.camera import Intrinsics
 from pomona.data.synthetic.render import HEDGE, Geometry, intersect_ellipsoids
-from pomona.data.synthetic.scene import BRANCH, VARIETIES, Scene
+from pomona.data.synthetic.scene import BRANCH, DISTRACTOR_KINDS, VARIETIES, Scene
 
-__all__ = ["paper_pickable", "apple_truths", "OCCLUDER_TYPES"]
+__all__ = ["paper_pickable", "apple_truths", "distractor_truths", "OCCLUDER_TYPES"]
 
-#: Names of what can hide an apple.
-OCCLUDER_TYPES = ("leaf", "branch", "wire", "fruit")
+#: Names of what can hide an apple (``distractor``: a round look-alike that is not an apple).
+OCCLUDER_TYPES = ("leaf", "branch", "wire", "fruit", "distractor")
 
 
 def paper_pickable(mask: np.ndarray, iou_threshold: float = 0.5, offset: Tuple[int, int] = (0, 0)) -> Dict[str, Any]:
@@ -90,9 +90,10 @@ def _occluder_name(scene: Scene, geometry: Geometry, object_id: np.ndarray) -> n
     out[object_id <= HEDGE] = 0  # the next row's foliage wall is leaves too
     out[(object_id >= 0) & (object_id < geometry.leaf_base)] = 3
     out[(object_id >= geometry.leaf_base) & (object_id < geometry.capsule_base)] = 0
-    caps = object_id >= geometry.capsule_base
+    caps = (object_id >= geometry.capsule_base) & (object_id < geometry.distractor_base)
     kind = scene.capsules.kind[object_id[caps] - geometry.capsule_base]
     out[caps] = np.where(kind == BRANCH, 1, 2)
+    out[object_id >= geometry.distractor_base] = 4
     return out
 
 
@@ -191,3 +192,21 @@ def _record(scene: Scene, geometry: Geometry, intrinsics: Intrinsics, i: int, vi
         "circle_iou": _r(rule["iou"], 4),
         "amodal_mask": full_amodal,
     }
+
+
+def distractor_truths(scene: Scene, geometry: Geometry) -> Tuple[np.ndarray, List[Dict[str, Any]]]:
+    """Where the look-alikes (hard negatives, never instances) are seen.
+
+    Returns:
+        ``bool[H, W]`` pixels showing a look-alike, and one JSON-able record per look-alike:
+        ``kind`` (:data:`~pomona.data.synthetic.scene.DISTRACTOR_KINDS`), ``centre_m``,
+        ``semi_axes_m``, ``axes`` (as for apples) and ``visible_area`` (pixels).
+    """
+    ds = scene.distractors
+    ids = geometry.object_id
+    shown = ids >= geometry.distractor_base
+    counts = np.bincount(ids[shown] - geometry.distractor_base, minlength=len(ds))
+    records = [{"kind": DISTRACTOR_KINDS[int(ds.kind[i])], "centre_m": _r(ds.centres[i]),
+                "semi_axes_m": _r(ds.semi_axes[i]), "axes": _r(ds.rotations[i]), "visible_area": int(counts[i])}
+               for i in range(len(ds))]
+    return shown, records
