@@ -22,7 +22,7 @@ from pomona.errors import ModelError
 from pomona.models import build_model
 from pomona.models.solov2.losses import (
     box_masks,
-    cell_centres,
+
     color_similarity,
     dynamic_masks,
     pairwise_loss,
@@ -244,7 +244,7 @@ def test_mixed_batch_uses_dice_for_real_masks_and_boxinst_for_derived_ones():
 
     cells = torch.tensor([5, 6, 10])
     flat = kernels[0].flatten(2)[0].T
-    logits = dynamic_masks(flat[cells], feats[0], cell_centres(4)[cells]).numpy()
+    logits = dynamic_masks(flat[cells], feats[0]).numpy()  # no prior: kernels as long as the features
     truth = mask_targets(targets[0]["masks"], (64, 64), (16, 16)).numpy()
     box0 = _box_mask_reference(targets[0]["boxes"][0].numpy(), (64, 64), (16, 16))
     probs = 1 / (1 + np.exp(-logits.astype(np.float64)))
@@ -305,8 +305,10 @@ def _reference_dice_focal(model, images, targets):
     level_targets = build_targets(targets, num_grids=model.network.head.num_grids, scale_ranges=model.scale_ranges,
                                   input_size=input_size, pos_scale=model.pos_scale, num_classes=model.num_classes)
     dice, num_pos = [], 0
-    for lvl_kernels, lvl in zip(kernels, level_targets):
+    feat_size = tuple(feats.shape[-2:])
+    for lvl_kernels, lvl, stride in zip(kernels, level_targets, model.strides):
         grid = lvl_kernels.shape[-1]
+        unit = stride * feat_size[0] / input_size[0]
         for img in range(len(images)):
             truth = mask_targets(targets[img]["masks"], input_size, tuple(feats.shape[-2:]))
             for cell in range(grid * grid):
@@ -314,7 +316,9 @@ def _reference_dice_focal(model, images, targets):
                 if inst < 0:
                     continue
                 kernel = lvl_kernels[img, :, cell // grid, cell % grid]
-                centre = torch.tensor([[cell % grid + 0.5, cell // grid + 0.5, float(grid)]])
+                cx = (cell % grid + 0.5) / grid * feat_size[1] / unit - feat_size[1] / unit / 2
+                cy = (cell // grid + 0.5) / grid * feat_size[0] / unit - feat_size[0] / unit / 2
+                centre = torch.tensor([[cx, cy, feat_size[1] / unit, feat_size[0] / unit]])
                 p = dynamic_masks(kernel[None], feats[img], centre)[0].sigmoid()
                 t = truth[inst]
                 dice.append(1 - 2 * (p * t).sum() / ((p * p).sum() + (t * t).sum() + 2e-3))

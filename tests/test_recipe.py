@@ -188,28 +188,52 @@ def test_auto_scale_ranges_come_from_the_training_boxes_at_the_input_size(tmp_pa
 
 # ----------------------------------------------------------------------------- position prior
 
-def test_position_prior_equals_a_direct_quadratic_in_cell_offsets():
+@pytest.mark.parametrize("height, width, grid, unit", [(20, 30, 12, 2.0), (120, 480, 40, 8.0), (270, 480, 36, 2.0)])
+def test_position_prior_equals_a_direct_quadratic_in_stride_units(height, width, grid, unit):
     torch.manual_seed(0)
-    channels, height, width, grid = 8, 20, 30, 12
+    channels = 8
     kernels = torch.randn(5, channels + 6)
+    kernels[:, channels + 3:channels + 5] = -kernels[:, channels + 3:channels + 5].abs()  # discs, as trained
     feats = torch.randn(channels, height, width)
-    cells = torch.tensor([0, 13, 50, 143, 77])
-    centres = cell_centres(grid)[cells]
-    out = dynamic_masks(kernels, feats, centres)
-    u = (torch.arange(width, dtype=torch.float64) + 0.5) / width
-    v = (torch.arange(height, dtype=torch.float64) + 0.5) / height
-    col, row = (cells % grid).double() + 0.5, (cells // grid).double() + 0.5
-    dx = grid * u[None, None, :] - col[:, None, None]
-    dy = grid * v[None, :, None] - row[:, None, None]
+    cells = torch.tensor([0, 13, 50, grid * grid - 1, 77])
+    out = dynamic_masks(kernels, feats, cell_centres(grid, (height, width), unit)[cells])
+    # Independent: pixel centres and cell centres in mask-feature pixels, offsets / unit, in float64.
+    x = torch.arange(width, dtype=torch.float64) + 0.5
+    y = torch.arange(height, dtype=torch.float64) + 0.5
+    cx = ((cells % grid).double() + 0.5) / grid * width
+    cy = ((cells // grid).double() + 0.5) / grid * height
+    dx = (x[None, None, :] - cx[:, None, None]) / unit
+    dy = (y[None, :, None] - cy[:, None, None]) / unit
     a = kernels[:, channels:].double()[:, :, None, None]
     direct = torch.einsum("ne,ehw->nhw", kernels[:, :channels].double(), feats.double()) + (
         a[:, 0] + a[:, 1] * dx + a[:, 2] * dy + a[:, 3] * dx ** 2 + a[:, 4] * dy ** 2 + a[:, 5] * dx * dy)
-    assert torch.allclose(out.double(), direct, atol=1e-3)
+    near = direct > -50  # where a mask can be on; far away the logit is hugely negative either way
+    assert torch.allclose(out.double()[near], direct[near], atol=5e-3)  # fp32 expansion; 1920-px inputs included
+    assert ((out.double() > 0) == (direct > 0)).float().mean() > 0.9999
     plain = dynamic_masks(kernels[:, :channels], feats)  # without the prior: the features alone
     assert torch.allclose(plain.double(), torch.einsum("ne,ehw->nhw", kernels[:, :channels].double(), feats.double()),
                           atol=1e-4)
     with pytest.raises(ValueError, match="cell centres"):
         dynamic_masks(kernels, feats)
+
+
+def test_position_prior_is_isotropic_in_pixels_on_wide_inputs():
+    """The same prior coefficients give the same disc in pixels on a square and a 16:9 input."""
+    from pomona.models.solov2.losses import prior_unit
+
+    k = torch.zeros(1, 6)
+    k[0, :] = torch.tensor([2.0, 0.0, 0.0, -1.0, -1.0, 0.0])
+    feats = torch.zeros(0, 1, 1)
+    areas = []
+    for input_size in [(320, 320), (640, 1152)]:
+        feat = (input_size[0] // 4, input_size[1] // 4)
+        centres = cell_centres(40, feat, prior_unit(8, input_size, feat))[[20 * 40 + 20]]
+        logits = dynamic_masks(k, feats.expand(0, *feat), centres)[0]
+        on = (logits > 0).nonzero().float()
+        areas.append((len(on), float(on[:, 0].max() - on[:, 0].min()) + 1, float(on[:, 1].max() - on[:, 1].min()) + 1))
+    for count, height, width in areas:  # a disc of radius sqrt(2) x 2 mask pixels, not an ellipse
+        assert abs(height - width) <= 1 and abs(count - math.pi * 8) <= 4
+    assert abs(areas[0][1] - areas[1][1]) <= 1 and abs(areas[0][2] - areas[1][2]) <= 1
 
 
 def test_position_prior_starts_as_a_disc_around_the_predicting_cell():
@@ -219,15 +243,18 @@ def test_position_prior_starts_as_a_disc_around_the_predicting_cell():
     with torch.no_grad():
         images, _ = model.transform([torch.rand(3, 128, 128)])
         cate, kernels, feats = model.network(images.tensors)
+    from pomona.models.solov2.losses import prior_unit
+
     grid = kernels[0].shape[-1]
     cell = 5 * grid + 7
     k = kernels[0][0].flatten(1).t()[cell:cell + 1]
-    logits = dynamic_masks(k, feats[0], cell_centres(grid)[cell:cell + 1])[0]
-    h, w = logits.shape
+    h, w = feats.shape[-2:]
+    unit = prior_unit(model.strides[0], tuple(images.tensors.shape[-2:]), (h, w))
+    logits = dynamic_masks(k, feats[0], cell_centres(grid, (h, w), unit)[cell:cell + 1])[0]
     on = (logits > 0).nonzero().float()
     centre = torch.tensor([(5.5 / grid) * h, (7.5 / grid) * w])
     radius = (on + 0.5 - centre).norm(dim=1).max()
-    assert len(on) > 0 and radius <= math.sqrt(2) * h / grid + 1.0  # a disc of sqrt(2) cells (+ a pixel)
+    assert len(on) > 0 and radius <= math.sqrt(2) * unit + 1.0  # a disc of sqrt(2) strides (+ a pixel)
     loss = model.train()([torch.rand(3, 128, 128)], [{
         "boxes": torch.tensor([[30.0, 30.0, 70.0, 70.0]]), "labels": torch.tensor([1]),
         "masks": torch.zeros(1, 128, 128, dtype=torch.uint8).index_fill_(1, torch.arange(30, 70), 1)

@@ -58,7 +58,7 @@ class SOLOv2Head(nn.Module):
         position_prior: predict 6 more kernel entries per cell, the weights of a quadratic in the
             offset from the cell centre that is added to the mask logits
             (:func:`~pomona.models.solov2.losses.dynamic_masks`); they start as a disc of radius
-            ``sqrt(2)`` cells, so masks are local from the first iteration.
+            ``sqrt(2)`` strides of the level, so masks are local from the first iteration.
 
     ``forward(level feats) -> (cate_logits: list [B, C, S, S], kernels: list [B, E, S, S])``.
     """
@@ -108,7 +108,7 @@ class SOLOv2Head(nn.Module):
                 if module.bias is not None:
                     nn.init.zeros_(module.bias)
         nn.init.constant_(self.cate_out.bias, -math.log((1 - prior_prob) / prior_prob))
-        if self.position_prior:  # logit 2 - dx^2 - dy^2: on within sqrt(2) cells of the centre
+        if self.position_prior:  # logit 2 - dx^2 - dy^2: on within sqrt(2) strides of the centre
             with torch.no_grad():
                 self.kernel_out.bias[-PRIOR_TERMS:] = torch.tensor(PRIOR_INIT)
 

@@ -23,7 +23,7 @@ from pomona.errors import ModelError
 from pomona.models.solov2.targets import LevelTargets, mask_targets
 
 __all__ = [
-    "dice_loss", "solov2_losses", "dynamic_masks", "PRIOR_TERMS", "prior_monomials", "cell_centres",
+    "dice_loss", "solov2_losses", "dynamic_masks", "PRIOR_TERMS", "prior_monomials", "cell_centres", "prior_unit",
     "MASK_LOSSES", "rgb_to_lab", "downsampled_lab", "neighbour_offsets", "color_similarity", "box_masks",
     "projection_loss", "pairwise_loss",
 ]
@@ -37,7 +37,8 @@ _RGB_TO_XYZ = ((0.412453, 0.357580, 0.180423),
                (0.019334, 0.119193, 0.950227))
 _D65_WHITE = (0.95047, 1.0, 1.08883)
 
-#: Terms of the position prior: (1, dx, dy, dx^2, dy^2, dx dy) in grid cells from the cell centre.
+#: Terms of the position prior: (1, dx, dy, dx^2, dy^2, dx dy), offsets from the predicting cell's centre in
+#: units of the level's stride (the same number of input pixels whatever the input size or aspect ratio).
 PRIOR_TERMS = 6
 
 
@@ -54,44 +55,60 @@ def dice_loss(mask_logits: Tensor, targets: Tensor, eps: float = 1e-3) -> Tensor
 
 
 def prior_monomials(height: int, width: int, device=None, dtype=torch.float32) -> Tensor:
-    """``[6, h * w]``: (1, u, v, u^2, v^2, u v) at the pixel centres of an ``h x w`` mask-feature map,
-    with ``u, v`` in [0, 1] across the padded input (the span the grids divide)."""
-    u = (torch.arange(width, device=device, dtype=dtype) + 0.5) / width
-    v = (torch.arange(height, device=device, dtype=dtype) + 0.5) / height
+    """``[6, h * w]``: (1, u, v, u^2, v^2, u v) at the pixel centres of an ``h x w`` mask-feature map, with
+    ``u, v`` in [-0.5, 0.5] across the padded input (centred, which halves the terms that cancel)."""
+    u = (torch.arange(width, device=device, dtype=dtype) + 0.5) / width - 0.5
+    v = (torch.arange(height, device=device, dtype=dtype) + 0.5) / height - 0.5
     vv, uu = torch.meshgrid(v, u, indexing="ij")
     uu, vv = uu.reshape(-1), vv.reshape(-1)
     return torch.stack([torch.ones_like(uu), uu, vv, uu * uu, vv * vv, uu * vv])
 
 
-def cell_centres(grid: int, device=None) -> Tensor:
-    """``float[S*S, 3]``: (column + 0.5, row + 0.5, S) of every cell of an S x S grid, row-major."""
+def cell_centres(grid: int, feat_size: Tuple[int, int], unit: float, device=None) -> Tensor:
+    """``float[S*S, 4]``: where every cell of an S x S grid (row-major) sits, for the position prior.
+
+    The grid spans the padded input, the mask features (``feat_size`` = (h, w)) too. For a cell with
+    centre ``(cx, cy)`` in mask-feature pixels and a length ``unit`` (mask-feature pixels; the level's
+    stride), the offset of a pixel at ``u`` (:func:`prior_monomials`) is ``dx = s_x u - c_x`` with
+    ``s_x = w / unit`` and ``c_x = cx / unit - s_x / 2`` (likewise for y). Returns ``(c_x, c_y, s_x, s_y)``.
+    """
+    height, width = feat_size
     idx = torch.arange(grid * grid, device=device)
-    return torch.stack([(idx % grid).float() + 0.5, (idx // grid).float() + 0.5,
-                        torch.full((grid * grid,), float(grid), device=device)], 1)
+    cx = ((idx % grid).float() + 0.5) / grid * width
+    cy = ((idx // grid).float() + 0.5) / grid * height
+    sx, sy = width / float(unit), height / float(unit)
+    return torch.stack([cx / unit - sx / 2, cy / unit - sy / 2, torch.full_like(cx, sx), torch.full_like(cy, sy)], 1)
+
+
+def prior_unit(stride: float, input_size: Tuple[int, int], feat_size: Tuple[int, int]) -> float:
+    """A level's stride (input pixels) in mask-feature pixels: the prior's unit of length."""
+    return float(stride) * feat_size[0] / float(input_size[0])
 
 
 def _prior_to_monomials(coef: Tensor, centres: Tensor) -> Tensor:
-    """Coefficients ``a [N, 6]`` of (1, dx, dy, dx^2, dy^2, dx dy), with ``dx = S u - cx`` (grid cells),
-    re-expressed over the monomials of :func:`prior_monomials`: ``[N, 6]``."""
+    """Coefficients ``a [N, 6]`` of (1, dx, dy, dx^2, dy^2, dx dy) re-expressed over the monomials of
+    :func:`prior_monomials` (``dx = s_x u - c_x``, ``dy = s_y v - c_y``; ``centres`` from
+    :func:`cell_centres`): ``[N, 6]``."""
     a0, a1, a2, a3, a4, a5 = coef.unbind(1)
-    cx, cy, s = centres[:, 0], centres[:, 1], centres[:, 2]
+    cx, cy, sx, sy = centres.unbind(1)
     return torch.stack([
         a0 - a1 * cx - a2 * cy + a3 * cx * cx + a4 * cy * cy + a5 * cx * cy,
-        s * (a1 - 2 * a3 * cx - a5 * cy),
-        s * (a2 - 2 * a4 * cy - a5 * cx),
-        s * s * a3,
-        s * s * a4,
-        s * s * a5,
+        sx * (a1 - 2 * a3 * cx - a5 * cy),
+        sy * (a2 - 2 * a4 * cy - a5 * cx),
+        sx * sx * a3,
+        sy * sy * a4,
+        sx * sy * a5,
     ], 1)
 
 
 def dynamic_masks(kernels: Tensor, mask_feats: Tensor, centres: Optional[Tensor] = None) -> Tensor:
     """Mask logits from dynamic 1x1 kernels: ``[N, E] x [E, H, W] -> [N, H, W]`` (one matmul).
 
-    With the position prior the kernels are ``[N, E + 6]``: their last 6 entries weigh a quadratic
-    in the offset (in grid cells) from the centre of the cell that predicted them, ``centres``
-    ``[N, 3]`` = (cx, cy, S) from :func:`cell_centres` -- a per-instance ellipse-shaped logit that
-    lets a mask be local from the first iterations (round fruit), which the features then refine.
+    With the position prior the kernels are ``[N, E + 6]``: their last 6 entries weigh a quadratic in
+    the offset from the centre of the cell that predicted them, in units of the level's stride
+    (``centres [N, 4]`` from :func:`cell_centres`) -- a per-instance ellipse-shaped logit that makes a
+    mask local from the first iterations (round fruit), which the features then refine. The quadratic
+    is always computed in fp32 (its expanded terms cancel; bf16 would lose them).
     """
     channels, height, width = mask_feats.shape
     feats = mask_feats.reshape(channels, height * width)
@@ -102,9 +119,11 @@ def dynamic_masks(kernels: Tensor, mask_feats: Tensor, centres: Optional[Tensor]
         raise ValueError(f"kernels have {kernels.shape[1]} entries for {channels} mask features"
                          + ("" if extra == PRIOR_TERMS else f" (the position prior needs exactly +{PRIOR_TERMS})")
                          + ("; the position prior needs the cell centres" if centres is None else ""))
-    coef = _prior_to_monomials(kernels[:, channels:].float(), centres.float()).to(feats.dtype)
-    basis = prior_monomials(height, width, feats.device, feats.dtype)
-    return (kernels[:, :channels] @ feats + coef @ basis).reshape(-1, height, width)
+    with torch.autocast(device_type=feats.device.type, enabled=False):
+        coef = _prior_to_monomials(kernels[:, channels:].float(), centres.float())
+        prior = coef @ prior_monomials(height, width, feats.device, torch.float32)
+    logits = kernels[:, :channels] @ feats
+    return (logits.float() + prior).reshape(-1, height, width)
 
 
 def rgb_to_lab(rgb: Tensor) -> Tensor:
@@ -280,6 +299,7 @@ def solov2_losses(
     input_size: tuple,
     *,
     num_classes: int,
+    strides: Optional[Sequence[float]] = None,
     dice_weight: float = 3.0,
     focal_weight: float = 1.0,
     focal_alpha: float = 0.25,
@@ -309,6 +329,7 @@ def solov2_losses(
         targets: the (resized) per-image targets whose ``masks`` (and ``boxes``, ``mask_derived``
             bool[N]) the cells index.
         input_size: (H, W) of the padded batch.
+        strides: the strides the heads see, per level (the position prior's unit; needed with it).
         color_similarity: [B, 8, H/4, W/4] from :func:`color_similarity` (needed by ``boxinst``
             when a positive has a derived mask).
         pairwise_factor: float or 0-dim tensor multiplying ``loss_box_pair``.
@@ -321,8 +342,13 @@ def solov2_losses(
     pred_masks: List[Tensor] = []
     true_masks: List[Tensor] = []
     pos_index: List[Tuple[int, Tensor]] = []  # (image, instance index) of each chunk of positives
-    for lvl_kernels, lvl_targets in zip(kernels, level_targets):
-        centres = cell_centres(lvl_kernels.shape[-1], lvl_kernels.device)
+    if strides is None:
+        if any(k.shape[1] != mask_feats.shape[1] for k in kernels):
+            raise ModelError("the position prior needs the level strides (solov2_losses(strides=...))")
+        strides = [1.0] * len(kernels)  # unused without the prior
+    for lvl_kernels, lvl_targets, stride in zip(kernels, level_targets, strides):
+        centres = cell_centres(lvl_kernels.shape[-1], feat_size, prior_unit(stride, input_size, feat_size),
+                               lvl_kernels.device)
         lvl_kernels = lvl_kernels.flatten(2).transpose(1, 2)  # [B, S*S, E (+ prior terms)]
         for img, (img_kernels, img_index) in enumerate(zip(lvl_kernels, lvl_targets.instance_index)):
             positive = img_index >= 0

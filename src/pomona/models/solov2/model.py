@@ -137,7 +137,7 @@ class SOLOv2(nn.Module):
             )
             extra = self._boxinst_inputs(image_list, targets, mask_feats) if self.mask_loss == "boxinst" else {}
             return solov2_losses(cate_logits, kernels, mask_feats, level_targets, targets, input_size,
-                                 num_classes=self.num_classes, **self.loss_cfg, **extra)
+                                 num_classes=self.num_classes, strides=self.strides, **self.loss_cfg, **extra)
         return predict_batch(
             cate_logits, kernels, mask_feats, strides=self.strides, input_size=input_size,
             image_sizes=image_list.image_sizes, original_sizes=original_sizes, cfg=self.test_cfg,

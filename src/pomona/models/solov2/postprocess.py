@@ -14,7 +14,7 @@ import torch.nn.functional as F
 from torch import Tensor
 from torchvision.ops import masks_to_boxes
 
-from pomona.models.solov2.losses import cell_centres, dynamic_masks
+from pomona.models.solov2.losses import cell_centres, dynamic_masks, prior_unit
 from pomona.ops.matrix_nms import matrix_nms
 
 __all__ = ["PostprocessConfig", "point_nms", "predict_image", "predict_batch", "paste_masks", "paste_masks_in_boxes",
@@ -113,7 +113,12 @@ def predict_image(
         top = cell_scores.topk(cfg.nms_pre).indices
         cells, classes, cell_scores = cells[top], classes[top], cell_scores[top]
 
-    centres = torch.cat([cell_centres(lvl.shape[-1], scores.device) for lvl in kernels])[cells] if prior else None
+    if prior:
+        feat_size = tuple(mask_feats.shape[-2:])
+        centres = torch.cat([cell_centres(lvl.shape[-1], feat_size, prior_unit(s, input_size, feat_size), scores.device)
+                             for lvl, s in zip(kernels, strides)])[cells]
+    else:
+        centres = None
     mask_probs = dynamic_masks(flat_kernels[cells], mask_feats, centres).sigmoid_()
     binary = mask_probs > cfg.mask_thr
     area = binary.flatten(1).sum(1).float()
