@@ -260,3 +260,27 @@ def test_position_prior_starts_as_a_disc_around_the_predicting_cell():
         "masks": torch.zeros(1, 128, 128, dtype=torch.uint8).index_fill_(1, torch.arange(30, 70), 1)
         .mul_(torch.zeros(1, 128, 128, dtype=torch.uint8).index_fill_(2, torch.arange(30, 70), 1))}])
     assert torch.isfinite(loss["loss_ins"]) and loss["loss_ins"] > 0
+
+
+def test_position_prior_model_on_the_fast_path_and_onnx_matches_eager(tmp_path):
+    """The prior lives in post-processing, which every inference path and the ONNX runner share."""
+    from pomona.inference import InferenceConfig, prepare_inference
+    from pomona.models import build_model
+
+    torch.manual_seed(0)
+    model = build_model("solov2_tiny", num_classes=1, position_prior=True).eval()
+    torch.nn.init.constant_(model.network.head.cate_out.bias, 1.0)  # random weights: make cells score
+    image = torch.rand(3, 96, 128, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        ref = model([image])[0]
+    assert len(ref["scores"]) > 0
+    fast = prepare_inference(model, InferenceConfig(precision="fp32"))([image])[0]
+    assert len(fast["scores"]) == len(ref["scores"])
+    torch.testing.assert_close(fast["scores"], ref["scores"], atol=1e-4, rtol=1e-4)
+    assert torch.equal(fast["masks"][:, 0], ref["masks"][:, 0] > 0.5)
+    pytest.importorskip("onnxruntime")
+    from pomona.models.export import export_onnx, load_onnx_runner
+
+    export_onnx(model, tmp_path / "m.onnx", input_size=(96, 128))
+    (onnx_out,) = load_onnx_runner(tmp_path / "m.onnx")([image])
+    torch.testing.assert_close(onnx_out["scores"], ref["scores"], atol=1e-4, rtol=1e-4)
