@@ -469,3 +469,18 @@ def test_lookalikes_off_is_the_plain_generator_and_bad_knobs_raise():
                       cull_hidden=False, leaf_spans=False)
     np.testing.assert_array_equal(culled.object_id, full.object_id)
     np.testing.assert_array_equal(culled.depth, full.depth)
+
+
+def test_next_row_apples_can_stay_unlabelled():
+    from pomona.data.synthetic import SyntheticDataset
+
+    labelled = SyntheticDataset(2, seed=5, size=(160, 120))
+    near_only = SyntheticDataset(2, seed=5, size=(160, 120), label_next_row=False)
+    for a, b in zip(labelled, near_only):
+        assert np.array_equal(a.image, b.image) and np.array_equal(a.depth, b.depth)  # same pixels
+        rows = [bool(x.get("background_row")) for x in a.instances.attributes]
+        assert any(rows)  # the scene has next-row apples to drop
+        assert len(b.instances) == rows.count(False)
+        assert not any(x.get("background_row") for x in b.instances.attributes)
+        keep = [i for i, r in enumerate(rows) if not r]
+        assert np.array_equal(b.instances.masks, a.instances.masks[keep])

@@ -149,14 +149,21 @@ class SyntheticDataset(_TorchDataset):  # type: ignore[misc]
 
     Items are :class:`Sample` objects (convert them to tensors with the engine's adapter).
     Works with ``DataLoader(num_workers>0)``: every worker renders independently and identically.
+
+    ``label_next_row=False`` keeps the next row's apples in the image and depth but not among the
+    instances, the way orchard photo data sets label only the row in front of the camera (AppleBBCH81
+    does; the detection paper removes the next row by depth): a model mixing both then learns one
+    definition of "apple to find".
     """
 
     def __init__(self, num: int, seed: int = 0, camera: Any = "realsense-d435", size: Any = None,
-                 preset: str = "default", sensor: Optional[SensorModel] = None, **knobs: Any):
+                 preset: str = "default", sensor: Optional[SensorModel] = None, label_next_row: bool = True,
+                 **knobs: Any):
         if int(num) < 0:
             raise ConfigError(f"number of scenes must be >= 0, got {num}")
         self.num = int(num)
         self.seed = int(seed)
+        self.label_next_row = bool(label_next_row)
         self.orchard = SyntheticOrchard(SyntheticConfig(camera, size, preset, dict(knobs), sensor or SensorModel()))
         self.categories = list(CATEGORIES)
 
@@ -166,7 +173,11 @@ class SyntheticDataset(_TorchDataset):  # type: ignore[misc]
     def __getitem__(self, index: int) -> Sample:
         if not -self.num <= int(index) < self.num:
             raise IndexError(f"scene {index} out of range for {self.num} scenes")
-        return self.orchard.generate(int(index) % self.num, self.seed)
+        sample = self.orchard.generate(int(index) % self.num, self.seed)
+        if not self.label_next_row:
+            near = [i for i, a in enumerate(sample.instances.attributes) if not a.get("background_row")]
+            sample = dataclasses.replace(sample, instances=sample.instances.select(near))
+        return sample
 
     def __iter__(self) -> Iterator[Sample]:
         for i in range(self.num):
