@@ -284,3 +284,69 @@ def test_position_prior_model_on_the_fast_path_and_onnx_matches_eager(tmp_path):
     export_onnx(model, tmp_path / "m.onnx", input_size=(96, 128))
     (onnx_out,) = load_onnx_runner(tmp_path / "m.onnx")([image])
     torch.testing.assert_close(onnx_out["scores"], ref["scores"], atol=1e-4, rtol=1e-4)
+
+
+# ----------------------------------------------------------------------------- grids that follow the input size
+
+def test_grid_reference_keeps_the_grids_at_the_reference_size_and_scales_them_elsewhere():
+    from pomona.models import build_model
+
+    torch.manual_seed(0)
+    plain = build_model("solov2_tiny", num_classes=1).eval()
+    torch.manual_seed(0)
+    scaled = build_model("solov2_tiny", num_classes=1, grid_reference=128).eval()
+    x = torch.rand(1, 3, 128, 128)
+    with torch.no_grad():
+        a, b = plain.network(x), scaled.network(x)
+    for u, v in zip(a[0] + a[1], b[0] + b[1]):  # at the reference size: the standard SOLOv2
+        assert torch.equal(u, v)
+    grids = plain.network.head.num_grids
+    assert scaled.network.head.grid_shapes((128, 256)) == [(s, 2 * s) for s in grids]
+    assert scaled.network.head.grid_shapes((64, 96)) == [(max(1, round(s / 2)), max(1, round(s * 0.75))) for s in grids]
+    with torch.no_grad():
+        cate, kernels, _ = scaled.network(torch.rand(1, 3, 128, 256))
+    assert [tuple(c.shape[-2:]) for c in cate] == [(s, 2 * s) for s in grids]
+    assert [tuple(k.shape[-2:]) for k in kernels] == [(s, 2 * s) for s in grids]
+
+
+def test_rectangular_grid_assignment_matches_per_axis_cells():
+    from pomona.models.solov2.targets import assign_level
+
+    masks = torch.zeros(1, 64, 256, dtype=torch.uint8)
+    masks[0, 20:40, 150:170] = 1  # centre of mass (29.5, 159.5)
+    boxes = torch.tensor([[150.0, 20.0, 170.0, 40.0]])
+    labels, index = assign_level(boxes, torch.tensor([0]), masks, grid=(8, 32), scale_range=(1, 100),
+                                 input_size=(64, 256), pos_scale=0.2)
+    cells = {(int(i) // 32, int(i) % 32) for i in (index >= 0).nonzero().flatten()}
+    # rows: 8 over 64 px (8 px each), cols: 32 over 256 px (8 px each); centre region +-2 px around the centre
+    expected = {(r, c) for r in range(int((29.5 - 2) // 8), int((29.5 + 2) // 8) + 1)
+                for c in range(int((159.5 - 2) // 8), int((159.5 + 2) // 8) + 1)}
+    assert cells == expected and len(labels) == 8 * 32
+
+
+def test_grids_that_follow_the_input_train_and_run_on_every_path(tmp_path):
+    from pomona.inference import InferenceConfig, prepare_inference
+    from pomona.models import build_model
+
+    torch.manual_seed(0)
+    model = build_model("solov2_tiny", num_classes=1, grid_reference=128, position_prior=True,
+                        min_size=96, max_size=192)
+    image = torch.rand(3, 96, 192, generator=torch.Generator().manual_seed(2))
+    masks = torch.zeros(1, 96, 192, dtype=torch.uint8)
+    masks[0, 30:60, 100:140] = 1
+    losses = model.train()([image], [{"boxes": torch.tensor([[100.0, 30.0, 140.0, 60.0]]), "labels": torch.tensor([1]),
+                                      "masks": masks}])
+    assert all(torch.isfinite(v) for v in losses.values())
+    model.eval()
+    torch.nn.init.constant_(model.network.head.cate_out.bias, 1.0)
+    with torch.no_grad():
+        ref = model([image])[0]
+    assert len(ref["scores"]) > 0
+    fast = prepare_inference(model, InferenceConfig(precision="fp32"))([image])[0]  # the folded head too
+    torch.testing.assert_close(fast["scores"], ref["scores"], atol=1e-4, rtol=1e-4)
+    pytest.importorskip("onnxruntime")
+    from pomona.models.export import export_onnx, load_onnx_runner
+
+    export_onnx(model, tmp_path / "m.onnx", input_size=(96, 192))
+    (onnx_out,) = load_onnx_runner(tmp_path / "m.onnx")([image])
+    torch.testing.assert_close(onnx_out["scores"], ref["scores"], atol=1e-4, rtol=1e-4)

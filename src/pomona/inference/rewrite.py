@@ -11,7 +11,7 @@
 
 from __future__ import annotations
 
-from typing import Dict, List, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
 import torch.nn as nn
@@ -19,7 +19,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from pomona.models.attention import AttBlock
-from pomona.models.solov2.head import SOLOv2Head, resize_level_features
+from pomona.models.solov2.head import SOLOv2Head, grid_shapes, resize_level_features
 from pomona.models.solov2.neck import coordinate_channels
 
 __all__ = ["FoldedSOLOv2Head", "GroupNormSmallMaps", "rewrite_solov2_network"]
@@ -43,6 +43,7 @@ class FoldedSOLOv2Head(nn.Module):
         super().__init__()
         self.num_classes = head.num_classes
         self.num_grids = head.num_grids
+        self.grid_reference = head.grid_reference
         conv, rest = _split_first(head.kernel_tower[0])
         features = conv.in_channels - 2
         self.first_conv = nn.Conv2d(features, conv.out_channels, conv.kernel_size, conv.stride, conv.padding,
@@ -61,24 +62,25 @@ class FoldedSOLOv2Head(nn.Module):
         self.cate_out = head.cate_out
         self._coord_terms: Dict[tuple, Tensor] = {}
 
-    def _coord_term(self, x: Tensor, grid: int) -> Tensor:
-        """``conv_c`` of the level's coordinate channels resized to the grid: ``[1, O, S, S]``."""
+    def _coord_term(self, x: Tensor, grid: Tuple[int, int]) -> Tensor:
+        """``conv_c`` of the level's coordinate channels resized to the grid: ``[1, O, S_rows, S_cols]``."""
         key = (tuple(x.shape[-2:]), grid, x.dtype, x.device, self.coord_weight._version)
         term = self._coord_terms.get(key)
         if term is None:
             with torch.inference_mode(False), torch.no_grad():
                 coords = coordinate_channels(torch.zeros((1,) + tuple(x.shape[1:]), dtype=x.dtype, device=x.device))
-                coords = F.interpolate(coords, size=(grid, grid), mode="bilinear", align_corners=False)
+                coords = F.interpolate(coords, size=grid, mode="bilinear", align_corners=False)
                 term = F.conv2d(coords, self.coord_weight.to(x.dtype), padding=self.coord_padding)
             if len(self._coord_terms) > 32:
                 self._coord_terms.clear()
             self._coord_terms[key] = term
         return term
 
-    def forward(self, feats: Sequence[Tensor]) -> Tuple[List[Tensor], List[Tensor]]:
+    def forward(self, feats: Sequence[Tensor], input_size: Optional[Tuple[int, int]] = None
+                ) -> Tuple[List[Tensor], List[Tensor]]:
         cate_logits, kernels = [], []
-        for x, grid in zip(resize_level_features(feats), self.num_grids):
-            feat = F.interpolate(x, size=(grid, grid), mode="bilinear", align_corners=False)
+        for x, grid in zip(resize_level_features(feats), grid_shapes(self.num_grids, self.grid_reference, input_size)):
+            feat = F.interpolate(x, size=grid, mode="bilinear", align_corners=False)
             k = self.first_rest(self.first_conv(feat) + self._coord_term(x, grid))
             kernels.append(self.kernel_out(self.kernel_rest(k)))
             cate_logits.append(self.cate_out(self.cate_tower(feat)))

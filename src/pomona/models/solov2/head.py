@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import List, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import torch
 import torch.nn as nn
@@ -18,7 +18,7 @@ from pomona.models.solov2.neck import coordinate_channels
 #: Initial (1, dx, dy, dx^2, dy^2, dx dy) weights of the position prior.
 PRIOR_INIT = (2.0, 0.0, 0.0, -1.0, -1.0, 0.0)
 
-__all__ = ["SOLOv2Head", "resize_level_features"]
+__all__ = ["SOLOv2Head", "resize_level_features", "grid_shapes", "head_strides"]
 
 
 def resize_level_features(feats: Sequence[Tensor]) -> List[Tensor]:
@@ -32,6 +32,19 @@ def resize_level_features(feats: Sequence[Tensor]) -> List[Tensor]:
     out[0] = F.interpolate(out[0], size=out[1].shape[-2:], mode="bilinear", align_corners=False)
     out[-1] = F.interpolate(out[-1], size=out[-2].shape[-2:], mode="bilinear", align_corners=False)
     return out
+
+
+def grid_shapes(num_grids: Sequence[int], grid_reference: Optional[int],
+                input_size: Optional[Tuple[int, int]] = None) -> List[Tuple[int, int]]:
+    """(rows, cols) of each level's grid: ``(S, S)`` without a ``grid_reference``; else the grid
+    scaled with the padded input ``(H, W)``: ``(round(S * H / ref), round(S * W / ref))``, at least 1."""
+    if grid_reference is None:
+        return [(int(s), int(s)) for s in num_grids]
+    if input_size is None:
+        raise ModelError("a head whose grids follow the input size (grid_reference) needs the input size")
+    height, width = (int(v) for v in input_size)
+    ref = float(grid_reference)
+    return [(max(1, int(round(s * height / ref))), max(1, int(round(s * width / ref)))) for s in num_grids]
 
 
 def head_strides(level_strides: Sequence[int]) -> List[int]:
@@ -55,6 +68,11 @@ class SOLOv2Head(nn.Module):
         attention: the paper's Att-Block (regular conv + strip attention) in the kernel tower.
         attention_kernel_size: K of the strip attention (default: whole column/row at max(S)).
         prior_prob: initial foreground probability of the category output.
+        grid_reference: None (SOLOv2): every level is an S x S grid whatever the input, so a cell is a
+            fixed fraction of the image. An input side in pixels: ``num_grids`` hold at a
+            ``grid_reference`` x ``grid_reference`` input and grids follow the input size
+            (``round(S * H / ref) x round(S * W / ref)`` cells), so a cell keeps its size in pixels
+            -- a model trained on tiles then separates fruit the same way on a wide camera frame.
         position_prior: predict 6 more kernel entries per cell, the weights of a quadratic in the
             offset from the cell centre that is added to the mask logits
             (:func:`~pomona.models.solov2.losses.dynamic_masks`); they start as a disc of radius
@@ -78,12 +96,16 @@ class SOLOv2Head(nn.Module):
         num_groups: int = 32,
         prior_prob: float = 0.01,
         position_prior: bool = False,
+        grid_reference: Optional[int] = None,
     ):
         super().__init__()
         if num_classes < 1:
             raise ModelError(f"num_classes must be at least 1, got {num_classes}")
         self.num_classes = num_classes
         self.num_grids = tuple(int(s) for s in num_grids)
+        if grid_reference is not None and int(grid_reference) < 1:
+            raise ModelError(f"grid_reference must be an input side in pixels (>= 1), got {grid_reference}")
+        self.grid_reference = None if grid_reference is None else int(grid_reference)
         k = attention_kernel_size if attention_kernel_size is not None else 2 * max(self.num_grids) - 1
         kernel_tower, cate_tower = [], []
         for index in range(num_convs):
@@ -112,13 +134,18 @@ class SOLOv2Head(nn.Module):
             with torch.no_grad():
                 self.kernel_out.bias[-PRIOR_TERMS:] = torch.tensor(PRIOR_INIT)
 
-    def forward(self, feats: Sequence[Tensor]) -> Tuple[List[Tensor], List[Tensor]]:
+    def grid_shapes(self, input_size: Optional[Tuple[int, int]] = None) -> List[Tuple[int, int]]:
+        """(rows, cols) of every level's grid for a padded input of ``input_size`` (H, W)."""
+        return grid_shapes(self.num_grids, self.grid_reference, input_size)
+
+    def forward(self, feats: Sequence[Tensor], input_size: Optional[Tuple[int, int]] = None
+                ) -> Tuple[List[Tensor], List[Tensor]]:
         if len(feats) != len(self.num_grids):
             raise ModelError(f"the head has {len(self.num_grids)} grids but got {len(feats)} levels")
         cate_logits, kernels = [], []
-        for x, grid in zip(resize_level_features(feats), self.num_grids):
+        for x, grid in zip(resize_level_features(feats), self.grid_shapes(input_size)):
             x = torch.cat([x, coordinate_channels(x)], 1)
-            x = F.interpolate(x, size=(grid, grid), mode="bilinear", align_corners=False)
+            x = F.interpolate(x, size=grid, mode="bilinear", align_corners=False)
             kernels.append(self.kernel_out(self.kernel_tower(x)))
             cate_logits.append(self.cate_out(self.cate_tower(x[:, :-2])))
         return cate_logits, kernels

@@ -12,7 +12,7 @@ al., "BoxInst: High-Performance Instance Segmentation with Box Annotations", CVP
 
 from __future__ import annotations
 
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Union, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -64,8 +64,9 @@ def prior_monomials(height: int, width: int, device=None, dtype=torch.float32) -
     return torch.stack([torch.ones_like(uu), uu, vv, uu * uu, vv * vv, uu * vv])
 
 
-def cell_centres(grid: int, feat_size: Tuple[int, int], unit: float, device=None) -> Tensor:
-    """``float[S*S, 4]``: where every cell of an S x S grid (row-major) sits, for the position prior.
+def cell_centres(grid: Union[int, Tuple[int, int]], feat_size: Tuple[int, int], unit: float, device=None) -> Tensor:
+    """``float[S*S, 4]``: where every cell of an S x S grid (row-major; ``grid`` may be (rows, cols))
+    sits, for the position prior.
 
     The grid spans the padded input, the mask features (``feat_size`` = (h, w)) too. For a cell with
     centre ``(cx, cy)`` in mask-feature pixels and a length ``unit`` (mask-feature pixels; the level's
@@ -73,9 +74,10 @@ def cell_centres(grid: int, feat_size: Tuple[int, int], unit: float, device=None
     ``s_x = w / unit`` and ``c_x = cx / unit - s_x / 2`` (likewise for y). Returns ``(c_x, c_y, s_x, s_y)``.
     """
     height, width = feat_size
-    idx = torch.arange(grid * grid, device=device)
-    cx = ((idx % grid).float() + 0.5) / grid * width
-    cy = ((idx // grid).float() + 0.5) / grid * height
+    rows, cols = (grid, grid) if isinstance(grid, int) else (int(grid[0]), int(grid[1]))
+    idx = torch.arange(rows * cols, device=device)
+    cx = ((idx % cols).float() + 0.5) / cols * width
+    cy = ((idx // cols).float() + 0.5) / rows * height
     sx, sy = width / float(unit), height / float(unit)
     return torch.stack([cx / unit - sx / 2, cy / unit - sy / 2, torch.full_like(cx, sx), torch.full_like(cy, sy)], 1)
 
@@ -347,7 +349,7 @@ def solov2_losses(
             raise ModelError("the position prior needs the level strides (solov2_losses(strides=...))")
         strides = [1.0] * len(kernels)  # unused without the prior
     for lvl_kernels, lvl_targets, stride in zip(kernels, level_targets, strides):
-        centres = cell_centres(lvl_kernels.shape[-1], feat_size, prior_unit(stride, input_size, feat_size),
+        centres = cell_centres(tuple(lvl_kernels.shape[-2:]), feat_size, prior_unit(stride, input_size, feat_size),
                                lvl_kernels.device)
         lvl_kernels = lvl_kernels.flatten(2).transpose(1, 2)  # [B, S*S, E (+ prior terms)]
         for img, (img_kernels, img_index) in enumerate(zip(lvl_kernels, lvl_targets.instance_index)):

@@ -44,7 +44,7 @@ class SOLOv2Network(nn.Module):
     def forward(self, images: Tensor) -> NetworkOutputs:
         levels = self.neck(self.backbone(images))
         mask_feats = self.mask_branch([levels[name] for name in self.mask_levels])
-        cate_logits, kernels = self.head(list(levels.values()))
+        cate_logits, kernels = self.head(list(levels.values()), tuple(images.shape[-2:]))
         return cate_logits, kernels, mask_feats
 
 
@@ -132,7 +132,7 @@ class SOLOv2(nn.Module):
         cate_logits, kernels, mask_feats = self.network(image_list.tensors)
         if self.training:
             level_targets = build_targets(
-                targets, num_grids=self.network.head.num_grids, scale_ranges=self.scale_ranges,
+                targets, num_grids=self.network.head.grid_shapes(input_size), scale_ranges=self.scale_ranges,
                 input_size=input_size, pos_scale=self.pos_scale, num_classes=self.num_classes,
             )
             extra = self._boxinst_inputs(image_list, targets, mask_feats) if self.mask_loss == "boxinst" else {}
@@ -215,6 +215,7 @@ def build_solov2(
     attention_mid_channels: int = 1,
     num_groups: int = 32,
     position_prior: bool = False,
+    grid_reference: Optional[int] = None,
     min_size=800,
     max_size: int = 1333,
     image_mean: Optional[Sequence[float]] = None,
@@ -232,6 +233,8 @@ def build_solov2(
         image_mean, image_std: override the backbone's normalisation.
         position_prior: add the quadratic position prior to every dynamic mask (see
             :class:`~pomona.models.solov2.head.SOLOv2Head`); not part of SOLOv2 or the paper.
+        grid_reference: None (SOLOv2: S x S grids at any input) or the input side at which
+            ``num_grids`` hold, grids then following the input size (see the head).
         **kwargs: :class:`SOLOv2` options (scale_ranges, pos_scale, test_cfg, loss weights, mask_loss
             and the ``boxinst_*`` settings).
     """
@@ -251,7 +254,7 @@ def build_solov2(
         fpn_channels, num_classes, mask_branch.out_channels, num_grids, feat_channels=head_channels,
         num_convs=head_convs, attention=attention in ("kernel", "both"),
         attention_kernel_size=kernel_attention_kernel, attention_mid_channels=attention_mid_channels,
-        num_groups=num_groups, position_prior=position_prior,
+        num_groups=num_groups, position_prior=position_prior, grid_reference=grid_reference,
     )
     for module in mask_branch.modules():
         if isinstance(module, nn.Conv2d):

@@ -115,8 +115,8 @@ def predict_image(
 
     if prior:
         feat_size = tuple(mask_feats.shape[-2:])
-        centres = torch.cat([cell_centres(lvl.shape[-1], feat_size, prior_unit(s, input_size, feat_size), scores.device)
-                             for lvl, s in zip(kernels, strides)])[cells]
+        centres = torch.cat([cell_centres(tuple(lvl.shape[-2:]), feat_size, prior_unit(s, input_size, feat_size),
+                                          scores.device) for lvl, s in zip(kernels, strides)])[cells]
     else:
         centres = None
     mask_probs = dynamic_masks(flat_kernels[cells], mask_feats, centres).sigmoid_()

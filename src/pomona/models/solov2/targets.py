@@ -6,7 +6,7 @@ All tensor ops on the targets' device; the only Python loops run over levels and
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Sequence, Tuple
+from typing import List, Sequence, Tuple, Union
 
 import torch
 import torch.nn.functional as F
@@ -53,7 +53,7 @@ def assign_level(
     labels: Tensor,
     masks: Tensor,
     *,
-    grid: int,
+    grid: Union[int, Tuple[int, int]],
     scale_range: Tuple[float, float],
     input_size: Tuple[int, int],
     pos_scale: float = 0.2,
@@ -70,16 +70,18 @@ def assign_level(
         boxes: float[N, 4] xyxy in input pixels.
         labels: int64[N] 0-based categories.
         masks: bool/uint8[N, H, W] at the input (padded) size.
-        grid: S.
+        grid: S, or (S_rows, S_cols) for a rectangular grid (grids that follow the input size).
         scale_range: (lower, upper) of sqrt(box area).
         input_size: (H, W) of the padded input the grid spans.
 
     Returns:
-        ``(cell_labels int64[S*S] with num_classes = background, cell_instance int64[S*S], -1 = none)``.
+        ``(cell_labels int64[S*S] with num_classes = background, cell_instance int64[S*S], -1 = none)``
+        (row-major; ``S_rows * S_cols`` cells for a rectangular grid).
     """
     device = boxes.device
-    cell_labels = torch.full((grid * grid,), num_classes, dtype=torch.int64, device=device)
-    cell_instance = torch.full((grid * grid,), -1, dtype=torch.int64, device=device)
+    rows, cols = (grid, grid) if isinstance(grid, int) else (int(grid[0]), int(grid[1]))
+    cell_labels = torch.full((rows * cols,), num_classes, dtype=torch.int64, device=device)
+    cell_instance = torch.full((rows * cols,), -1, dtype=torch.int64, device=device)
     if len(boxes) == 0:
         return cell_labels, cell_instance
     height, width = input_size
@@ -92,15 +94,16 @@ def assign_level(
     cy, cx = center_of_mass(masks[index])
     half_h = 0.5 * wh[index, 1] * pos_scale
     half_w = 0.5 * wh[index, 0] * pos_scale
-    centre_row, centre_col = _cell(cy, height, grid), _cell(cx, width, grid)
-    top = torch.maximum(_cell(cy - half_h, height, grid).clamp(min=0), centre_row - 1)
-    bottom = torch.minimum(_cell(cy + half_h, height, grid).clamp(max=grid - 1), centre_row + 1)
-    left = torch.maximum(_cell(cx - half_w, width, grid).clamp(min=0), centre_col - 1)
-    right = torch.minimum(_cell(cx + half_w, width, grid).clamp(max=grid - 1), centre_col + 1)
-    cells = torch.arange(grid, device=device)
-    rows_in = (cells[None] >= top[:, None]) & (cells[None] <= bottom[:, None])  # [n, S]
-    cols_in = (cells[None] >= left[:, None]) & (cells[None] <= right[:, None])
-    covers = (rows_in[:, :, None] & cols_in[:, None, :]).flatten(1)  # [n, S*S]
+    centre_row, centre_col = _cell(cy, height, rows), _cell(cx, width, cols)
+    top = torch.maximum(_cell(cy - half_h, height, rows).clamp(min=0), centre_row - 1)
+    bottom = torch.minimum(_cell(cy + half_h, height, rows).clamp(max=rows - 1), centre_row + 1)
+    left = torch.maximum(_cell(cx - half_w, width, cols).clamp(min=0), centre_col - 1)
+    right = torch.minimum(_cell(cx + half_w, width, cols).clamp(max=cols - 1), centre_col + 1)
+    row_cells = torch.arange(rows, device=device)
+    col_cells = torch.arange(cols, device=device)
+    rows_in = (row_cells[None] >= top[:, None]) & (row_cells[None] <= bottom[:, None])  # [n, S_rows]
+    cols_in = (col_cells[None] >= left[:, None]) & (col_cells[None] <= right[:, None])
+    covers = (rows_in[:, :, None] & cols_in[:, None, :]).flatten(1)  # [n, S_rows*S_cols]
     order = torch.arange(len(index), device=device)[:, None].expand_as(covers)
     winner = torch.where(covers, order, torch.full_like(order, -1)).max(0).values  # later instance wins
     positive = winner >= 0
@@ -112,7 +115,7 @@ def assign_level(
 def build_targets(
     targets: Sequence[dict],
     *,
-    num_grids: Sequence[int],
+    num_grids: Sequence[Union[int, Tuple[int, int]]],
     scale_ranges: Sequence[Tuple[float, float]],
     input_size: Tuple[int, int],
     pos_scale: float,
