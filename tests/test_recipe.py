@@ -350,3 +350,13 @@ def test_grids_that_follow_the_input_train_and_run_on_every_path(tmp_path):
     export_onnx(model, tmp_path / "m.onnx", input_size=(96, 192))
     (onnx_out,) = load_onnx_runner(tmp_path / "m.onnx")([image])
     torch.testing.assert_close(onnx_out["scores"], ref["scores"], atol=1e-4, rtol=1e-4)
+
+
+def test_test_cfg_can_come_from_a_config_mapping():
+    from pomona.errors import ModelError
+    from pomona.models import build_model
+
+    model = build_model("solov2_tiny", test_cfg={"max_per_img": 200, "score_thr": 0.05})
+    assert model.test_cfg.max_per_img == 200 and model.test_cfg.score_thr == 0.05 and model.test_cfg.nms_pre == 500
+    with pytest.raises(ModelError, match="unknown test_cfg keys"):
+        build_model("solov2_tiny", test_cfg={"max_per": 200})

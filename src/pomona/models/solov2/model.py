@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Dict, List, Optional, Sequence, Tuple
+import dataclasses
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import torch
 import torch.nn as nn
@@ -56,7 +57,8 @@ class SOLOv2(nn.Module):
         transform: normalise / resize / pad (torchvision's ``GeneralizedRCNNTransform``).
         scale_ranges: per level (lower, upper) of sqrt(box area) in resized-image pixels.
         pos_scale: centre-region scale for positive cells.
-        test_cfg: inference thresholds.
+        test_cfg: inference thresholds: a :class:`PostprocessConfig` or a mapping of its fields (so a
+            config file can set them in ``model.kwargs.test_cfg``, e.g. ``{max_per_img: 200}``).
         dice_weight, focal_weight, focal_alpha, focal_gamma: loss settings.
         mask_loss: ``"dice"`` (SOLOv2) or ``"boxinst"``: instances whose target says
             ``mask_derived`` (a mask made from the box, e.g. an inscribed ellipse) train with
@@ -84,7 +86,7 @@ class SOLOv2(nn.Module):
         *,
         scale_ranges: Sequence[Tuple[float, float]] = DEFAULT_SCALE_RANGES,
         pos_scale: float = 0.2,
-        test_cfg: Optional[PostprocessConfig] = None,
+        test_cfg: Optional[Union[PostprocessConfig, Mapping[str, Any]]] = None,
         dice_weight: float = 3.0,
         focal_weight: float = 1.0,
         focal_alpha: float = 0.25,
@@ -104,6 +106,12 @@ class SOLOv2(nn.Module):
             raise ModelError(f"{len(scale_ranges)} scale ranges for {len(network.head.num_grids)} grids")
         self.scale_ranges = tuple(tuple(r) for r in scale_ranges)
         self.pos_scale = pos_scale
+        if isinstance(test_cfg, Mapping):
+            fields = {f.name for f in dataclasses.fields(PostprocessConfig)}
+            unknown = sorted(set(test_cfg) - fields)
+            if unknown:
+                raise ModelError(f"unknown test_cfg keys {unknown}; known: {', '.join(sorted(fields))}")
+            test_cfg = PostprocessConfig(**dict(test_cfg))
         self.test_cfg = test_cfg or PostprocessConfig()
         self.loss_cfg = dict(dice_weight=dice_weight, focal_weight=focal_weight, focal_alpha=focal_alpha,
                              focal_gamma=focal_gamma)
