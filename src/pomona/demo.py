@@ -7,7 +7,10 @@ and compares the result with the generator's exact truth. It writes, under ``out
 - ``frames/<id>.json``: the per-frame result (schema ``pomona.picking/1``, see :mod:`pomona.predict`)
   with a ``truth`` section (matches, picking-point errors);
 - ``frames/<id>_overlay.png``: the paper's Fig. 12 style picture (blue = pickable, red = not);
-- ``summary.json`` and ``report.md``: detection precision/recall, pickable decisions and 3D errors.
+- ``summary.json`` and ``report.md``: detection precision/recall, pickable decisions and 3D errors;
+- with a model and the real data of ``shared/data`` present (AppleBBCH81 validation crops, real orchard
+  photos the built-in model never trained on): ``real/<name>_overlay.png`` and a "real photos" section,
+  the share of annotated apples the model finds there (box IoU >= 0.5, above its score threshold).
 """
 
 from __future__ import annotations
@@ -160,7 +163,53 @@ def _report(summary: Dict[str, Any], settings: Dict[str, Any]) -> str:
                      f"{t['model']:.0f} / {t['postprocess']:.1f} / {t['localize']:.1f} |")
     lines += ["", "Per-frame results are in `frames/` (JSON + overlay PNG: blue = pickable, red = not).",
               "Scenes are synthetic with exact truth; numbers on real orchards will differ.", ""]
+    real = summary.get("real_photos")
+    if real:
+        lines += ["## Real orchard photos", "",
+                  f"{len(real['images'])} AppleBBCH81 validation crops (real photos, boxes annotated; `{real['source']}`): "
+                  f"the model finds **{real['found']} of {real['boxes']}** annotated apples "
+                  f"({100 * real['share']:.0f} %, box IoU >= {real['iou_threshold']}, score >= "
+                  f"{real['score_threshold']:.2f}), with {real['predictions']} detections in all. Overlays: `real/` "
+                  "(green = annotated box, blue = predicted mask).", ""]
+    elif summary.get("real_photos_skipped"):
+        lines += ["## Real orchard photos", "", f"Skipped: {summary['real_photos_skipped']}.", ""]
     return "\n".join(lines)
+
+
+def _real_photo_section(predictor: Any, data_dir: Path, num: int, out: Path) -> Dict[str, Any]:
+    """The model on the first ``num`` AppleBBCH81 validation crops: boxes found, overlays under ``out/real``."""
+    import cv2
+
+    from pomona.data.formats import load_dataset
+    from pomona.experiments.real_data import match_boxes
+    from pomona.ops.masks import masks_to_boxes
+    from pomona.utils.io import atomic_write_bytes
+
+    source = data_dir / "applebbch81" / "val.json"
+    dataset = load_dataset(source)
+    (out / "real").mkdir(parents=True, exist_ok=True)
+    images, boxes, found, predictions = [], 0, 0, 0
+    for index in range(min(int(num), len(dataset))):
+        sample = dataset[index]
+        masks, scores, _ = predictor.segment(sample.image)
+        pred_boxes = masks_to_boxes(masks) if len(masks) else np.zeros((0, 4), np.float32)
+        gt = np.asarray(sample.instances.boxes, np.float32).reshape(-1, 4)
+        hit = match_boxes(gt, pred_boxes, 0.5)
+        vis = cv2.cvtColor(sample.image, cv2.COLOR_RGB2BGR)
+        for mask in masks:
+            contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+            cv2.drawContours(vis, contours, -1, (255, 128, 0), 2)
+        for x0, y0, x1, y1 in gt.round().astype(int):
+            cv2.rectangle(vis, (x0, y0), (x1, y1), (0, 200, 0), 1)
+        name = Path(sample.file_name).stem
+        ok, png = cv2.imencode(".png", vis)
+        if ok:
+            atomic_write_bytes(out / "real" / f"{name}_overlay.png", png.tobytes())
+        images.append({"file_name": sample.file_name, "boxes": int(len(gt)), "found": int(hit),
+                       "predictions": int(len(masks))})
+        boxes, found, predictions = boxes + len(gt), found + hit, predictions + len(masks)
+    return {"source": str(source), "images": images, "boxes": boxes, "found": found, "predictions": predictions,
+            "share": found / max(1, boxes), "iou_threshold": 0.5, "score_threshold": predictor.score_threshold}
 
 
 def run_demo(
@@ -176,6 +225,8 @@ def run_demo(
     score_threshold: Optional[float] = None,
     progress: bool = False,
     input_size: Optional[Tuple[int, int]] = None,
+    real_photos: int = 6,
+    data_dir: Optional[PathLike] = None,
 ) -> Dict[str, Any]:
     """Run the whole pipeline on ``num`` synthetic scenes and write results under ``out_dir``.
 
@@ -186,6 +237,8 @@ def run_demo(
         score_threshold: detections below it are dropped (default: the checkpoint's stored
             ``score_threshold``, chosen on validation data, else 0.5).
         input_size: ``(min_size, max_size)`` to run the model at (default: the size it was trained at).
+        real_photos: also run the model on this many AppleBBCH81 validation crops from ``data_dir``
+            (default: ``shared/data`` beside the checkout, or ``$POMONA_SHARED_DATA``), when present.
 
     Returns:
         The summary dict that is also written to ``summary.json``.
@@ -229,6 +282,14 @@ def run_demo(
         write_overlay(frame, apples, out / "frames" / f"{frame.frame_id}_overlay.png", masks=masks)
         frames.append(record)
     summary = _aggregate(frames)
+    if predictor is not None and real_photos > 0:
+        from pomona.experiments.real_data import default_shared_data
+
+        data = Path(data_dir) if data_dir is not None else default_shared_data()
+        if (data / "applebbch81" / "val.json").is_file():
+            summary["real_photos"] = _real_photo_section(predictor, data, real_photos, out)
+        else:
+            summary["real_photos_skipped"] = f"no AppleBBCH81 data at {data / 'applebbch81'}"
     settings = {"model": model_name, "method": method, "seed": seed, "camera": camera, "size": list(size),
                 "num": int(num), "score_threshold": score_threshold,
                 "input_size": predictor.input_size if predictor is not None else None}

@@ -27,6 +27,10 @@ def register(subparsers) -> None:
     p.add_argument("--method", choices=["paper", "robust"], default="robust", help="localization method")
     p.add_argument("--score-threshold", type=float, default=None, help="drop detections below this score")
     add_input_size_flag(p, "run the model at this network input size (default: the size it was trained at)")
+    p.add_argument("--real", type=int, default=6, metavar="N",
+                   help="also run the model on N real AppleBBCH81 validation crops when shared/data is present "
+                        "(default 6; 0 = off)")
+    p.add_argument("--data", default=None, help="shared real-data folder (default: ../shared/data beside the checkout)")
     add_json_flag(p)
     p.set_defaults(func=run)
 
@@ -38,13 +42,15 @@ def run(args: argparse.Namespace) -> int:
 
     if args.num < 1:
         raise ConfigError(f"--num must be >= 1, got {args.num}")
+    if args.real < 0:
+        raise ConfigError(f"--real must be >= 0, got {args.real}")
     if args.input_size is not None and args.masks == "gt":
         raise ConfigError("--input-size is the input size of the model; --masks gt runs none", "--input-size")
     input_size = None if args.input_size is None else parse_input_size(args.input_size)
     summary = run_demo(
         args.out, num=args.num, seed=args.seed, camera=args.camera, size=parse_size(args.size), checkpoint=args.model,
         use_truth_masks=args.masks == "gt", method=args.method, score_threshold=args.score_threshold,
-        progress=not args.json, input_size=input_size,
+        progress=not args.json, input_size=input_size, real_photos=args.real, data_dir=args.data,
     )
     emit(args, summary, lambda s: _report(s, s["settings"]) + f"\nwritten to {args.out}/")
     return 0

@@ -8,7 +8,6 @@ experiment means adding one such function here (and its module under ``pomona/ex
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 from typing import Callable, Dict, Tuple
 
@@ -38,11 +37,9 @@ def register(subparsers) -> None:
 
 
 def _default_shared_data() -> Path:
-    env = os.environ.get("POMONA_SHARED_DATA")
-    if env:
-        return Path(env)
-    # the shared/ folder beside the checkout (src/pomona/cli -> repository -> its parent)
-    return Path(__file__).resolve().parents[4] / "shared" / "data"
+    from pomona.experiments.real_data import default_shared_data
+
+    return default_shared_data()
 
 
 @experiment("localization", "picking-point localization: the paper's method vs the robust one, with exact truth")

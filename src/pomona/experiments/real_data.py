@@ -19,14 +19,14 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Any, Dict, Optional, Sequence, Tuple
+from typing import Any, Dict, Sequence, Tuple
 
 import numpy as np
 
 from pomona.errors import DataError
 
 __all__ = ["KINECT_FOLDER", "BALL_TAGS", "kinect_truth", "tagged_apples_found", "matched_input_size",
-           "photo_boxes_found"]
+           "photo_boxes_found", "match_boxes", "default_shared_data"]
 
 KINECT_FOLDER = "azure-kinect-orchard"
 BALL_TAGS = ("BALL_060", "BALL_120")
@@ -100,32 +100,50 @@ def tagged_apples_found(model: Any, data_dir: "os.PathLike[str] | str", *, score
     return out
 
 
+def match_boxes(gt: np.ndarray, pred: np.ndarray, iou_threshold: float = 0.5) -> int:
+    """Number of ``gt`` boxes (xyxy ``[G, 4]``) matched one-to-one by ``pred`` boxes (``[P, 4]``) at
+    ``iou_threshold``, greedily from the highest IoU."""
+    import torch
+    from torchvision.ops import box_iou
+
+    gt = torch.as_tensor(np.asarray(gt, np.float32)).reshape(-1, 4)
+    pred = torch.as_tensor(np.asarray(pred, np.float32)).reshape(-1, 4)
+    if len(gt) == 0 or len(pred) == 0:
+        return 0
+    iou = box_iou(gt, pred)
+    pred_taken, gt_taken, hits = np.zeros(len(pred), bool), np.zeros(len(gt), bool), 0
+    for flat in torch.argsort(iou.flatten(), descending=True).tolist():
+        g, p = divmod(flat, len(pred))
+        if iou[g, p] < iou_threshold:
+            break
+        if not pred_taken[p] and not gt_taken[g]:
+            pred_taken[p] = gt_taken[g] = True
+            hits += 1
+    return hits
+
+
+def default_shared_data() -> Path:
+    """``$POMONA_SHARED_DATA``, else the ``shared/data`` folder beside the checkout (may not exist)."""
+    env = os.environ.get("POMONA_SHARED_DATA")
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parents[4] / "shared" / "data"  # src/pomona/experiments -> checkout's parent
+
+
 def photo_boxes_found(model: Any, samples: Sequence[Any], *, score_threshold: float = 0.3,
                       iou_threshold: float = 0.5) -> Dict[str, Any]:
     """Share of annotated boxes matched one-to-one by a predicted box at ``iou_threshold`` (scores above
     ``score_threshold``), per image and overall."""
     import torch
-    from torchvision.ops import box_iou
 
     per_image, total, found = [], 0, 0
     for sample in samples:
         image = torch.from_numpy(np.ascontiguousarray(sample.image)).permute(2, 0, 1).float().div_(255.0)
         with torch.no_grad():
             out = model([image])[0]
-        boxes = out["boxes"][out["scores"] >= score_threshold].float().cpu()
-        gt = torch.as_tensor(np.asarray(sample.instances.boxes, np.float32)).reshape(-1, 4)
-        hit = 0
-        if len(gt) and len(boxes):  # greedy one-to-one matching, highest IoU first
-            iou = box_iou(gt, boxes)
-            pred_taken = np.zeros(len(boxes), bool)
-            gt_taken = np.zeros(len(gt), bool)
-            for flat in torch.argsort(iou.flatten(), descending=True).tolist():
-                g, p = divmod(flat, len(boxes))
-                if iou[g, p] < iou_threshold:
-                    break
-                if not pred_taken[p] and not gt_taken[g]:
-                    pred_taken[p] = gt_taken[g] = True
-                    hit += 1
+        boxes = out["boxes"][out["scores"] >= score_threshold].float().cpu().numpy()
+        gt = np.asarray(sample.instances.boxes, np.float32).reshape(-1, 4)
+        hit = match_boxes(gt, boxes, iou_threshold)
         per_image.append({"file_name": sample.file_name, "boxes": int(len(gt)), "found": hit,
                           "predictions": int(len(boxes))})
         total, found = total + len(gt), found + hit
