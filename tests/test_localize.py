@@ -292,3 +292,14 @@ def test_soft_masks_are_thresholded_at_half():
     hard = localize(masks, make_frame(depth))
     from_soft = localize(soft, make_frame(depth))
     assert [(a.centre_px, a.picking_point) for a in from_soft] == [(a.centre_px, a.picking_point) for a in hard]
+
+
+def test_every_apple_carries_the_box_of_its_mask():
+    masks = np.zeros((3, 60, 80), bool)
+    masks[0, 10:20, 5:30] = True
+    masks[1, 40:59, 60:80] = True
+    frame = RGBDFrame(np.zeros((60, 80, 3), np.uint8), None, None, frame_id="boxes")
+    apples = localize(masks, frame)
+    assert apples[0].box_px == (5.0, 10.0, 30.0, 20.0) and apples[1].box_px == (60.0, 40.0, 80.0, 59.0)
+    assert apples[2].box_px is None and apples[2].reason == "too_small"
+    assert json.loads(json.dumps(apples[0].to_dict()))["box_px"] == [5.0, 10.0, 30.0, 20.0]

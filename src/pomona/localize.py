@@ -157,6 +157,8 @@ class Apple:
         fruit_centre, diameter_m: from the sphere fit or the circle (``size_source``).
         approach: unit vector of the gripper's travel towards the fruit.
         order: rank in the picking order (0 first) for pickable apples, else ``None``.
+        box_px: ``(x0, y0, x1, y1)`` enclosing the mask's pixels (x1, y1 one past the last), or
+            ``None`` for an empty mask.
     """
 
     index: int
@@ -176,6 +178,7 @@ class Apple:
     size_source: Optional[str] = None
     approach: Optional[Vec3] = None
     order: Optional[int] = None
+    box_px: Optional[Tuple[float, float, float, float]] = None
 
     def to_dict(self) -> Dict[str, Any]:
         """JSON-ready dict (tuples become lists, numbers plain floats)."""
@@ -316,7 +319,8 @@ def _localize_one(
     )
     disc_area = int(np.count_nonzero(disc)) if inside else disc_pixel_count(circle)  # counts off-image pixels too
     iou = inter / max(disc_area + area - inter, 1)
-    apple = Apple(index, score, False, None, (circle.u, circle.v), circle.radius, iou, area)
+    apple = Apple(index, score, False, None, (circle.u, circle.v), circle.radius, iou, area,
+                  box_px=(float(bx), float(by), float(bx + bw), float(by + bh)))
 
     reasons: List[str] = []
     if area < cfg.min_area_px:
