@@ -124,7 +124,6 @@ class _YoloDetector:
 
     def __call__(self, images):
         import numpy as np
-        import torch
 
         outs = []
         for image in images:

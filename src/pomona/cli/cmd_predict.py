@@ -28,8 +28,10 @@ def register(subparsers) -> None:
             "red = not)."
         ),
     )
-    src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--model", metavar="CKPT", help="checkpoint written by `pomona train`")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--model", metavar="CKPT",
+                     help="checkpoint written by `pomona train` (default, without --masks: the built-in model, "
+                          "trained on real orchard photos and synthetic scenes; see its MODEL_CARD.md)")
     src.add_argument(
         "--masks",
         metavar="MASKS",
@@ -85,6 +87,10 @@ def _predictor_or_masks(args: argparse.Namespace, config):
     from pomona.engine.input_size import parse_input_size
     from pomona.predict import ExternalMasks, load_predictor
 
+    if args.model is None and args.masks is None:
+        from pomona.demo import demo_checkpoint_path
+
+        args.model = str(demo_checkpoint_path())
     if args.model:
         size = None if args.input_size is None else parse_input_size(args.input_size)
         return load_predictor(args.model, device=args.device, score_threshold=args.score_threshold,
