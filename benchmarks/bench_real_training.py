@@ -13,8 +13,8 @@ for all three. Each arm trains with its own library's recipe:
 - ``faster_rcnn``: ``configs/applebbch81_faster_rcnn_lite0.yaml`` (torchvision's Faster R-CNN on the
   same pretrained Lite0 + FPN) through ``pomona train``.
 - ``yolo``: ``YOLO("yolov8n-seg.yaml").train(...)`` with Ultralytics' defaults (random initialisation:
-  no pretrained YOLO weights install offline; optimizer ``auto``, its augmentation), only ``epochs``,
-  ``imgsz``, ``batch``, ``workers`` and ``device`` set. Ultralytics is a benchmark-only dependency:
+  no pretrained YOLO weights install offline; optimizer ``auto``, batch 16 with gradients accumulated to
+  64, 3 warm-up epochs, mosaic, its augmentation), only ``epochs``, ``imgsz``, ``workers`` and ``device`` set. Ultralytics is a benchmark-only dependency:
   ``pip install --no-deps ultralytics && pip install polars psutil ultralytics-thop requests``.
 
 Score thresholds for AP are each library's evaluation default: SOLOv2 0.1 (its test config), Faster
@@ -105,7 +105,7 @@ def _train_yolo(args: argparse.Namespace, out: Path) -> Dict[str, Any]:
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     YOLO("yolov8n-seg.yaml").train(
-        data=str(data / "data.yaml"), epochs=args.epochs, imgsz=args.size, batch=args.batch_size, workers=0,
+        data=str(data / "data.yaml"), epochs=args.epochs, imgsz=args.size, batch=16, workers=0,
         device="cpu", plots=False, val=False, save_period=1, project=str(out), name="run", exist_ok=True,
         pretrained=False, amp=False, seed=0, deterministic=False, verbose=False)
     return {"wall_s": time.perf_counter() - t0}

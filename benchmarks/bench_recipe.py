@@ -9,6 +9,12 @@ pycocotools, score threshold 0.05). ``val.json`` is never looked at here: it sta
     python benchmarks/bench_recipe.py --list
     python benchmarks/bench_recipe.py baseline prior          # the variants, one after the other
     python benchmarks/bench_recipe.py --report                 # the table of everything measured
+    python benchmarks/bench_recipe.py --masks prior prior_boxinst   # mask quality on real masks (below)
+
+``--masks`` scores the masks of trained variants where masks are real rather than derived from boxes: the
+26 tagged apples of the Azure Kinect frame (mean of each apple's best mask IoU, and the share found at
+IoU >= 0.5, at 1280x720 with grids following the input) and 24 synthetic scenes (seed 6000, 640x480,
+next row unlabelled; mask AP). It compares ellipses with the box-supervised loss, which see the same boxes.
 
 Results are appended to OUT/results.jsonl (default /tmp/bench_recipe); a variant already there is skipped.
 Budgets are counted in iterations (epochs over the training part), so a busy machine slows a run down
@@ -106,6 +112,30 @@ def run_variant(name: str, out: Path, threads: int) -> Dict:
             **{k: m["bbox"][k] for k in ("AP", "AP50", "AP75", "AR100")}}
 
 
+def mask_quality(name: str, out: Path, threads: int) -> Dict:
+    import numpy as np
+    import torch
+
+    from pomona.data.synthetic import SyntheticDataset
+    from pomona.engine.checkpoint import load_model
+    from pomona.engine.evaluate import evaluate
+    from pomona.engine.input_size import set_input_size
+    from pomona.experiments.real_data import tagged_apples_found
+
+    torch.set_num_threads(threads)
+    model = load_model(out / name / "checkpoint_last.pt")
+    model.test_cfg.score_thr = 0.05
+    synthetic = evaluate(model, SyntheticDataset(24, seed=6000, size=(640, 480), label_next_row=False),
+                         flops=False, max_overlays=0)
+    model.network.head.grid_reference = 320  # trained at 320 x 320: the same grids there
+    set_input_size(model, 720, 1280)
+    kinect = tagged_apples_found(model, data_dir().parent, score_threshold=0.3)
+    best = list(kinect["apples"]["best_iou"].values())
+    return {"name": name, "synthetic_mask_AP": synthetic["segm"]["AP"], "synthetic_mask_AP50": synthetic["segm"]["AP50"],
+            "kinect_mean_best_iou": float(np.mean(best)) if best else 0.0, "kinect_found": kinect["apples"]["found"],
+            "kinect_apples": kinect["apples"]["count"]}
+
+
 def report(out: Path) -> None:
     path = out / "results.jsonl"
     rows = [json.loads(line) for line in path.read_text().splitlines()] if path.is_file() else []
@@ -124,12 +154,20 @@ def main() -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--list", action="store_true")
     p.add_argument("--report", action="store_true")
+    p.add_argument("--masks", nargs="+", metavar="VARIANT", help="mask quality of trained variants on real masks")
     args = p.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.list:
         for name, (epochs, overrides, what) in VARIANTS.items():
             print(f"{name:20s} {epochs} epoch(s)  {what}")
+        return 0
+    if args.masks:
+        for name in args.masks:
+            row = mask_quality(name, out, args.threads)
+            with open(out / "masks.jsonl", "a") as f:
+                f.write(json.dumps(row) + "\n")
+            print(json.dumps(row), flush=True)
         return 0
     done = set()
     if (out / "results.jsonl").is_file():

@@ -54,8 +54,6 @@ solver:
   schedule: cosine
   warmup_iters: 100
   clip_grad_norm: 10.0
-  ema_decay: 0.999
-  ema_tau: 200
 train:
   log_every: 20
   checkpoint_every_iters: 100
