@@ -484,3 +484,11 @@ def test_next_row_apples_can_stay_unlabelled():
         assert not any(x.get("background_row") for x in b.instances.attributes)
         keep = [i for i, r in enumerate(rows) if not r]
         assert np.array_equal(b.instances.masks, a.instances.masks[keep])
+
+
+def test_a_scene_whose_apples_are_all_in_the_next_row_has_no_instances():
+    from pomona.data.sample import Instances
+
+    inst = Instances(np.zeros((2, 4), np.float32), np.zeros(2, np.int64), np.zeros((2, 5, 5), bool), [{}, {}])
+    empty = inst.select([])
+    assert len(empty) == 0 and empty.masks.shape == (0, 5, 5) and empty.boxes.shape == (0, 4)

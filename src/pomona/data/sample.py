@@ -57,6 +57,8 @@ class Instances:
         keep = np.asarray(keep)
         if keep.dtype == bool:
             keep = np.flatnonzero(keep)
+        elif keep.size == 0:  # an empty list is float64 to numpy, which cannot index
+            keep = keep.astype(np.int64)
         return Instances(
             self.boxes[keep],
             self.labels[keep],
