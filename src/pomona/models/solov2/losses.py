@@ -311,6 +311,7 @@ def solov2_losses(
     boxinst_pairwise_weight: float = 1.0,
     boxinst_tau: float = 0.3,
     boxinst_dilation: int = 2,
+    boxinst_derived_dice_weight: float = 0.0,
     color_similarity: Optional[Tensor] = None,
     pairwise_factor: float | Tensor = 1.0,
 ) -> Dict[str, Tensor]:
@@ -373,7 +374,7 @@ def solov2_losses(
             torch.cat(pred_masks), torch.cat(true_masks), pos_index, targets, input_size, feat_size,
             color_similarity, dice_weight=dice_weight, projection_weight=boxinst_projection_weight,
             pairwise_weight=boxinst_pairwise_weight, pairwise_factor=pairwise_factor, tau=boxinst_tau,
-            dilation=boxinst_dilation,
+            dilation=boxinst_dilation, derived_dice_weight=boxinst_derived_dice_weight,
         ))
 
     flat_logits = torch.cat([lvl.permute(0, 2, 3, 1).reshape(-1, num_classes) for lvl in cate_logits])
@@ -399,8 +400,10 @@ def _boxinst_mask_losses(
     pairwise_factor: float | Tensor,
     tau: float,
     dilation: int,
+    derived_dice_weight: float = 0.0,
 ) -> Dict[str, Tensor]:
-    """Dice for the positives with real masks, BoxInst's terms for those with derived ones:
+    """Dice for the positives with real masks, BoxInst's terms for those with derived ones (plus, with
+    ``derived_dice_weight`` > 0, that fraction of the Dice against their derived mask):
     ``pred_masks`` logits and ``true_masks`` [P, H', W'] of all positives, in ``pos_index`` order."""
     num_pos = len(pred_masks)
     device = pred_masks.device
@@ -423,7 +426,7 @@ def _boxinst_mask_losses(
     else:
         pairwise = pred_masks.new_zeros(num_pos) + pred_masks.sum() * 0.0
     return {
-        "loss_ins": (dice * (1.0 - weight)).sum() / num_pos * dice_weight,
+        "loss_ins": (dice * (1.0 - weight + weight * derived_dice_weight)).sum() / num_pos * dice_weight,
         "loss_box_proj": (projection * weight).sum() / num_pos * dice_weight * projection_weight,
         "loss_box_pair": (pairwise * weight).sum() / num_pos * dice_weight * pairwise_weight * pairwise_factor,
     }

@@ -69,6 +69,9 @@ class SOLOv2(nn.Module):
         boxinst_theta, boxinst_tau, boxinst_dilation: colour similarity
             ``exp(-||lab_i - lab_j|| / theta)`` of a pixel and its 8 neighbours at ``dilation`` on
             the mask-feature grid; pairs below ``tau`` are left out.
+        boxinst_derived_dice_weight: keep this fraction of the Dice against the derived mask beside
+            BoxInst's terms (0: BoxInst alone); the derived shape then anchors the extent while the
+            colour term shapes the outline.
         boxinst_warmup_iters: the pairwise term ramps in linearly over this many training
             iterations (BoxInst: 10k); the model counts its training forwards in the buffer
             ``boxinst_iter`` (in the state dict, so a resumed run continues the ramp).
@@ -98,6 +101,7 @@ class SOLOv2(nn.Module):
         boxinst_tau: float = 0.3,
         boxinst_dilation: int = 2,
         boxinst_warmup_iters: int = 500,
+        boxinst_derived_dice_weight: float = 0.0,
     ):
         super().__init__()
         self.network = network
@@ -117,11 +121,14 @@ class SOLOv2(nn.Module):
                              focal_gamma=focal_gamma)
         _check_mask_loss(mask_loss, boxinst_projection_weight, boxinst_pairwise_weight, boxinst_theta,
                          boxinst_tau, boxinst_dilation, boxinst_warmup_iters)
+        if not 0.0 <= float(boxinst_derived_dice_weight):
+            raise ModelError(f"boxinst_derived_dice_weight must be >= 0, got {boxinst_derived_dice_weight}")
         self.mask_loss = mask_loss
         if mask_loss == "boxinst":
             self.loss_cfg.update(mask_loss=mask_loss, boxinst_projection_weight=float(boxinst_projection_weight),
                                  boxinst_pairwise_weight=float(boxinst_pairwise_weight),
-                                 boxinst_tau=float(boxinst_tau), boxinst_dilation=int(boxinst_dilation))
+                                 boxinst_tau=float(boxinst_tau), boxinst_dilation=int(boxinst_dilation),
+                                 boxinst_derived_dice_weight=float(boxinst_derived_dice_weight))
             self.boxinst_theta = float(boxinst_theta)
             self.boxinst_warmup_iters = int(boxinst_warmup_iters)
             # Only this loss has the buffer: state dicts of Dice models stay as they were.
