@@ -492,3 +492,23 @@ def test_mask_derived_of_the_wrong_length_is_reported():
     target["mask_derived"] = torch.tensor([True, False])
     with pytest.raises(ModelError, match="one entry per box"):
         build_model("solov2_tiny", mask_loss="boxinst").train()([image], [target])
+
+
+def test_derived_dice_weight_adds_that_fraction_of_the_ellipse_dice():
+    cate, kernels, feats, level_targets, targets, lab, similarity = _hand_batch([True, False])
+    common = dict(num_classes=1, color_similarity=similarity, mask_loss="boxinst")
+    plain = solov2_losses(cate, kernels, feats, level_targets, targets, (64, 64), **common)
+    hybrid = solov2_losses(cate, kernels, feats, level_targets, targets, (64, 64), boxinst_derived_dice_weight=0.5,
+                           **common)
+    dice = solov2_losses(cate, kernels, feats, level_targets, targets, (64, 64), num_classes=1)
+    # 3 positives: cells 5 and 6 of derived instance 0, cell 10 of real instance 1 (see _hand_batch)
+    logits = dynamic_masks(kernels[0].flatten(2)[0].T[torch.tensor([5, 6, 10])], feats[0])
+    truth = mask_targets(targets[0]["masks"], (64, 64), (16, 16))
+    from pomona.models.solov2.losses import dice_loss
+
+    per = dice_loss(logits, truth[[0, 0, 1]])
+    assert hybrid["loss_ins"].item() == pytest.approx(plain["loss_ins"].item() + 3.0 * 0.5 * per[:2].sum().item() / 3,
+                                                      rel=1e-5)
+    assert dice["loss_ins"].item() == pytest.approx(3.0 * per.mean().item(), rel=1e-5)
+    for key in ("loss_box_proj", "loss_box_pair", "loss_cate"):
+        assert hybrid[key].item() == plain[key].item()
