@@ -19,11 +19,13 @@ model:
     max_size: 320
     position_prior: true      # masks local from the first iteration (the recipe's root fix)
     grid_reference: 320       # grids follow the input size: the same cell size on tiles and camera frames
+    mask_loss: boxinst        # box-derived masks: BoxInst's projection + colour terms ...
+    boxinst_derived_dice_weight: 0.5   # ... plus half the Dice against the ellipse (synthetic masks: Dice)
     test_cfg: {max_per_img: 200}
 data:
   train:
     source: mixed
-    epoch_size: 3000
+    epoch_size: 2800
     datasets:
       - {source: folder, path: ../shared/data/applebbch81/train.json, kwargs: {box_to_mask: ellipse}, weight: 1.0}
       - {source: folder, path: data/applebbch76/train.json, kwargs: {box_to_mask: ellipse}, weight: 0.8}
