@@ -25,7 +25,7 @@ model:
 data:
   train:
     source: mixed
-    epoch_size: 2800
+    epoch_size: 2000
     datasets:
       - {source: folder, path: ../shared/data/applebbch81/train.json, kwargs: {box_to_mask: ellipse}, weight: 1.0}
       - {source: folder, path: data/applebbch76/train.json, kwargs: {box_to_mask: ellipse}, weight: 0.8}
@@ -34,7 +34,7 @@ data:
       - {source: synthetic, weight: 0.1,
          kwargs: {num: 1000, seed: 100000, size: [640, 480], preset: hard-occlusion, label_next_row: false}}
   val: {source: folder, path: ../shared/data/applebbch81/val.json}
-  num_workers: 0
+  num_workers: 1
 augment:
   hflip_prob: 0.5
   scale_range: [0.7, 1.3]
