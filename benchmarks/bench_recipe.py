@@ -50,6 +50,10 @@ VARIANTS: Dict[str, Tuple[float, List[str], str]] = {
                        "2 epochs, cosine + weight EMA"),
     "prior_cos2_mosaic": (2, ADAMW + PRIOR + ["solver.schedule=cosine", "augment.mosaic_prob=0.5"],
                           "2 epochs, cosine + mosaic 0.5"),
+    "prior_cos2_boxinst": (2, ADAMW + PRIOR + ["solver.schedule=cosine", "model.kwargs.mask_loss=boxinst"], "2 epochs, cosine + BoxInst"),
+    "prior_cos2_hybrid": (2, ADAMW + PRIOR + ["solver.schedule=cosine", "model.kwargs.mask_loss=boxinst",
+                                             "model.kwargs.boxinst_derived_dice_weight=0.5"],
+                          "2 epochs, cosine + BoxInst + half the ellipse Dice"),
     "prior_448_cos1": (1, ADAMW + PRIOR + ["solver.schedule=cosine",
                                           "model.kwargs={min_size: 448, max_size: 448, position_prior: true, "
                                           "grid_reference: 320}"],
