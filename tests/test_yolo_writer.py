@@ -56,3 +56,18 @@ def test_mask_polygon_keeps_the_largest_part_and_handles_degenerate_masks():
     line = np.zeros((5, 5), bool)
     line[2, 1:4] = True
     assert mask_polygon(line).shape == (4, 2)
+
+
+def test_cli_converts_to_yolo_and_refuses_a_json_target(tmp_path, capsys):
+    import json
+
+    from pomona.cli import main
+    from pomona.data.formats.coco import write_coco
+
+    write_coco(_samples()[:2], tmp_path / "src.json", categories=["apple"], write_images=True)
+    assert main(["data", "convert", str(tmp_path / "src.json"), str(tmp_path / "yolo"), "--to", "yolo", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["images"] == 2 and out["polygons"] == 3
+    back = load_dataset(tmp_path / "yolo" / "data.yaml", split="train")
+    assert sum(len(r["boxes"]) for r in back.records) == 3
+    assert main(["data", "convert", str(tmp_path / "src.json"), str(tmp_path / "x.json"), "--to", "yolo"]) == 2

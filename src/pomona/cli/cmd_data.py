@@ -1,4 +1,4 @@
-"""`pomona data info|convert`: see what a dataset holds; convert any supported format to COCO.
+"""`pomona data info|convert`: see what a dataset holds; convert any supported format to COCO (or YOLO).
 
 ``pomona data info PATH --input-size 320 [--model NAME|CKPT]`` also reports the box sizes at that
 network input size and which SOLOv2 level (scale range, grid S) each object trains, for the
@@ -42,9 +42,13 @@ def register(subparsers) -> None:
     add_json_flag(info)
     info.set_defaults(func=run_info)
 
-    convert = sub.add_parser("convert", help="write a dataset as COCO instances json (RLE masks)")
+    convert = sub.add_parser("convert", help="write a dataset as COCO instances json (RLE masks) or YOLO labels")
     convert.add_argument("input", help="annotation file or dataset folder")
-    convert.add_argument("output", help="output COCO .json")
+    convert.add_argument("output", help="output COCO .json, or with --to yolo an output folder")
+    convert.add_argument("--to", choices=("coco", "yolo"), default="coco",
+                         help="coco (default) or yolo: Ultralytics layout (images linked, mask outlines as "
+                              "segmentation polygons, data.yaml)")
+    convert.add_argument("--out-split", default="train", help="with --to yolo: the split name to write (default train)")
     _add_reader_options(convert)
     convert.add_argument("--copy-images", action="store_true",
                          help="also write the images (and depth) beside the output json")
@@ -144,6 +148,8 @@ def run_convert(args: argparse.Namespace) -> int:
 
     dataset = _load(args, args.input)
     out = Path(args.output)
+    if args.to == "yolo":
+        return _convert_yolo(args, dataset, out)
     # Without --copy-images the file names point at the original images, relative to the output's folder,
     # so the written json loads where it is.
     counts = write_coco(dataset, out, categories=dataset.categories, write_images=args.copy_images,
@@ -164,4 +170,19 @@ def run_convert(args: argparse.Namespace) -> int:
         return "\n".join(lines + [f"warning: {w}" for w in d["warnings"]])
 
     emit(args, result, text)
+    return 0
+
+
+def _convert_yolo(args: argparse.Namespace, dataset, out: Path) -> int:
+    from pomona.data.formats.yolo import write_yolo, write_yolo_yaml
+
+    if out.suffix.lower() == ".json":
+        raise ConfigError("--to yolo writes a folder (images/, labels/, data.yaml), not a .json file", out)
+    counts = write_yolo(dataset, out, args.out_split)
+    yaml_path = write_yolo_yaml(out, dataset.categories, [args.out_split])
+    result = {"input": args.input, "output": str(out), "data_yaml": str(yaml_path), "split": args.out_split, **counts,
+              "masks_derived": dataset.masks_derived}
+    emit(args, result, lambda d: f"wrote {d['data_yaml']}: {d['images']} images, {d['instances']} instances "
+                                 f"({d['polygons']} as polygons) in split {d['split']}"
+                                 + (f"; masks DERIVED from boxes ({d['masks_derived']})" if d["masks_derived"] else ""))
     return 0
