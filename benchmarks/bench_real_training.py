@@ -59,6 +59,7 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--out", default="/tmp/bench_real_training")
     p.add_argument("--report", action="store_true", help="only evaluate what is missing and write the report")
     p.add_argument("--val-limit", type=int, default=None, help="smoke runs: evaluate the first N val images only")
+    p.add_argument("--train-limit", type=int, default=None, help="smoke runs: train on the first N images only")
     return p.parse_args()
 
 
@@ -71,6 +72,8 @@ def _train_pomona(arm: str, args: argparse.Namespace, out: Path) -> Dict[str, An
            f"solver.epochs={args.epochs}", f"solver.batch_size={args.batch_size}",
            "train.keep_epoch_checkpoints=true", "train.evaluate=false", "train.progress=false",
            "--input-size", str(args.size), "--out", str(out)]
+    if args.train_limit:
+        cmd.insert(5, f"data.train.limit={args.train_limit}")
     if (out / "checkpoint_last.pt").is_file():
         cmd.append("--resume")
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
@@ -99,6 +102,9 @@ def _train_yolo(args: argparse.Namespace, out: Path) -> Dict[str, Any]:
     if not (data / "data.yaml").is_file():
         train = load_dataset(data_dir() / "train.json", box_to_mask="ellipse")
         val = load_dataset(data_dir() / "val.json", box_to_mask="ellipse")
+        if args.train_limit:
+            train = train.subset(list(range(args.train_limit)))
+            val = val.subset(list(range(min(len(val), 8))))
         write_yolo(train, data, "train")
         write_yolo(val, data, "val")
         write_yolo_yaml(data, train.categories, ["train", "val"])
@@ -213,12 +219,13 @@ def main() -> int:
             load0 = os.getloadavg()[0]
             info = _train_yolo(args, arm_dir) if arm == "yolo" else _train_pomona(arm, args, arm_dir)
             entry.update(wall_s=info["wall_s"], loadavg_before=load0, loadavg_after=os.getloadavg()[0])
-        times = _epoch_times(arm, arm_dir, entry, 1332 // args.batch_size)
+        n_train = args.train_limit or 1332
+        times = _epoch_times(arm, arm_dir, entry, n_train // args.batch_size)
         for k, ckpt in enumerate(_checkpoints(arm, arm_dir)[: args.epochs], start=1):
             key = str(k)
             if key not in entry["points"]:
                 entry["points"][key] = _evaluate(arm, ckpt, args)
-            entry["points"][key].update(epoch=k, images_seen=k * 1332,
+            entry["points"][key].update(epoch=k, images_seen=k * n_train,
                                         train_minutes=times[k - 1] if k - 1 < len(times) else None)
             state_path.write_text(json.dumps(state, indent=2))
             p = entry["points"][key]
