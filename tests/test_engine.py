@@ -264,6 +264,40 @@ def test_resume_without_checkpoint_and_with_another_model_fail_clearly(tmp_path)
         train(_tiny_config(tmp_path, "model.kwargs={width: 4}"), resume=True)
 
 
+def test_a_run_removes_the_temp_files_that_killed_writes_left_in_its_folder(tmp_path, caplog):
+    import logging
+    import os
+    import tempfile
+
+    run = tmp_path / "run"
+
+    def stale(folder, name):  # the very name an atomic write of `name` makes, left by kill -9
+        fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp", dir=folder)
+        os.close(fd)
+        return tmp
+
+    (run / "eval").mkdir(parents=True)
+    keep = [run / "notes.tmp", run / ".checkpoint_last.pt.tmp", run / ".keep.abc.tmp", run / "data.txt",
+            run / "eval" / ".metrics.json.abcdefgh.tmp"]  # not our pattern, or not this folder
+    for path in keep:
+        path.write_text("mine")
+    for name in ("checkpoint_last.pt", "config.yaml"):
+        stale(run, name)
+    with caplog.at_level(logging.INFO, logger="pomona.engine"):
+        train(_tiny_config(run, "train.stop_after_iters=1"))  # a fresh run
+    assert [r.getMessage() for r in caplog.records if "temporary file" in r.getMessage()] == [
+        f"removed 2 temporary file(s) of interrupted writes from {run}"]
+    stale(run, "checkpoint_last.pt")
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="pomona.engine"):
+        result = train(_tiny_config(run, "train.stop_after_iters=2"), resume=True)
+    assert result["iteration"] == 2
+    assert [r.getMessage() for r in caplog.records if "temporary file" in r.getMessage()] == [
+        f"removed 1 temporary file(s) of interrupted writes from {run}"]
+    assert not [p.name for p in run.glob(".*.tmp") if p not in keep]
+    assert all(path.read_text() == "mine" for path in keep)
+
+
 @pytest.mark.parametrize("model, kwargs, flops", [
     ("solov2_r18_lite", "{min_size: 64, max_size: 96}", True),
     ("test_tiny_maskrcnn", "{min_size: 64, max_size: 96}", False),  # FLOPs of R-CNNs: slow to count, not needed

@@ -3,6 +3,10 @@
 The model is the checkpoint's, rebuilt from its ``model_name`` and ``model_kwargs`` at the input
 size it was trained at. ``--input-size`` (or ``model.kwargs.min_size=/max_size=``) runs it at
 another size; any other ``model.*`` override is refused rather than ignored.
+
+A checkpoint target's stored config is data only (:func:`pomona.engine.checkpoint.stored_config`):
+its ``imports`` and factory datasets are never used; where the evaluation data would have come from
+a stored factory, the checkpoint is refused unless ``--data`` or ``data.val.*`` overrides replace it.
 """
 
 from __future__ import annotations
@@ -91,25 +95,30 @@ def summary_lines(m: Dict[str, Any]) -> List[str]:
 
 
 def _resolve(args: argparse.Namespace):
-    """-> (config, checkpoint path, checkpoint dict)."""
-    from pomona.engine.checkpoint import load_checkpoint
+    """-> (config, checkpoint path, checkpoint dict, what the config left out as code: key -> value).
+
+    A checkpoint target's config is the one it stores, as data only (no imports, no factories) with
+    the command line's overrides on top; a YAML target's is the user's file, trusted as it is.
+    """
+    from pomona.engine.checkpoint import load_checkpoint, stored_config
     from pomona.engine.config import load_config
     from pomona.engine.train import LAST_CHECKPOINT
 
     target = Path(args.target)
     if target.suffix.lower() in _CHECKPOINT_SUFFIXES:
         data = load_checkpoint(target)
-        config = load_config(None, args.overrides, base=data.get("config") or {})
-        return config, target, data
+        base, left_out = stored_config(data)
+        config = load_config(None, args.overrides, base=base)
+        return config, target, data, left_out
     config = load_config(target, args.overrides)
     ckpt = config["eval"]["checkpoint"] or str(Path(config["output_dir"]) / LAST_CHECKPOINT)
     if not Path(ckpt).is_file():
         raise CheckpointError("no checkpoint to evaluate (set eval.checkpoint=PATH or train first)", ckpt)
-    return config, Path(ckpt), load_checkpoint(ckpt)
+    return config, Path(ckpt), load_checkpoint(ckpt), {}
 
 
 def run(args: argparse.Namespace) -> int:
-    from pomona.engine.checkpoint import model_from_checkpoint
+    from pomona.engine.checkpoint import check_stored_imports, model_from_checkpoint, refuse_code
     from pomona.engine.data import build_dataset, take_first
     from pomona.engine.evaluate import evaluate
     from pomona.engine.input_size import input_size_of, input_size_overrides, set_input_size
@@ -121,13 +130,18 @@ def run(args: argparse.Namespace) -> int:
     split_overrides(args, _add_options)
     # The model comes from the checkpoint: a model.* override must take effect or be refused.
     size_request, size_source, args.overrides = input_size_overrides(args.overrides, args.input_size)
-    config, ckpt_path, ckpt_data = _resolve(args)
-    import_config_modules(config)
+    config, ckpt_path, ckpt_data, left_out = _resolve(args)
+    import_config_modules(config)  # the user's (file or overrides), never the checkpoint's
+    check_stored_imports(ckpt_data, ckpt_path)  # before the data is read: refuse early
     if args.data:
         dataset = build_dataset({"source": "folder", "path": args.data, "kwargs": {}}, "--data")
     else:
         dataset = build_dataset(config["data"]["val"], "data.val")
     if dataset is None:
+        stored_val = {k: v for k, v in left_out.items() if k.startswith("data.val.")}
+        if stored_val:
+            raise refuse_code(stored_val, ckpt_path, "pass --data PATH or data.val.* overrides, or evaluate with "
+                                                     "the run's config file (pomona val CONFIG.yaml)")
         raise ConfigError("no evaluation data: pass --data PATH or set data.val.source", "data.val")
     dataset = take_first(dataset, config["eval"]["limit"])
     device = args.device or config["train"]["device"]

@@ -6,17 +6,26 @@ checkpoint names the model it holds (``model_name`` + ``model_kwargs``) so that
 :func:`load_model` can rebuild it through :func:`pomona.models.build_model`, and the input size it
 was trained at (``input_size``: ``{"min_size", "max_size"}`` of its resize transform, see
 :mod:`pomona.engine.input_size`), which the rebuilt model runs at.
+
+A checkpoint is data, never code. The training config it stores is read as untrusted data: only
+registered names (models, backbones, dataset formats) resolve from it. What a config can ask to
+run as code (``imports``, a ``source: factory`` dataset's ``module:function``) is honoured only
+from a config file or overrides the user passes (:func:`stored_config` leaves it out), and a
+checkpoint whose config lists ``imports`` that nobody imported is refused
+(:func:`check_stored_imports`), so loading a file never imports or calls anything it names.
 """
 
 from __future__ import annotations
 
+import copy
 import io
 import os
 import pickle
 import random
+import sys
 import zipfile
 from pathlib import Path
-from typing import Any, Dict, Mapping, Optional, Union
+from typing import Any, Dict, Mapping, Optional, Tuple, Union
 
 import numpy as np
 import torch
@@ -24,7 +33,7 @@ import torch.nn as nn
 
 from pomona.engine.input_size import input_size_of, set_input_size
 from pomona.errors import CheckpointError, PomonaError
-from pomona.utils.io import atomic_write_bytes
+from pomona.utils.io import atomic_write_bytes, torch_load_refusal
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -34,6 +43,10 @@ __all__ = [
     "load_checkpoint",
     "load_model",
     "model_from_checkpoint",
+    "stored_config",
+    "config_code_requests",
+    "check_stored_imports",
+    "refuse_code",
     "model_identity",
     "inference_state",
     "export_weights",
@@ -161,11 +174,11 @@ def load_checkpoint(path: PathLike, map_location: Any = "cpu") -> Dict[str, Any]
     try:
         data = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(f"not a safe checkpoint (weights_only load refused: {first})", path) from None
+        raise CheckpointError(f"not a safe checkpoint: {torch_load_refusal(exc)}; pomona loads no code from a "
+                              f"checkpoint", path) from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(f"cannot read the checkpoint; truncated or not a torch file ({first})", path) from None
+        raise CheckpointError(f"cannot read the checkpoint; truncated or not a torch file "
+                              f"({torch_load_refusal(exc)})", path) from None
     if not isinstance(data, dict) or data.get("format") != FORMAT or "model" not in data:
         raise CheckpointError("not a pomona checkpoint (no 'format: pomona-checkpoint' entry)", path)
     if int(data.get("version", 0)) > VERSION:
@@ -219,7 +232,7 @@ def model_from_checkpoint(data: Mapping[str, Any], source: Any = None, device: A
     if not name:
         raise CheckpointError("the checkpoint does not name its model (model_name is empty)", source)
     kwargs = dict(data.get("model_kwargs") or {})
-    _import_config_modules(data)
+    check_stored_imports(data, source)
     from pomona.models import build_model
 
     try:
@@ -260,13 +273,76 @@ def export_weights(src: PathLike, dst: PathLike, half: bool = False, **extra: An
     return Path(dst)
 
 
-def _import_config_modules(data: Mapping[str, Any]) -> None:
-    """Import the modules the training config listed under ``imports`` (custom model registrations)."""
-    import importlib
+# ----------------------------------------------------------------------------- the stored config
 
-    config = data.get("config") or {}
-    for module in config.get("imports", []) if isinstance(config, dict) else []:
-        try:
-            importlib.import_module(module)
-        except ImportError:
-            pass  # the model may be registered elsewhere; build_model reports an unknown name clearly
+def config_code_requests(config: Any) -> Dict[str, Any]:
+    """What a config asks to run as code, by dotted key: ``imports`` (when it lists any) and the
+    ``factory`` of every ``source: factory`` dataset of ``data.train`` / ``data.val`` (the parts of
+    a ``source: mixed`` split included, as ``data.val.datasets[1].factory``)."""
+    found: Dict[str, Any] = {}
+    if not isinstance(config, Mapping):
+        return found
+    if config.get("imports"):
+        found["imports"] = config["imports"]
+    data = config.get("data")
+    if isinstance(data, Mapping):
+        for split in ("train", "val"):
+            _factory_requests(data.get(split), f"data.{split}", found)
+    return found
+
+
+def _factory_requests(spec: Any, key: str, found: Dict[str, Any]) -> None:
+    if not isinstance(spec, Mapping):
+        return
+    if spec.get("source") == "factory":
+        found[f"{key}.factory"] = spec.get("factory")
+    parts = spec.get("datasets")
+    if spec.get("source") == "mixed" and isinstance(parts, (list, tuple)):
+        for j, part in enumerate(parts):
+            _factory_requests(part, f"{key}.datasets[{j}]", found)
+
+
+def stored_config(data: Mapping[str, Any]) -> Tuple[Dict[str, Any], Dict[str, Any]]:
+    """The training config a checkpoint stores, as data only: ``(config, left_out)``.
+
+    ``imports`` is left out, and so is every data split that would call a dotted-path factory (it
+    becomes ``{}``: no data); ``left_out`` maps each key left out (``"imports"``,
+    ``"data.val.factory"``, ...) to what it asked for, so that a caller that needed it refuses with
+    the key named (:func:`refuse_code`). Overrides the user gives may set them again.
+    """
+    config = data.get("config")
+    config = copy.deepcopy(dict(config)) if isinstance(config, Mapping) else {}
+    left_out = config_code_requests(config)
+    config.pop("imports", None)
+    sections = config.get("data")
+    if isinstance(sections, dict):
+        for split in ("train", "val"):
+            if any(key.startswith(f"data.{split}.") for key in left_out):
+                sections[split] = {}
+    return config, left_out
+
+
+def refuse_code(requests: Mapping[str, Any], source: Any, hint: str) -> CheckpointError:
+    """The error for a checkpoint whose config asks to run code (``requests``: dotted key -> value)."""
+    asked = ", ".join(f"config.{key}={value!r}" for key, value in requests.items())
+    return CheckpointError(f"the checkpoint's config asks to run code ({asked}); a checkpoint is data, never "
+                           f"code, so pomona does not import or call what it names: {hint}", source)
+
+
+def check_stored_imports(data: Mapping[str, Any], source: Any = None) -> None:
+    """Refuse a checkpoint whose config lists ``imports`` that are not imported yet (they are never
+    imported from a checkpoint: import them yourself, or give them in a config file or override).
+
+    Raises:
+        CheckpointError: naming ``source`` and ``config.imports``.
+    """
+    config = data.get("config")
+    imports = config.get("imports") if isinstance(config, Mapping) else None
+    if not imports:
+        return
+    names = [imports] if isinstance(imports, str) else imports if isinstance(imports, (list, tuple)) else [imports]
+    missing = [m for m in names if not isinstance(m, str) or m not in sys.modules]
+    if missing:
+        raise refuse_code({"imports": missing}, source,
+                          "import the module(s) yourself before loading it (Python), or give them in a config "
+                          "file of yours (e.g. pomona val CONFIG.yaml with the run's config)")

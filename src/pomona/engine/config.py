@@ -88,7 +88,9 @@ DATA_PART: Dict[str, Any] = {
 }
 
 DEFAULTS: Dict[str, Any] = {
-    "imports": [],  # modules imported before anything is built (register custom models / datasets)
+    # modules imported before anything is built (register custom models / datasets); like a factory's
+    # module:function, honoured from a config file or override, never from a checkpoint's stored config
+    "imports": [],
     "seed": 0,
     "output_dir": "runs/default",
     "model": {

@@ -42,7 +42,7 @@ from pomona.engine.data import (AugmentedDataset, MixedDataset, ShardedBatchSamp
 from pomona.engine.logging import MetricLogger
 from pomona.engine.solver import ModelEMA, build_optimizer, build_scheduler, lr_factor
 from pomona.errors import CheckpointError, ConfigError, EmptyDatasetError, ModelError
-from pomona.utils.io import atomic_write_text
+from pomona.utils.io import atomic_write_text, remove_stale_temp_files
 
 __all__ = ["train", "lr_factor", "build_model_from_config", "build_optimizer", "build_scheduler",
            "import_config_modules", "LAST_CHECKPOINT"]
@@ -361,7 +361,8 @@ def train(
         config: the complete config.
         train_dataset, val_dataset: datasets to use instead of ``data.train`` / ``data.val``.
         resume: continue from ``<out_dir>/checkpoint_last.pt``.
-        out_dir: the run folder (default ``config["output_dir"]``).
+        out_dir: the run folder (default ``config["output_dir"]``). Temporary files that writes cut
+            off by a killed run left there (``.<name>.<random>.tmp``) are removed when it starts.
 
     Returns:
         ``output_dir``, ``checkpoint`` (last), ``epoch``, ``iteration``, ``total_iterations``,
@@ -385,17 +386,21 @@ def train(
         raise ConfigError("the run folder exists and is not a folder", out)
     if info.is_main:
         out.mkdir(parents=True, exist_ok=True)
+        # a run killed outright (kill -9) leaves the temporary files of its unfinished writes behind
+        removed = remove_stale_temp_files(out)
+        if removed:
+            logger.info("removed %d temporary file(s) of interrupted writes from %s", removed, out)
         atomic_write_text(out / "config.yaml", dump_config(config))
     trainer = _Trainer(config, info, out, train_dataset, resume)
     if info.is_main and trainer.data_mixture is not None:
         _record_mixture(trainer.data_mixture, out)
-    logger = MetricLogger(out, enabled=info.is_main, tensorboard=config["train"]["tensorboard"],
-                          resume_iteration=trainer.iteration if resume else None)
+    metric_logger = MetricLogger(out, enabled=info.is_main, tensorboard=config["train"]["tensorboard"],
+                                 resume_iteration=trainer.iteration if resume else None)
     try:
         with _StopFlag() as stop:
-            summary = _run_epochs(trainer, logger, stop)
+            summary = _run_epochs(trainer, metric_logger, stop)
     finally:
-        logger.close()
+        metric_logger.close()
     result = {"output_dir": str(out), "checkpoint": str(trainer.checkpoint_path()), "epoch": trainer.epoch,
               "iteration": trainer.iteration, "total_iterations": trainer.total_iters,
               "world_size": info.world_size, "data_mixture": trainer.data_mixture, "metrics": None, **summary}

@@ -33,6 +33,7 @@ import torchvision
 from torch import Tensor
 
 from pomona.errors import CheckpointError, ModelError
+from pomona.utils.io import torch_load_refusal
 
 __all__ = [
     "FeatureSpec",
@@ -172,7 +173,7 @@ def load_state_dict_file(path: PathLike) -> Dict[str, Tensor]:
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # pickle/zip errors of every kind
-        raise CheckpointError(f"cannot read weights ({type(exc).__name__}: {exc})", path) from exc
+        raise CheckpointError(f"cannot read weights ({type(exc).__name__}: {torch_load_refusal(exc)})", path) from None
     for key in ("state_dict", "model"):
         if isinstance(obj, dict) and isinstance(obj.get(key), dict):
             obj = obj[key]
