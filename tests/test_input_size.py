@@ -240,7 +240,7 @@ def test_model_info_of_a_checkpoint_says_where_its_size_comes_from(trained, caps
 def test_demo_runs_a_checkpoint_at_the_flags_size(trained, capsys, network_inputs):
     tmp, _, ckpt = trained
     code, out, _ = run_cli(capsys, "demo", "--model", ckpt, "--num", "1", "--size", f"{FRAME_W}x{FRAME_H}",
-                           "--input-size", "64", "--out", tmp / "demo", "--json")
+                           "--input-size", "64", "--real", "0", "--out", tmp / "demo", "--json")
     assert code == 0
     assert json.loads(out)["settings"]["input_size"] == {"min_size": 64, "max_size": 64, "source": "--input-size"}
     assert network_inputs == [(64, 64)]  # 96x128 * 0.5 = 48x64, padded to 32
