@@ -19,6 +19,7 @@ import json
 import numpy as np
 import pytest
 import torch
+import torch.nn as nn
 import torch.nn.functional as F
 from torchvision.ops import masks_to_boxes
 
@@ -335,6 +336,31 @@ def test_conv_activation_fusion_is_exact_for_relu6_and_keeps_tf_padding():
     assert any(isinstance(m, FusedConvAct) and type(m.conv).__name__ == "Conv2dSame" for m in backbone.modules())
     for key in ref:
         assert torch.allclose(out[key], ref[key], rtol=1e-5, atol=1e-5), key
+
+
+def test_fused_conv_that_falls_back_keeps_tf_padding_once():
+    """When oneDNN's fused kernel fails (it does for some bf16 convs), the fallback convolves the
+    *unpadded* input: Conv2dSame pads it itself (padding it twice grew the maps by 2 px on the first
+    call of every bf16 runner and broke that call's masks)."""
+    from pomona.inference.fusion import FusedConvAct
+    from pomona.models.efficientnet_lite import Conv2dSame
+
+    conv = Conv2dSame(3, 4, 3, stride=2).eval()
+    fused = FusedConvAct(conv, nn.ReLU6())
+    calls = []
+
+    def failing_kernel(x, *args):
+        calls.append(tuple(x.shape))
+        raise RuntimeError("this oneDNN build cannot run it")
+
+    fused._kernel = failing_kernel
+    x = torch.randn(1, 3, 97, 131)
+    with torch.no_grad():
+        ref = F.relu6(conv(x))
+        out = fused(x)
+        again = fused(x)
+    assert calls == [(1, 3, 99, 133)]  # the kernel was tried once, on the padded input
+    assert out.shape == ref.shape == (1, 4, 49, 66) and torch.equal(out, ref) and torch.equal(again, ref)
 
 
 @pytest.mark.parametrize("flags,precision,backend", [

@@ -85,17 +85,17 @@ class FusedConvAct(nn.Module):
         conv = self.conv
         if self._kernel is None or x.device.type != "cpu" or x.dtype != conv.weight.dtype or x.dim() != 4:
             return self.act(conv(x))
-        padding = list(conv.padding)
+        padding, inp = list(conv.padding), x
         if type(conv).forward is not nn.Conv2d.forward:  # e.g. Conv2dSame: pads in its forward
             pad = getattr(conv, "pad_input", None)
             if pad is None:
                 return self.act(conv(x))
-            x, padding = pad(x), [0, 0]
+            inp, padding = pad(x), [0, 0]
         try:
-            return self._kernel(x, conv.weight, conv.bias, padding, list(conv.stride), list(conv.dilation),
+            return self._kernel(inp, conv.weight, conv.bias, padding, list(conv.stride), list(conv.dilation),
                                 conv.groups, self.attr, self.scalars, "")
         except RuntimeError:
-            self._kernel = None
+            self._kernel = None  # the fallback gets the unpadded input: Conv2dSame pads it itself
             return self.act(conv(x))
 
 
