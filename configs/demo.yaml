@@ -25,7 +25,7 @@ model:
 data:
   train:
     source: mixed
-    epoch_size: 2000
+    epoch_size: 1800
     datasets:
       - {source: folder, path: ../shared/data/applebbch81/train.json, kwargs: {box_to_mask: ellipse}, weight: 1.0}
       - {source: folder, path: data/applebbch76/train.json, kwargs: {box_to_mask: ellipse}, weight: 0.8}
@@ -48,7 +48,7 @@ augment:
   noise_std: 6.0
   jpeg_prob: 0.2
 solver:
-  epochs: 6
+  epochs: 4
   batch_size: 4
   optimizer: adamw
   base_lr: 0.001
