@@ -411,7 +411,7 @@ def test_overfit_boxinst_on_box_only_discs_learns_round_masks_from_boxes():
     model = build_model("solov2_tiny", mask_loss="boxinst", boxinst_warmup_iters=10).train()
     optimizer = torch.optim.Adam(model.parameters(), lr=5e-3)
     history = []
-    for _ in range(60):
+    for _ in range(120):  # 60 steps were enough on an Intel CPU, not on an AMD EPYC (other rounding)
         losses = model(list(images), list(targets))
         total = sum(losses.values())
         assert torch.isfinite(total)
