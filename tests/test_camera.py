@@ -114,8 +114,11 @@ def test_deprojected_ray_distorts_back_to_the_pixel(model):
 
 
 def test_deproject_gives_nan_where_the_polynomial_cannot_be_inverted():
-    # k1 strongly negative folds the image: far off-centre pixels have no ideal ray.
-    cam = Intrinsics(640, 480, 300, 300, 320, 240, "brown_conrady", (-0.9, 0, 0, 0, 0))
+    # k1 negative folds the plane beyond a radius: pixels far off the image have no ideal ray. (With
+    # k1 = -0.9 the fold lies inside the image, and such a camera is refused when it is built.)
+    with pytest.raises(CameraError, match="not invertible"):
+        Intrinsics(640, 480, 300, 300, 320, 240, "brown_conrady", (-0.9, 0, 0, 0, 0))
+    cam = Intrinsics(640, 480, 600, 600, 320, 240, "brown_conrady", (-0.25, 0, 0, 0, 0))
     xyz = cam.deproject(np.array([320.0, 3000.0]), np.array([240.0, 240.0]), 1.0)
     np.testing.assert_allclose(xyz[0], [0, 0, 1])
     assert np.isnan(xyz[1, 0])
@@ -306,3 +309,23 @@ def test_every_constructor_error_is_ours():
                 {"ppx": 1, "ppy": 2, "fx": "a", "fy": 1, "width": 1, "height": 1}]:
         with pytest.raises(PomonaError):
             Intrinsics.from_mapping(bad)
+
+
+@pytest.mark.parametrize("model", ["brown_conrady", "inverse_brown_conrady"])
+def test_distortion_that_folds_the_image_is_refused_when_built(model):
+    base = dict(width=640, height=480, fx=600.0, fy=600.0, cx=319.5, cy=239.5)
+    with pytest.raises(CameraError, match="not invertible over the 640x480 image"):
+        Intrinsics(**base, model=model, coeffs=(-2.0, 0, 0, 0, 0))  # deprojection gave (nan, nan, z)
+    mild = Intrinsics(**base, model=model, coeffs=(0.1, -0.2, 0.001, -0.001, 0.05))
+    corner = mild.deproject(0.0, 0.0, 1.0)
+    assert np.all(np.isfinite(corner)) and corner[0] < 0 and corner[1] < 0
+    assert mild.scaled(320, 240).width == 320  # scaling re-checks and keeps a valid camera valid
+
+
+def test_principal_point_far_off_the_image_is_refused():
+    base = dict(width=640, height=480, fx=600.0, fy=600.0, model="none", coeffs=(0, 0, 0, 0, 0))
+    with pytest.raises(CameraError, match=r"principal point cx=1e\+06"):
+        Intrinsics(**base, cx=1e6, cy=240.0)  # gave x = -4004 m at 2.4 m
+    with pytest.raises(CameraError, match="principal point cy"):
+        Intrinsics(**base, cx=320.0, cy=-5000.0)
+    assert Intrinsics(**base, cx=700.0, cy=-100.0).cx == 700.0  # off-centre crops stay allowed

@@ -79,6 +79,25 @@ class Intrinsics:
         for name in ("fx", "fy", "cx", "cy"):
             object.__setattr__(self, name, float(getattr(self, name)))
         object.__setattr__(self, "coeffs", coeffs)
+        for name, value, size in (("cx", self.cx, self.width), ("cy", self.cy, self.height)):
+            if not -size <= value <= 2 * size:  # a crop may move it off the image, never this far
+                raise CameraError(f"principal point {name}={value:g} is implausible for an image {size} px "
+                                  f"across (expected within [{-size}, {2 * size}]): wrong units or swapped fields?")
+        if self.model != "none":
+            self._check_distortion_invertible()
+
+    def _check_distortion_invertible(self) -> None:
+        """Undistort a 9x9 grid over the whole image: every point finite and the grid still ordered
+        (x grows along each row, y down each column); otherwise the coefficients fold the image (e.g.
+        ``brown_conrady`` k1 = -2) and deprojection would give NaN or mirrored points."""
+        u, v = np.meshgrid(np.linspace(0, self.width - 1, 9), np.linspace(0, self.height - 1, 9))
+        with np.errstate(all="ignore"):
+            x, y = self._undistort_normalized((u - self.cx) / self.fx, (v - self.cy) / self.fy)
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))
+                and np.all(np.diff(x, axis=1) > 0) and np.all(np.diff(y, axis=0) > 0)):
+            raise CameraError(f"distortion {self.model} {list(self.coeffs)} is not invertible over the "
+                              f"{self.width}x{self.height} image (it folds the image, so deprojection would give "
+                              f"NaN or mirrored points): check the coefficients and their order")
 
     # ------------------------------------------------------------------ geometry
     @property
