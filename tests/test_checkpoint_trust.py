@@ -39,12 +39,7 @@ MODEL_KWARGS = {"num_classes": 1, "min_size": 64, "max_size": 64}
 MARKER_MODULE = "pomona_trust_marker"  # a module that, imported, creates the marker file
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -28,12 +28,7 @@ from test_localize import INTR
 FRAME_W, FRAME_H = 128, 96  # the synthetic scenes and the predict frame
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture()

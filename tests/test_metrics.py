@@ -20,13 +20,7 @@ from pomona.ops.masks import mask_to_rle
 
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # 2 shared cores: two intra-op threads per process oversubscribe them and run far slower.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _square(h, w, x, y, size):

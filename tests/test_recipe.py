@@ -20,12 +20,7 @@ from pomona.ops.levels import derive_scale_ranges, level_counts, resize_scale
 from test_engine_tiny_model import tiny_circles  # noqa: F401  (registers the test models)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 class _Net(nn.Module):
