@@ -173,7 +173,8 @@ def test_too_small_out_of_range_and_no_depth():
     assert d.reason == "no_valid_depth" and d.picking_point is None
     with pytest.raises(CameraError, match="no intrinsics"):
         localize(masks, RGBDFrame(np.zeros((480, 640, 3), np.uint8), depth, None, frame_id="f1"))
-    assert set(REASONS) == {"too_small", "occluded", "centre_off_apple", "no_valid_depth", "out_of_range"}
+    assert REASONS == ("too_small", "occluded", "centre_off_apple", "no_valid_depth", "out_of_range",
+                       "invalid_point", "implausible_size")
 
 
 def test_empty_input():

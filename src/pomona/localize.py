@@ -32,6 +32,19 @@ Approach: ``"ray"`` = along the camera ray through the picking point; ``"normal"
 picking point to the fitted centre (the surface normal, pointing into the fruit), which falls
 back to the ray without a sphere fit.
 
+Sanity of the result: a pickable apple always has a finite picking point with ``0 < z`` (and
+``z <= max_depth_m``) and a diameter within ``[min_diameter_m, max_diameter_m]`` (2-25 cm by
+default: real apples are 4-12 cm). A size outside that range at the measured depth means the
+depth is wrong, most often its unit (a depth PNG in cm read as mm makes every apple 10x too
+near and 10x too small; RealSense 0.25 mm units read as mm make them 4x too far and too large):
+such an apple is ``implausible_size`` and :func:`depth_unit_warning` turns a majority of them
+into one warning about the depth unit. A point or size that is not finite (which valid
+intrinsics and depth never give; the check is a last guard) is ``invalid_point`` and its 3D
+fields are left ``None``. Degenerate masks are never pickable: a mask whose enclosing circle has
+a radius under 1 px is ``too_small`` (whatever ``min_area_px``), and one that reaches two
+opposite image borders is ``occluded`` in both methods (the frame cuts it on both sides, so its
+circle says nothing about the fruit; e.g. an all-True mask).
+
 Picking order: pickable apples first; among them front-most first, in depth layers of
 ``order_depth_bin_m`` (5 cm), and within a layer the least occluded (highest circle IoU)
 first; remaining ties by score. Non-pickable apples get ``order=None``.
@@ -40,13 +53,13 @@ first; remaining ties by score. Non-pickable apples get ``order=None``.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 
 import cv2
 import numpy as np
 
 from pomona.data.frame import RGBDFrame
-from pomona.errors import CameraError, ConfigError, SizeMismatchError
+from pomona.errors import CameraError, ConfigError, DataError, SizeMismatchError
 from pomona.ops.geometry import (
     Circle,
     fit_sphere_in_cone,
@@ -58,10 +71,23 @@ from pomona.ops.geometry import (
     squared_distance_grid,
 )
 
-__all__ = ["LocalizeConfig", "Apple", "localize", "resize_masks", "picking_order", "REASONS"]
+__all__ = [
+    "LocalizeConfig", "Apple", "localize", "resize_masks", "picking_order", "depth_unit_warning", "REASONS",
+]
 
-#: Why an apple is not pickable, in the order the checks run (the first failing one is reported).
-REASONS = ("too_small", "occluded", "centre_off_apple", "no_valid_depth", "out_of_range")
+#: Why an apple is not pickable, in the order the checks run (the first failing one is reported):
+#: ``too_small`` (fewer than ``min_area_px`` pixels, or an enclosing circle under 1 px radius),
+#: ``occluded`` (circle IoU under the threshold, cut by the image border, or reaching two opposite
+#: borders), ``centre_off_apple``, ``no_valid_depth``, ``out_of_range`` (farther than
+#: ``max_depth_m``), ``invalid_point`` (a picking point, fruit centre or size that is not finite:
+#: a last guard), ``implausible_size`` (diameter outside ``[min_diameter_m, max_diameter_m]`` at the
+#: measured depth: the depth, most likely its unit, is wrong).
+REASONS = ("too_small", "occluded", "centre_off_apple", "no_valid_depth", "out_of_range", "invalid_point",
+           "implausible_size")
+#: An enclosing circle smaller than this (pixels; a mask of one or two pixels) has no measurable size.
+MIN_RADIUS_PX = 1.0
+#: Diameter of a typical apple (metres), the reference of :func:`depth_unit_warning`.
+TYPICAL_DIAMETER_M = 0.075
 METHODS = ("paper", "robust")
 SPHERE_MODELS = ("cone", "free")
 APPROACHES = ("ray", "normal")
@@ -98,6 +124,12 @@ class LocalizeConfig:
         approach: ``"ray"`` (along the camera ray through the picking point) or ``"normal"``
             (along the fitted surface normal, pointing into the fruit; the ray without a fit).
         order_depth_bin_m: width of the depth layers used for the picking order.
+        min_diameter_m, max_diameter_m: an apple whose diameter (sphere fit or circle model) at its
+            measured depth lies outside this range is ``implausible_size`` (``None`` disables a
+            bound). The defaults, 2 and 25 cm, leave a wide margin around real apples (4-12 cm, and
+            a circle model that overestimates a silhouette with a stem or leaf attached) and catch
+            a depth in the wrong unit: cm read as mm makes sizes 10x too small, 0.1 mm read as mm
+            10x too large (0.25 mm units 4x: caught from 6.3 cm apples up).
     """
 
     method: str = "robust"
@@ -118,6 +150,8 @@ class LocalizeConfig:
     sphere_max_points: int = 500
     approach: str = "ray"
     order_depth_bin_m: float = 0.05
+    min_diameter_m: Optional[float] = 0.02
+    max_diameter_m: Optional[float] = 0.25
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -137,6 +171,14 @@ class LocalizeConfig:
             raise ConfigError(f"radius_range_m must be (low, high) with 0 < low < high, got {self.radius_range_m}")
         if self.max_depth_m is not None and self.max_depth_m <= 0:
             raise ConfigError(f"max_depth_m must be positive or None, got {self.max_depth_m}")
+        for name in ("min_diameter_m", "max_diameter_m"):
+            value = getattr(self, name)
+            if value is not None and not (np.isfinite(value) and value > 0):
+                raise ConfigError(f"{name} must be a positive number of metres or None, got {value}")
+        if self.min_diameter_m is not None and self.max_diameter_m is not None:
+            if self.min_diameter_m >= self.max_diameter_m:
+                raise ConfigError(f"min_diameter_m ({self.min_diameter_m}) must be below max_diameter_m "
+                                  f"({self.max_diameter_m})")
 
 
 @dataclasses.dataclass
@@ -213,29 +255,45 @@ def localize(
             than 2 px outside its box are ignored.
     Returns:
         One :class:`Apple` per mask, in input order (``order`` gives the picking order).
-        Empty input -> ``[]``.
+        Empty input -> ``[]``. A pickable apple always has a finite picking point with
+        ``0 < z <= max_depth_m`` and a diameter within the configured range (see :data:`REASONS`).
+    Raises:
+        DataError: masks that are not boolean / integer / float, or scores or boxes that are not
+            finite numbers; :class:`SizeMismatchError` (a DataError) for shapes that disagree.
+        CameraError: depth without intrinsics.
     """
     config = config or LocalizeConfig()
+    source = frame.frame_id
     masks = np.asarray(masks)
+    if masks.dtype.kind not in "biuf":
+        raise DataError(f"masks must be boolean, integer or float (0..1), got dtype {masks.dtype}", source)
     if masks.dtype.kind == "f":  # soft masks in 0..1
         masks = masks >= 0.5
     if masks.ndim == 2:
         masks = masks[None]
     if masks.ndim != 3:
-        raise SizeMismatchError(f"masks must be [N, H, W], got shape {masks.shape}", frame.frame_id)
-    if scores is not None and len(scores) != len(masks):
-        raise SizeMismatchError(f"{len(masks)} masks but {len(scores)} scores", frame.frame_id)
+        raise SizeMismatchError(f"masks must be [N, H, W], got shape {masks.shape}", source)
+    if scores is not None:
+        scores = _finite_numbers(scores, "scores", source)
+        if scores.ndim != 1 or len(scores) != len(masks):
+            raise SizeMismatchError(f"{len(masks)} masks but scores of shape {scores.shape}", source)
     if len(masks) == 0:
         return []
+    if frame.height == 0 or frame.width == 0:
+        raise SizeMismatchError(f"the frame is empty ({frame.width}x{frame.height} pixels)", source)
     if frame.depth is not None and frame.intrinsics is None:
-        raise CameraError("the frame has depth but no intrinsics, so points cannot be deprojected", frame.frame_id)
+        raise CameraError("the frame has depth but no intrinsics, so points cannot be deprojected", source)
     if boxes is not None:
-        boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+        boxes = _finite_numbers(boxes, "boxes", source)
+        if boxes.size == 0 or boxes.ndim == 1:
+            boxes = boxes.reshape(-1, 4) if boxes.size % 4 == 0 else boxes
+        if boxes.ndim != 2 or boxes.shape[1] != 4:
+            raise SizeMismatchError(f"boxes must be [N, 4] (x1 y1 x2 y2), got shape {boxes.shape}", source)
         if len(boxes) != len(masks):
-            raise SizeMismatchError(f"{len(masks)} masks but {len(boxes)} boxes", frame.frame_id)
+            raise SizeMismatchError(f"{len(masks)} masks but {len(boxes)} boxes", source)
         if masks.shape[1:] != (frame.height, frame.width):
             boxes = boxes * np.array([frame.width / masks.shape[2], frame.height / masks.shape[1]] * 2)
-    masks = resize_masks(masks, frame.height, frame.width, source=frame.frame_id)
+    masks = resize_masks(masks, frame.height, frame.width, source=source)
     measured = []
     for i in range(len(masks)):
         score = None if scores is None else float(scores[i])
@@ -244,6 +302,24 @@ def localize(
     _add_3d(apples, [window for _, window in measured], masks, frame, config)
     picking_order(apples, config.order_depth_bin_m)
     return apples
+
+
+def _finite_numbers(values: Any, name: str, source: Any) -> np.ndarray:
+    """``values`` as a float64 array, or :class:`DataError` when they are not all finite numbers."""
+    try:
+        array = np.asarray(values, np.float64)
+    except (TypeError, ValueError, OverflowError):
+        raise DataError(f"{name} must be numbers, got {type(values).__name__} {_preview(values)}", source) from None
+    if not np.isfinite(array).all():
+        bad = np.argwhere(~np.isfinite(array))[0]
+        raise DataError(f"{name} must be finite, got {array[tuple(bad)]} at index {tuple(int(i) for i in bad)}",
+                        source)
+    return array
+
+
+def _preview(values: Any) -> str:
+    text = repr(values)
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def resize_masks(masks: np.ndarray, height: int, width: int, source: Any = None) -> np.ndarray:
@@ -277,6 +353,54 @@ def picking_order(apples: List[Apple], depth_bin_m: float = 0.05) -> List[Apple]
     for rank, apple in enumerate(ranked):
         apple.order = rank
     return ranked
+
+
+#: Reasons whose apples passed the 2-D checks and have a depth, so their size speaks for the depth.
+_SIZED_REASONS = (None, "out_of_range", "implausible_size")
+
+
+def depth_unit_warning(
+    apples: Iterable[Union[Apple, Mapping[str, Any]]], config: Optional[LocalizeConfig] = None
+) -> Optional[str]:
+    """One warning when the apples' sizes say the depth is in the wrong unit, else ``None``.
+
+    Looks at the apples that passed the 2-D checks and have a size (pickable, ``out_of_range``
+    or ``implausible_size``; :class:`Apple` objects or their :meth:`Apple.to_dict` form, e.g. of
+    several frames). When at least two of them, and more than half, lie outside ``config``'s
+    ``[min_diameter_m, max_diameter_m]``, the message gives the median diameter, how many times
+    a typical apple (:data:`TYPICAL_DIAMETER_M`) that is, and what to change. A size ``k`` times
+    too large means the depth is ``k`` times too large, i.e. the file's unit is ``k`` times
+    smaller than the one it was read with (0.25 mm units read as mm: ~4x), and the other way
+    round (cm read as mm: ~0.1x).
+    """
+    cfg = config or LocalizeConfig()
+    if cfg.min_diameter_m is None and cfg.max_diameter_m is None:
+        return None
+    sizes = []
+    for apple in apples:
+        fields = apple if isinstance(apple, Mapping) else vars(apple)
+        diameter = fields.get("diameter_m")
+        if fields.get("reason") in _SIZED_REASONS and diameter is not None and np.isfinite(diameter) and diameter > 0:
+            sizes.append(float(diameter))
+    off = [d for d in sizes if not _plausible_diameter(d, cfg)]
+    if len(off) < 2 or 2 * len(off) <= len(sizes):
+        return None
+    median = float(np.median(sizes))
+    factor = median / TYPICAL_DIAMETER_M
+    ratio, far, unit = (factor, "far", "smaller") if factor >= 1 else (1 / factor, "near", "larger")
+    how = f"~{ratio:.2g}x too {far}: is the depth file's unit ~{ratio:.2g}x {unit} than the one it was read with"
+    hint = next((text for k, text in _UNIT_MIXUPS if abs(np.log(factor / k)) < np.log(1.5)), None)
+    return (
+        f"depth unit looks wrong: {len(off)} of {len(sizes)} apples with depth have an implausible size (median "
+        f"diameter {100 * median:.3g} cm, ~{factor:.2g}x a typical {100 * TYPICAL_DIAMETER_M:.3g} cm apple), so the "
+        f"depth reads {how}{f' ({hint})' if hint else ''}? Pass --depth-unit (m, dm, cm, mm, 100um, um) or set "
+        f"\"depth_scale\" (metres per unit) in the intrinsics JSON"
+    )
+
+
+#: (size factor, the mix-up that gives it) for the hint of :func:`depth_unit_warning`.
+_UNIT_MIXUPS = ((0.1, "cm read as mm"), (0.001, "m read as mm"), (4.0, "RealSense 0.25 mm units read as mm"),
+                (10.0, "0.1 mm read as mm"), (1000.0, "mm read as m"))
 
 
 # ---------------------------------------------------------------------------- one apple
@@ -323,9 +447,9 @@ def _localize_one(
                   box_px=(float(bx), float(by), float(bx + bw), float(by + bh)))
 
     reasons: List[str] = []
-    if area < cfg.min_area_px:
+    if area < cfg.min_area_px or circle.radius < MIN_RADIUS_PX:
         reasons.append("too_small")
-    if iou < cfg.iou_threshold or _cut_by_border(bbox, frame, cfg):
+    if iou < cfg.iou_threshold or _cut_by_border(bbox, frame, cfg) or _spans_frame(bbox, frame):
         reasons.append("occluded")
     if not _centre_on_mask(local_mask, local_circle, central, cfg):
         reasons.append("centre_off_apple")
@@ -357,6 +481,13 @@ def _cut_by_border(bbox: Tuple[int, int, int, int], frame: RGBDFrame, cfg: Local
     x, y, w, h = bbox
     m = cfg.border_px
     return x <= m or y <= m or x + w - 1 >= frame.width - 1 - m or y + h - 1 >= frame.height - 1 - m
+
+
+def _spans_frame(bbox: Tuple[int, int, int, int], frame: RGBDFrame) -> bool:
+    """The mask reaches two opposite image borders (both methods, whatever ``border_px``): the
+    frame cuts it on both sides, so its enclosing circle is not the fruit's (an all-True mask)."""
+    x, y, w, h = bbox
+    return (x <= 0 and x + w >= frame.width) or (y <= 0 and y + h >= frame.height)
 
 
 def _centre_on_mask(mask: np.ndarray, circle: Circle, central: np.ndarray, cfg: LocalizeConfig) -> bool:
@@ -399,7 +530,8 @@ def _read_depth(
 
 def _add_3d(apples: List[Apple], windows, masks: np.ndarray, frame: RGBDFrame, cfg: LocalizeConfig) -> None:
     """Picking points, fruit centres, diameters and approach directions of the apples that have
-    a depth, deprojected in one vectorised call."""
+    a depth, deprojected in one vectorised call; then the last checks (``invalid_point``,
+    ``implausible_size``) on each."""
     with_depth = [i for i, a in enumerate(apples) if a.depth_m is not None]
     if not with_depth:
         return
@@ -408,20 +540,22 @@ def _add_3d(apples: List[Apple], windows, masks: np.ndarray, frame: RGBDFrame, c
     us = np.array([a.centre_px[0] for a in chosen])
     vs = np.array([a.centre_px[1] for a in chosen])
     zs = np.array([a.depth_m for a in chosen])
-    points = intr.deproject(us, vs, zs)  # [M, 3]
-    rays = points / np.linalg.norm(points, axis=1, keepdims=True)
-    # circle model for all; replaced by the sphere fit where one is wanted and succeeds
-    focal = 0.5 * (intr.fx + intr.fy)
-    t = np.array([a.radius_px for a in chosen]) / focal
-    radii = t * zs * (t + np.sqrt(1.0 + t * t))  # = sphere_radius_from_circle, vectorised
-    centres = points + rays * radii[:, None]
+    with np.errstate(all="ignore"):  # non-finite results are caught per apple by _check_3d
+        points = intr.deproject(us, vs, zs)  # [M, 3]
+        rays = points / np.linalg.norm(points, axis=1, keepdims=True)
+        # circle model for all; replaced by the sphere fit where one is wanted and succeeds
+        focal = 0.5 * (intr.fx + intr.fy)
+        t = np.array([a.radius_px for a in chosen]) / focal
+        radii = t * zs * (t + np.sqrt(1.0 + t * t))  # = sphere_radius_from_circle, vectorised
+        centres = points + rays * radii[:, None]
     for k, i in enumerate(with_depth):
         apple = apples[i]
         apple.picking_point = _vec(points[k])
         fit = None
         if cfg.sphere_fit:
             x0, y0, x1, y1 = windows[i]
-            fit = _fit_sphere(masks[i][y0:y1, x0:x1], frame.depth[y0:y1, x0:x1], (x0, y0), intr, apple, cfg)
+            with np.errstate(all="ignore"):  # as above
+                fit = _fit_sphere(masks[i][y0:y1, x0:x1], frame.depth[y0:y1, x0:x1], (x0, y0), intr, apple, cfg)
         if fit is not None:
             centre, radius, apple.size_source = fit.centre, fit.radius, "sphere_fit"
         else:
@@ -435,6 +569,30 @@ def _add_3d(apples: List[Apple], windows, masks: np.ndarray, frame: RGBDFrame, c
             if length > 1e-9:
                 approach = inward / length
         apple.approach = _vec(approach)
+        _check_3d(apple, cfg)
+
+
+def _check_3d(apple: Apple, cfg: LocalizeConfig) -> None:
+    """The last guard: never a non-finite depth or 3D value in any apple (they become ``None``),
+    and a pickable apple has a finite point at ``0 < z <= max_depth_m`` and a plausible diameter."""
+    values = (apple.picking_point, apple.fruit_centre, apple.approach, (apple.diameter_m,))
+    finite = all(np.isfinite(v).all() for v in values)
+    if not finite or not apple.picking_point[2] > 0:
+        apple.picking_point = apple.fruit_centre = apple.approach = apple.diameter_m = apple.size_source = None
+        if not np.isfinite(apple.depth_m):
+            apple.depth_m = None
+        apple.reason = apple.reason or "invalid_point"
+    elif apple.reason is None and cfg.max_depth_m is not None and apple.picking_point[2] > cfg.max_depth_m:
+        apple.reason = "out_of_range"  # checked on depth_m before; z is the same number
+    elif apple.reason is None and not _plausible_diameter(apple.diameter_m, cfg):
+        apple.reason = "implausible_size"
+    apple.pickable = apple.reason is None
+
+
+def _plausible_diameter(diameter: float, cfg: LocalizeConfig) -> bool:
+    return (cfg.min_diameter_m is None or diameter >= cfg.min_diameter_m) and (
+        cfg.max_diameter_m is None or diameter <= cfg.max_diameter_m
+    )
 
 
 def _fit_sphere(mask, depth, offset, intr, apple: Apple, cfg: LocalizeConfig):

@@ -24,7 +24,8 @@ pixel at (0, 0))::
       ]
     }
 
-``reason`` is null or one of ``too_small, occluded, centre_off_apple, no_valid_depth, out_of_range``;
+``reason`` is null or one of ``too_small, occluded, centre_off_apple, no_valid_depth, out_of_range,
+invalid_point, implausible_size`` (:data:`pomona.localize.REASONS`);
 ``picking_point`` lies on the visible fruit surface (see :mod:`pomona.localize`).
 """
 

@@ -126,6 +126,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     summary: List[Dict[str, Any]] = []
+    sized: List[Any] = []  # apples with a size, of every frame: the depth-unit check of the summary
     used_names: Dict[str, int] = {}
     frames = iter_input_frames(
         args.inputs, args.depth, args.intrinsics, args.depth_unit, prefer_datasets=args.masks == "gt"
@@ -141,6 +142,7 @@ def run(args: argparse.Namespace) -> int:
             timings = {"localize": (time.perf_counter() - start) * 1e3}
             result = picking_result(frame, apples, external.name, config, timings)
             result["mask_source"] = description
+        sized.extend(a for a in apples if a.diameter_m is not None)
         stem = _unique_stem(frame.frame_id or Path(item.source).stem, used_names)
         json_path = out / f"{stem}.json"
         atomic_write_text(json_path, json.dumps(result, indent=2) + "\n")
@@ -159,9 +161,37 @@ def run(args: argparse.Namespace) -> int:
             write_overlay(frame, apples, overlay_path, tinted)
             entry["overlay"] = os.fspath(overlay_path)
         summary.append(entry)
-    emit(args, {"out": os.fspath(out), "input_size": predictor.input_size if predictor else None, "frames": summary},
-         _text)
+    warnings = _depth_unit_warnings(sized, config)
+    emit(args, {"out": os.fspath(out), "input_size": predictor.input_size if predictor else None, "frames": summary,
+                "warnings": warnings}, _text)
     return 0
+
+
+def _depth_unit_warnings(apples: List[Any], config: Any) -> List[str]:
+    """[the :func:`~pomona.localize.depth_unit_warning` of the run] (also printed to stderr), or []."""
+    from pomona.localize import depth_unit_warning
+
+    warning = depth_unit_warning(apples, config)
+    if warning is None:
+        return []
+    print(f"warning: {warning}", file=sys.stderr)
+    return [warning]
+
+
+class _SizeWatch:
+    """A record writer that keeps the sizes of the first apples it writes, for the depth-unit check."""
+
+    def __init__(self, writer: Any, keep: int = 10000):
+        self.writer, self.keep, self.apples = writer, keep, []
+
+    @property
+    def count(self) -> int:
+        return self.writer.count
+
+    def write(self, record: Dict[str, Any]) -> None:
+        if len(self.apples) < self.keep:
+            self.apples.extend(a for a in record.get("apples", []) if a.get("diameter_m") is not None)
+        self.writer.write(record)
 
 
 def _run_stream(args: argparse.Namespace, config: Any) -> int:
@@ -186,14 +216,16 @@ def _run_stream(args: argparse.Namespace, config: Any) -> int:
     if args.overlay_dir:
         Path(args.overlay_dir).mkdir(parents=True, exist_ok=True)
     with open_source(args.source, **options) as source, JsonLinesWriter(args.jsonl) as writer:
+        watch = _SizeWatch(writer)
         report = stream_predict(
-            source, writer, predictor, external, config, overlay_dir=args.overlay_dir,
+            source, watch, predictor, external, config, overlay_dir=args.overlay_dir,
             progress=False if args.no_progress or args.json else None,
         )
         report.update({"source": source.name, "spec": os.fspath(args.source), "jsonl": os.fspath(args.jsonl),
                        "input_size": predictor.input_size if predictor else None})
         for warning in source.stats.warnings[:5]:
             print(f"warning: {warning}", file=sys.stderr)
+        report["warnings"] = _depth_unit_warnings(watch.apples, config)
     emit(args, report, _stream_text)
     return 0
 

@@ -179,7 +179,9 @@ def _statistic(values: np.ndarray, statistic: str) -> float:
     if statistic == "trimmed":
         lo, hi = np.quantile(values, [0.25, 0.75])
         band = values[(values >= lo) & (values <= hi)]
-        return float(band.mean())
+        if band.size == 0:  # two values: the band between their quartiles holds neither
+            return _statistic(values, "median")
+        return float(band.mean(dtype=np.float64))  # float64: a float32 sum of huge values overflows
     raise ValueError(f"unknown depth statistic {statistic!r}; expected 'median' or 'trimmed'")
 
 
