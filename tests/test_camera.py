@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import types
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -329,3 +330,133 @@ def test_principal_point_far_off_the_image_is_refused():
     with pytest.raises(CameraError, match="principal point cy"):
         Intrinsics(**base, cx=320.0, cy=-5000.0)
     assert Intrinsics(**base, cx=700.0, cy=-100.0).cx == 700.0  # off-centre crops stay allowed
+
+
+# ---------------------------------------------------------------- absurd values and hostile files (issue 15 part 4)
+BASE = dict(width=640, height=480, fx=600.0, fy=600.0, cx=320.0, cy=240.0)
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("width", float("inf"), "width must be a whole number"),  # JSON 1e400 gave OverflowError
+    ("height", float("-inf"), "height must be a whole number"),
+    ("width", float("nan"), "width must be a whole number"),
+    ("width", 640.5, "width must be a whole number"),  # was truncated to 640
+    ("width", True, "width must be a whole number"),  # was a 1 px image
+    ("height", "abc", "height must be a whole number"),
+    ("width", None, "width must be a whole number"),
+    ("width", [640], "width must be a whole number"),
+    ("height", -480, "image size must be positive"),
+    ("width", 10**400, "is implausible"),  # a 401-digit image side was accepted
+    ("width", 2**64, "is implausible"),
+    ("fx", 10**400, "fx is too large"),  # OverflowError: int too large to convert to float
+    ("cy", -(10**400), "cy is too large"),
+    ("fx", True, "fx must be a number"),  # was fx = 1.0
+    ("fy", "x", "fy must be a number"),
+    ("fx", {"a": 1}, "fx must be a number"),
+    ("fx", 1e-320, "fx=.* is implausible"),  # (u - cx) / fx overflowed to inf
+    ("coeffs", "0.1", "distortion coefficients must be a list"),  # was split into the digits (0, ., 1)
+    ("coeffs", 5, "distortion coefficients must be a list"),
+    ("coeffs", [0.1] * 6, "expected 5 finite distortion coefficients"),
+    ("coeffs", [10**400, 0, 0, 0, 0], "too large"),
+    ("coeffs", [True, 0, 0, 0, 0], "must be a number"),
+    ("model", ["none"], "unknown distortion model"),
+])
+def test_absurd_values_raise_camera_error_built_directly_and_from_a_file(tmp_path, field, value, message):
+    with pytest.raises(CameraError, match=message):
+        Intrinsics(**{**BASE, field: value})
+    path = tmp_path / "intrinsics.json"
+    try:
+        path.write_text(json.dumps({**BASE, field: value}))
+    except (TypeError, ValueError):  # not JSON-representable (NaN is, as NaN)
+        return
+    with pytest.raises(CameraError, match=f"intrinsics.json: .*{message}"):
+        Intrinsics.load(path)
+
+
+def test_json_and_yaml_overflowing_numbers_are_camera_errors(tmp_path):
+    fields = "height: 480\nfx: 600\nfy: 600\ncx: 320\ncy: 240\n"
+    cases = {
+        "inf.json": '{"width": 1e400, "height": 480, "fx": 600, "fy": 600, "cx": 320, "cy": 240}',
+        "inf.yaml": "width: 1.0e+400\n" + fields,
+        "text.yaml": "width: 1e400\n" + fields,  # PyYAML reads 1e400 (no dot) as a string
+        "digits.json": '{"width": 1' + "0" * 5000 + ', "height": 480}',  # int() refuses > 4300 digits
+        "digits.yaml": "width: 1" + "0" * 5000 + "\n" + fields,
+        "date.yaml": "width: 2001-13-45\n" + fields,
+    }
+    for name, text in cases.items():
+        (tmp_path / name).write_text(text)
+        with pytest.raises(CameraError, match=name.replace(".", r"\.")):
+            Intrinsics.load(tmp_path / name)
+
+
+def test_numeric_strings_still_load(tmp_path):
+    # PyYAML reads 6e2 and 1e-05 as strings; such files load as the numbers they spell.
+    (tmp_path / "ost.yaml").write_text(
+        "image_width: '640'\nimage_height: 480\ncamera_matrix:\n  data: [6e2, 0, 320, 0, 6e2, 240, 0, 0, 1]\n"
+        "distortion_coefficients:\n  data: [1e-05, 0, 0, 0, 0]\n")
+    cam = Intrinsics.load(tmp_path / "ost.yaml")
+    assert (cam.width, cam.fx, cam.coeffs[0]) == (640, 600.0, 1e-05)
+    assert Intrinsics(640.0, np.int64(480), np.float32(600), 600, 320, 240).size == (640, 480)
+
+
+@pytest.mark.parametrize("name, text", [
+    ("deep.yaml", "a: " + "[" * 5000 + "]" * 5000 + "\n"),  # RecursionError in PyYAML's composer
+    ("deep400.yaml", "a: " + "[" * 400 + "]" * 400 + "\n"),  # parses, but nests far deeper than a calibration
+    ("deep.json", '{"a": ' + "[" * 100000 + "]" * 100000 + "}"),
+    ("deep_k.json", '{"width": 640, "height": 480, "K": ' + "[" * 500 + "]" * 500 + "}"),
+    ("wrapped.json", '{"intrinsics": ' * 500 + '{"fx": 1}' + "}" * 500),
+])
+def test_deeply_nested_intrinsics_are_refused_naming_the_file(tmp_path, name, text):
+    (tmp_path / name).write_text(text)
+    with pytest.raises(CameraError, match=rf"{name.replace('.', '[.]')}: malformed .*nested more than 16 levels"):
+        Intrinsics.load(tmp_path / name)
+
+
+def test_intrinsics_wrapped_a_few_times_load_but_not_endlessly():
+    inner = {**BASE}
+    data = inner
+    for _ in range(4):
+        data = {"intrinsics": data}
+    assert Intrinsics.from_mapping(data).fx == 600.0
+    with pytest.raises(CameraError, match="more than 4 'intrinsics' keys"):
+        Intrinsics.from_mapping({"intrinsics": data})
+
+
+def test_yaml_aliases_are_refused(tmp_path):
+    # 26 lines that expand to 9**9 numbers: np.asarray(K) alone would need 3 GB
+    lines = ["a0: &a0 [1, 1, 1, 1, 1, 1, 1, 1, 1]"]
+    lines += [f"a{i}: &a{i} [{', '.join([f'*a{i - 1}'] * 9)}]" for i in range(1, 9)]
+    lines += ["image_width: 640", "image_height: 480", "camera_matrix:", "  data: *a8"]
+    (tmp_path / "bomb.yaml").write_text("\n".join(lines) + "\n")
+    with pytest.raises(CameraError, match="bomb.yaml: malformed YAML at line 2 .*aliases"):
+        Intrinsics.load(tmp_path / "bomb.yaml")
+
+
+def test_large_intrinsics_files_are_refused_before_parsing(tmp_path, monkeypatch):
+    import pomona.camera as camera_module
+
+    big = tmp_path / "big.json"
+    big.write_text(json.dumps({**BASE, "notes": "x" * (1 << 20)}))
+    with pytest.raises(CameraError, match="big.json: intrinsics file is larger than 1 MiB"):
+        Intrinsics.load(big)
+    monkeypatch.setattr(camera_module, "MAX_INTRINSICS_FILE_BYTES", 4096)  # the read stops there
+    if Path("/dev/zero").exists():
+        with pytest.raises(CameraError, match="/dev/zero: intrinsics file is larger than"):
+            Intrinsics.load("/dev/zero")
+    (tmp_path / "ok.yaml").write_text("".join(f"{k}: {v}\n" for k, v in BASE.items()))
+    assert Intrinsics.load(tmp_path / "ok.yaml") == Intrinsics(**BASE)
+
+
+def test_foreign_forms_refuse_non_numbers_and_oversized_matrices():
+    with pytest.raises(CameraError, match="CameraInfo K must hold at most 64 numbers, got 100000"):
+        Intrinsics.from_camera_info({"width": 640, "height": 480, "K": [1.0] * 100000})
+    with pytest.raises(CameraError, match="distortion_model must be a name"):
+        Intrinsics.from_camera_info({"width": 640, "height": 480, "K": [600, 0, 320, 0, 600, 240, 0, 0, 1],
+                                     "distortion_model": [1, 2]})
+    with pytest.raises(CameraError, match="unknown RealSense distortion model"):
+        Intrinsics.from_realsense({"width": 640, "height": 480, "fx": 600, "fy": 600, "ppx": 320, "ppy": 240,
+                                   "model": [[1]]})
+    with pytest.raises(CameraError, match="intrinsic_matrix entry must be a number"):
+        Intrinsics.from_open3d({"width": 640, "height": 480, "intrinsic_matrix": [[[600]], 0, 0, 0, 600, 0, 1, 1, 1]})
+    rows = Intrinsics.from_camera_info({"width": 640, "height": 480, "K": [[600, 0, 320], [0, 600, 240], [0, 0, 1]]})
+    assert (rows.fx, rows.cx, rows.cy) == (600.0, 320.0, 240.0)

@@ -15,13 +15,29 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import reprlib
 from typing import Any, Mapping, Sequence, Tuple
 
 import numpy as np
 
 from pomona.errors import CameraError
 
-__all__ = ["Intrinsics", "DISTORTION_MODELS", "REALSENSE_DISTORTIONS"]
+__all__ = ["Intrinsics", "DISTORTION_MODELS", "REALSENSE_DISTORTIONS", "MAX_IMAGE_SIDE",
+           "MAX_INTRINSICS_FILE_BYTES", "MAX_INTRINSICS_NESTING"]
+
+#: Largest image side (pixels) intrinsics may describe; the largest camera sensors are about 15000 px across.
+MAX_IMAGE_SIDE = 100_000
+#: Intrinsics files larger than this are refused before they are parsed (a real one is under 2 KB).
+MAX_INTRINSICS_FILE_BYTES = 1 << 20
+#: Lists and objects nested deeper than this in an intrinsics file are refused (the forms read here
+#: nest at most 4 levels).
+MAX_INTRINSICS_NESTING = 16
+#: Focal lengths below this fraction of the image side (a field of view over 177 degrees) are refused.
+_MIN_FOCAL_PER_SIDE = 0.01
+#: How many ``intrinsics`` wrappers :meth:`Intrinsics.from_mapping` unwraps.
+_MAX_UNWRAP = 4
+#: Keys that make a mapping one of the forms :meth:`Intrinsics.from_mapping` reads (so it is not unwrapped).
+_FORM_KEYS = ("intrinsic_matrix", "camera_matrix", "K", "k", "ppx", "fx", "cx")
 
 #: ``none``: pinhole.
 #: ``brown_conrady``: OpenCV's k1 k2 p1 p2 k3 (``cv2.projectPoints``); ``project`` applies the
@@ -58,26 +74,28 @@ class Intrinsics:
     coeffs: Tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
-        if int(self.width) <= 0 or int(self.height) <= 0:
-            raise CameraError(f"image size must be positive, got {self.width}x{self.height}")
-        for name in ("fx", "fy"):
-            value = float(getattr(self, name))
-            if not np.isfinite(value) or value <= 0:
-                raise CameraError(f"{name} must be a positive number, got {getattr(self, name)!r}")
+        width, height = _whole_pixels("width", self.width), _whole_pixels("height", self.height)
+        if width <= 0 or height <= 0:
+            raise CameraError(f"image size must be positive, got {width}x{height}")
+        if width > MAX_IMAGE_SIDE or height > MAX_IMAGE_SIDE:
+            raise CameraError(f"image size {width}x{height} is implausible (at most {MAX_IMAGE_SIDE} px a side)")
+        values = {name: _real(name, getattr(self, name)) for name in ("fx", "fy", "cx", "cy")}
+        for name, size in (("fx", width), ("fy", height)):
+            if not np.isfinite(values[name]) or values[name] <= 0:
+                raise CameraError(f"{name} must be a positive number, got {_show(getattr(self, name))}")
+            if values[name] < _MIN_FOCAL_PER_SIDE * size:
+                raise CameraError(f"{name}={values[name]:g} px is implausible for an image {size} px across (a "
+                                  f"field of view over 177 degrees, which a pinhole camera cannot have): wrong units?")
         for name in ("cx", "cy"):
-            if not np.isfinite(float(getattr(self, name))):
-                raise CameraError(f"{name} must be finite, got {getattr(self, name)!r}")
-        if self.model not in DISTORTION_MODELS:
-            raise CameraError(f"unknown distortion model {self.model!r}; expected one of {DISTORTION_MODELS}")
-        coeffs = tuple(float(c) for c in self.coeffs)
-        if len(coeffs) < 5:
-            coeffs = coeffs + (0.0,) * (5 - len(coeffs))
-        if len(coeffs) != 5 or not all(np.isfinite(coeffs)):
-            raise CameraError(f"expected 5 finite distortion coefficients, got {self.coeffs!r}")
-        object.__setattr__(self, "width", int(self.width))
-        object.__setattr__(self, "height", int(self.height))
-        for name in ("fx", "fy", "cx", "cy"):
-            object.__setattr__(self, name, float(getattr(self, name)))
+            if not np.isfinite(values[name]):
+                raise CameraError(f"{name} must be finite, got {_show(getattr(self, name))}")
+        if not isinstance(self.model, str) or self.model not in DISTORTION_MODELS:
+            raise CameraError(f"unknown distortion model {_show(self.model)}; expected one of {DISTORTION_MODELS}")
+        coeffs = _coefficients(self.coeffs)
+        object.__setattr__(self, "width", width)
+        object.__setattr__(self, "height", height)
+        for name, value in values.items():
+            object.__setattr__(self, name, value)
         object.__setattr__(self, "coeffs", coeffs)
         for name, value, size in (("cx", self.cx, self.width), ("cy", self.cy, self.height)):
             if not -size <= value <= 2 * size:  # a crop may move it off the image, never this far
@@ -187,7 +205,7 @@ class Intrinsics:
                 cx=data["cx"],
                 cy=data["cy"],
                 model=data.get("model", "none"),
-                coeffs=tuple(data.get("coeffs", (0.0,) * 5)),
+                coeffs=data.get("coeffs", (0.0,) * 5),
             )
         except KeyError as exc:
             raise CameraError(f"intrinsics lack the key {exc.args[0]!r}", source) from None
@@ -211,6 +229,7 @@ class Intrinsics:
         ``"RS2_DISTORTION_INVERSE_BROWN_CONRADY"`` or ``"Inverse Brown Conrady"``.
         """
         model = _realsense_model_name(_field(intrinsics, "model", source=source, required=False), source)
+        coeffs = _field(intrinsics, "coeffs", source=source, required=False)
         try:
             return cls(
                 width=_field(intrinsics, "width", source=source),
@@ -220,7 +239,7 @@ class Intrinsics:
                 cx=_field(intrinsics, "ppx", "cx", source=source),
                 cy=_field(intrinsics, "ppy", "cy", source=source),
                 model=model,
-                coeffs=tuple(_field(intrinsics, "coeffs", source=source, required=False) or (0.0,) * 5),
+                coeffs=(0.0,) * 5 if coeffs is None else coeffs,
             )
         except (TypeError, ValueError) as exc:
             raise CameraError(f"malformed RealSense intrinsics ({exc})", source) from None
@@ -237,12 +256,12 @@ class Intrinsics:
         """
         k = _field(msg, "K", "k", source=source)
         d = _field(msg, "D", "d", source=source, required=False)
-        distortion = str(_field(msg, "distortion_model", source=source, required=False) or "").strip().lower()
-        try:
-            k = np.asarray(k, np.float64).reshape(-1)
-            d = np.asarray([] if d is None else d, np.float64).reshape(-1)
-        except (TypeError, ValueError) as exc:
-            raise CameraError(f"malformed CameraInfo K or D ({exc})", source) from None
+        distortion = _field(msg, "distortion_model", source=source, required=False) or ""
+        if not isinstance(distortion, str):
+            raise CameraError(f"CameraInfo distortion_model must be a name, got {_show(distortion)}", source)
+        distortion = distortion.strip().lower()
+        k = _numbers(k, "CameraInfo K", source)
+        d = _numbers([] if d is None else d, "CameraInfo D", source)
         if k.size != 9:
             raise CameraError(f"CameraInfo K must hold 9 numbers, got {k.size}", source)
         if distortion in ("", "none") and not d.any():
@@ -276,10 +295,7 @@ class Intrinsics:
     def from_open3d(cls, data: Mapping[str, Any], source: Any = None) -> "Intrinsics":
         """From Open3D's ``PinholeCameraIntrinsic`` JSON: ``width``, ``height`` and the 3x3
         ``intrinsic_matrix`` stored column-major (``[fx, 0, 0, 0, fy, 0, cx, cy, 1]``)."""
-        try:
-            matrix = np.asarray(_field(data, "intrinsic_matrix", source=source), np.float64).reshape(-1)
-        except (TypeError, ValueError) as exc:
-            raise CameraError(f"malformed intrinsic_matrix ({exc})", source) from None
+        matrix = _numbers(_field(data, "intrinsic_matrix", source=source), "intrinsic_matrix", source)
         if matrix.size != 9:
             raise CameraError(f"intrinsic_matrix must hold 9 numbers, got {matrix.size}", source)
         matrix = matrix.reshape(3, 3).T  # column-major -> row-major K
@@ -300,10 +316,23 @@ class Intrinsics:
 
         Our own (``fx, fy, cx, cy``), RealSense (``ppx, ppy``), ROS CameraInfo (``K``/``k``), ROS
         camera_calibration YAML (``camera_matrix``) and Open3D (``intrinsic_matrix``). A dict with a
-        single nested object under ``intrinsics`` is unwrapped.
+        single nested object under ``intrinsics`` is unwrapped (up to 4 such wrappers).
         """
-        if not isinstance(data, Mapping):
-            raise CameraError("intrinsics must be a JSON object", source)
+        for _ in range(_MAX_UNWRAP + 1):
+            if not isinstance(data, Mapping):
+                raise CameraError("intrinsics must be a JSON object", source)
+            nested = data.get("intrinsics")
+            if not isinstance(nested, Mapping) or any(key in data for key in _FORM_KEYS):
+                return cls._from_form(data, source)
+            merged = dict(nested)
+            for key in ("width", "height"):
+                if key not in merged and key in data:
+                    merged[key] = data[key]
+            data = merged
+        raise CameraError(f"intrinsics nested under more than {_MAX_UNWRAP} 'intrinsics' keys", source)
+
+    @classmethod
+    def _from_form(cls, data: Mapping[str, Any], source: Any) -> "Intrinsics":
         if "intrinsic_matrix" in data:
             return cls.from_open3d(data, source)
         if "camera_matrix" in data:  # ROS camera_calibration's YAML (ost.yaml)
@@ -314,13 +343,6 @@ class Intrinsics:
             return cls.from_realsense(data, source)
         if "fx" in data or "cx" in data:
             return cls.from_dict(data, source)
-        nested = data.get("intrinsics")
-        if isinstance(nested, Mapping):
-            merged = dict(nested)
-            for key in ("width", "height"):
-                if key not in merged and key in data:
-                    merged[key] = data[key]
-            return cls.from_mapping(merged, source)
         raise CameraError(
             "unrecognised intrinsics: expected fx/fy/cx/cy (pomona), ppx/ppy (RealSense), K (ROS CameraInfo) "
             "or intrinsic_matrix (Open3D)",
@@ -330,22 +352,25 @@ class Intrinsics:
     @classmethod
     def from_any_json(cls, path: "os.PathLike[str] | str") -> "Intrinsics":
         """Read a JSON (or, by its ``.yaml``/``.yml`` suffix, YAML) file in any form :meth:`from_mapping`
-        recognises."""
+        recognises.
+
+        Files over :data:`MAX_INTRINSICS_FILE_BYTES`, nested more than :data:`MAX_INTRINSICS_NESTING`
+        levels deep or (YAML) with aliases are refused with a :class:`CameraError` naming the file.
+        """
+        text = _read_text(path)
         if str(path).lower().endswith((".yaml", ".yml")):
-            return cls.from_mapping(_read_yaml(path), source=path)
-        try:
-            with open(path, "r", encoding="utf-8") as fh:
-                data = json.load(fh)
-        except FileNotFoundError:
-            raise CameraError("intrinsics file not found", path) from None
-        except IsADirectoryError:
-            raise CameraError("expected an intrinsics JSON file, got a folder", path) from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise CameraError(f"cannot read intrinsics ({exc})", path) from None
-        except json.JSONDecodeError as exc:
-            raise CameraError(f"malformed JSON at line {exc.lineno} column {exc.colno}: {exc.msg}", path) from None
-        except RecursionError:
-            raise CameraError("malformed JSON (nested too deeply)", path) from None
+            data = _parse_yaml(text, path)
+        else:
+            try:
+                data = json.loads(text)
+            except json.JSONDecodeError as exc:
+                raise CameraError(f"malformed JSON at line {exc.lineno} column {exc.colno}: {exc.msg}", path) from None
+            except RecursionError:
+                raise CameraError(f"malformed JSON (nested more than {MAX_INTRINSICS_NESTING} levels deep)",
+                                  path) from None
+            except ValueError as exc:  # e.g. an integer of more than 4300 digits
+                raise CameraError(f"malformed JSON ({exc})", path) from None
+        _check_nesting(data, path)
         return cls.from_mapping(data, source=path)
 
     @classmethod
@@ -353,6 +378,90 @@ class Intrinsics:
         """Read intrinsics JSON: pomona's own form, or a RealSense, ROS CameraInfo or Open3D dict
         (or a ROS camera_calibration ``.yaml``)."""
         return cls.from_any_json(path)
+
+
+# ---------------------------------------------------------------------- value checks
+_SHOW = reprlib.Repr()
+_SHOW.maxstring = _SHOW.maxother = 40
+_SHOW.maxlevel = 3
+
+
+def _show(value: Any) -> str:
+    """A short ``repr`` of a user's value for a message (bounded however large or deep it is)."""
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) >= 10**30:
+        return f"an integer of about {int(value.bit_length() * 0.30103) + 1} digits"
+    return _SHOW.repr(value)
+
+
+def _whole_pixels(name: str, value: Any) -> int:
+    """An image side as an ``int``: integers (also numpy's), integral floats and digit strings;
+    CameraError for anything else (bool, NaN, inf, 640.5, "abc", None, a list)."""
+    if isinstance(value, (bool, np.bool_)):
+        raise CameraError(f"{name} must be a whole number of pixels, got {value!r}")
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    try:
+        if isinstance(value, str):
+            return int(value.strip())
+        number = float(value)
+    except (TypeError, ValueError, OverflowError):
+        raise CameraError(f"{name} must be a whole number of pixels, got {_show(value)}") from None
+    if not np.isfinite(number) or number != int(number):
+        raise CameraError(f"{name} must be a whole number of pixels, got {_show(value)}")
+    return int(number)
+
+
+def _real(name: str, value: Any) -> float:
+    """A number as a ``float`` (numeric strings too); CameraError for bool, None, lists, text and
+    integers too large for a float. NaN and inf pass: the caller says what it needs."""
+    if isinstance(value, (bool, np.bool_)):
+        raise CameraError(f"{name} must be a number, got {value!r}")
+    try:
+        return float(value)
+    except OverflowError:
+        raise CameraError(f"{name} is too large: {_show(value)}") from None
+    except (TypeError, ValueError):
+        raise CameraError(f"{name} must be a number, got {_show(value)}") from None
+
+
+def _numbers(value: Any, what: str, source: Any, limit: int = 64) -> np.ndarray:
+    """A flat list (or 3x3 rows, or an array) of at most ``limit`` numbers as ``float64[n]``;
+    CameraError naming ``what`` and ``source`` for anything else, however large or deep it is."""
+    if isinstance(value, np.ndarray):
+        if value.size > limit:
+            raise CameraError(f"{what} must hold at most {limit} numbers, got {value.size}", source)
+        items = value.reshape(-1).tolist()
+    elif isinstance(value, (str, bytes, Mapping)) or not hasattr(value, "__len__") or not hasattr(value, "__iter__"):
+        raise CameraError(f"{what} must be a list of numbers, got {_show(value)}", source)
+    else:
+        if len(value) > limit:
+            raise CameraError(f"{what} must hold at most {limit} numbers, got {len(value)}", source)
+        items = []
+        for item in value:  # one level of rows, as in [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]
+            if isinstance(item, (list, tuple, np.ndarray)):
+                row = item.reshape(-1).tolist() if isinstance(item, np.ndarray) else list(item)
+                if len(items) + len(row) > limit:
+                    raise CameraError(f"{what} must hold at most {limit} numbers", source)
+                items.extend(row)
+            else:
+                items.append(item)
+    try:
+        return np.array([_real(f"{what} entry", v) for v in items], np.float64)
+    except CameraError as exc:
+        raise CameraError(exc.problem, source) from None
+
+
+def _coefficients(coeffs: Any) -> Tuple[float, float, float, float, float]:
+    """Up to five finite distortion coefficients (missing ones are 0) as a tuple of floats."""
+    if (isinstance(coeffs, (str, bytes, Mapping)) or not hasattr(coeffs, "__len__")
+            or (isinstance(coeffs, np.ndarray) and coeffs.ndim != 1)):
+        raise CameraError(f"distortion coefficients must be a list of at most 5 numbers, got {_show(coeffs)}")
+    if len(coeffs) > 5:
+        raise CameraError(f"expected 5 finite distortion coefficients, got {len(coeffs)}: {_show(coeffs)}")
+    values = tuple(_real("a distortion coefficient", c) for c in coeffs) + (0.0,) * (5 - len(coeffs))
+    if not all(np.isfinite(values)):
+        raise CameraError(f"expected 5 finite distortion coefficients, got {_show(coeffs)}")
+    return values  # type: ignore[return-value]
 
 
 # ---------------------------------------------------------------------- distortion polynomials
@@ -457,8 +566,10 @@ def _realsense_model_name(model: Any, source: Any) -> str:
             raise CameraError(f"unknown RealSense distortion value {int(model)}", source)
         ours = REALSENSE_DISTORTIONS[int(model)]
         key = str(int(model))
+    elif not isinstance(model, str):
+        raise CameraError(f"unknown RealSense distortion model {_show(model)}", source)
     else:
-        key = str(model).strip().lower().replace(" ", "_").replace("-", "_")
+        key = model.strip().lower().replace(" ", "_").replace("-", "_")
         for prefix in ("rs2_distortion_", "distortion."):
             if key.startswith(prefix):
                 key = key[len(prefix):]
@@ -470,18 +581,65 @@ def _realsense_model_name(model: Any, source: Any) -> str:
     return ours
 
 
-def _read_yaml(path: Any) -> Any:
-    import yaml
-
+def _read_text(path: Any) -> str:
+    """The text of an intrinsics file, read no further than :data:`MAX_INTRINSICS_FILE_BYTES` (+1 byte
+    to tell a larger file, also a device such as ``/dev/zero``)."""
     try:
-        with open(path, "r", encoding="utf-8") as fh:
-            return yaml.safe_load(fh)
+        with open(path, "rb") as fh:
+            raw = fh.read(MAX_INTRINSICS_FILE_BYTES + 1)
     except FileNotFoundError:
         raise CameraError("intrinsics file not found", path) from None
-    except (OSError, UnicodeDecodeError) as exc:
+    except IsADirectoryError:
+        raise CameraError("expected an intrinsics file, got a folder", path) from None
+    except OSError as exc:
         raise CameraError(f"cannot read intrinsics ({exc})", path) from None
+    if len(raw) > MAX_INTRINSICS_FILE_BYTES:
+        raise CameraError(f"intrinsics file is larger than {MAX_INTRINSICS_FILE_BYTES / 2**20:g} MiB "
+                          "(pomona.camera.MAX_INTRINSICS_FILE_BYTES): not an intrinsics file", path)
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise CameraError(f"cannot read intrinsics ({exc})", path) from None
+
+
+def _parse_yaml(text: str, path: Any) -> Any:
+    import yaml
+
+    class NoAliasLoader(yaml.SafeLoader):
+        """Safe YAML without aliases: an intrinsics file has no use for them, and ``*a`` repeated
+        inside nested lists is a small file that expands to a huge structure."""
+
+        def compose_node(self, parent, index):
+            if self.check_event(yaml.AliasEvent):
+                raise yaml.composer.ComposerError(None, None, "aliases (*name) are not allowed in intrinsics files",
+                                                  self.peek_event().start_mark)
+            return super().compose_node(parent, index)
+
+    try:
+        return yaml.load(text, Loader=NoAliasLoader)  # noqa: S506 (a SafeLoader)
     except yaml.YAMLError as exc:
-        raise CameraError(f"malformed YAML ({str(exc).splitlines()[0]})", path) from None
+        mark, problem = getattr(exc, "problem_mark", None), getattr(exc, "problem", None)
+        where = f" at line {mark.line + 1} column {mark.column + 1}" if mark is not None else ""
+        raise CameraError(f"malformed YAML{where} ({problem or str(exc).splitlines()[0]})", path) from None
+    except RecursionError:
+        raise CameraError(f"malformed YAML (nested more than {MAX_INTRINSICS_NESTING} levels deep)", path) from None
+    except (ValueError, TypeError, OverflowError) as exc:  # a value its constructor cannot build (2001-13-45)
+        raise CameraError(f"malformed YAML ({exc})", path) from None
+
+
+def _check_nesting(data: Any, path: Any) -> None:
+    """CameraError when lists / objects in ``data`` nest deeper than :data:`MAX_INTRINSICS_NESTING`
+    (checked without recursion, so it cannot itself overflow the stack)."""
+    stack = [(data, 1)]
+    while stack:
+        value, depth = stack.pop()
+        children = value.values() if isinstance(value, Mapping) else value if isinstance(value, list) else ()
+        for child in children:
+            if isinstance(child, (Mapping, list)):
+                if depth + 1 > MAX_INTRINSICS_NESTING:
+                    raise CameraError(f"malformed intrinsics (nested more than {MAX_INTRINSICS_NESTING} levels deep)",
+                                      path)
+                stack.append((child, depth + 1))
 
 
 def _calibration_yaml_to_camera_info(data: Mapping[str, Any], source: Any) -> dict:

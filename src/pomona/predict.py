@@ -140,18 +140,35 @@ class Predictor:
         self.localize_config = localize_config or LocalizeConfig()
         self.model_name = model_name or getattr(model, "pomona_name", None) or type(model).__name__
 
-    def segment(self, rgb: np.ndarray) -> Tuple[np.ndarray, np.ndarray, Dict[str, float]]:
+    def segment(self, rgb: np.ndarray, source: Any = None) -> Tuple[np.ndarray, np.ndarray, Dict[str, float]]:
         """``uint8[H, W, 3]`` -> (``bool[N, H, W]`` masks, ``float32[N]`` scores, timings in ms).
 
         Model time is measured around the forward pass alone (synchronised on CUDA);
         post-processing covers thresholding and the copy back to numpy.
+
+        Raises:
+            ModelError: naming ``source`` (the image file or frame), for an image the model cannot
+                take: not ``H x W x 3``, or so thin that a side would keep fewer than
+                :data:`~pomona.engine.input_size.MIN_RESIZED_SIDE` px at the model's input size.
         """
-        masks, scores, _, timings = self._segment(rgb)
+        masks, scores, _, timings = self._segment(rgb, source)
         return masks, scores, timings
 
-    def _segment(self, rgb: np.ndarray):
+    def _check_image(self, rgb: Any, source: Any) -> None:
+        shape = getattr(rgb, "shape", None)
+        if shape is None or len(shape) != 3 or shape[2] != 3:
+            raise ModelError(f"expected an RGB image of shape (H, W, 3), got {shape}", source)
+        if self.input_size is not None:
+            from pomona.engine.input_size import check_image_fits
+
+            check_image_fits(shape[0], shape[1], self.input_size["min_size"], self.input_size["max_size"], source)
+        elif shape[0] < 1 or shape[1] < 1:
+            raise ModelError(f"the image is {shape[1]}x{shape[0]} px: it has no pixels", source)
+
+    def _segment(self, rgb: np.ndarray, source: Any = None):
         import torch
 
+        self._check_image(rgb, source)
         image = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).to(self.device).float().div_(255.0)
         if hasattr(self.model, "eval"):
             self.model.eval()
@@ -191,9 +208,12 @@ class Predictor:
         boxes = out["boxes"].detach().float().cpu().numpy().reshape(-1, 4)[keep] if "boxes" in out else None
         return masks, scores[keep].astype(np.float32), boxes
 
-    def predict_frame(self, frame: RGBDFrame) -> Tuple[Dict[str, Any], List[Apple], np.ndarray]:
-        """One frame -> (JSON-ready result in schema :data:`SCHEMA`, apples, ``bool[N, H, W]`` masks)."""
-        masks, scores, boxes, timings = self._segment(frame.rgb)
+    def predict_frame(self, frame: RGBDFrame, source: Any = None) -> Tuple[Dict[str, Any], List[Apple], np.ndarray]:
+        """One frame -> (JSON-ready result in schema :data:`SCHEMA`, apples, ``bool[N, H, W]`` masks).
+
+        ``source`` (default: the frame id) names the frame in errors, e.g. an image the model cannot
+        take (see :meth:`segment`)."""
+        masks, scores, boxes, timings = self._segment(frame.rgb, frame.frame_id if source is None else source)
         start = time.perf_counter()
         apples = localize(masks, frame, scores, self.localize_config, boxes=boxes)
         timings["localize"] = (time.perf_counter() - start) * 1e3
@@ -581,7 +601,8 @@ def stream_predict(
 
 def _predict_one(frame: RGBDFrame, predictor, external, config, source):
     if predictor is not None:
-        return predictor.predict_frame(frame)
+        spec = os.fspath(getattr(source, "spec", "") or "")
+        return predictor.predict_frame(frame, source=f"{spec} (frame {frame.frame_id})" if spec else None)
     item = InputFrame(frame, os.fspath(getattr(source, "spec", "")), file_name=frame.frame_id)
     masks, scores, description = external.masks_for(item)
     tick = time.perf_counter()

@@ -56,7 +56,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     except PomonaError as exc:
         if args.debug:
             raise
-        print(f"pomona {args.verb}: error: {exc}", file=sys.stderr)
+        message = " ".join(line.strip() for line in str(exc).splitlines() if line.strip())  # always one line
+        print(f"pomona {args.verb}: error: {message}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"pomona {args.verb}: interrupted", file=sys.stderr)

@@ -134,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
     for item in frames:
         frame = item.frame
         if predictor is not None:
-            result, apples, masks = predictor.predict_frame(frame)
+            result, apples, masks = predictor.predict_frame(frame, source=item.source)
         else:
             masks, scores, description = external.masks_for(item)
             start = time.perf_counter()

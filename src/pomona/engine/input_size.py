@@ -23,12 +23,58 @@ import torch.nn as nn
 
 from pomona.errors import ConfigError, ModelError
 
-__all__ = ["MIN_INPUT_SIZE", "parse_input_size", "find_transform", "input_size_of", "set_input_size",
+__all__ = ["MIN_INPUT_SIZE", "MIN_RESIZED_SIDE", "resized_size", "check_image_fits", "check_images_fit",
+           "parse_input_size", "find_transform", "input_size_of", "set_input_size",
            "describe_input_size", "input_size_overrides"]
 
 #: The coarsest backbone stride; a smaller input has no pixel left on the coarsest level.
 MIN_INPUT_SIZE = 32
 _KEYS = ("min_size", "max_size")
+#: Each image side must keep at least this many pixels after the model's resize. The finest feature
+#: map of every model here (SOLOv2's mask features, the R-CNN's P2 level) has 1/4 of the input's
+#: resolution, so a thinner image has not one feature row (or column) of its own; torchvision's
+#: resize fails outright where a side would round to 0 px (a 10000x10 image at input size 320).
+MIN_RESIZED_SIDE = 4
+
+
+def resized_size(height: int, width: int, min_size: int, max_size: int) -> Tuple[int, int]:
+    """``(height, width)`` after torchvision's ``GeneralizedRCNNTransform`` resize: the shorter side
+    to ``min_size`` unless the longer side would exceed ``max_size``, each side rounded down."""
+    import math
+
+    scale = min(float(min_size) / min(height, width), float(max_size) / max(height, width))
+    return int(math.floor(height * scale)), int(math.floor(width * scale))
+
+
+def check_image_fits(height: int, width: int, min_size: int, max_size: int, source: Any = None) -> None:
+    """Raise a :class:`ModelError` (naming ``source``) for an image the model cannot take at the input
+    size ``(min_size, max_size)``: no pixels, or a side under :data:`MIN_RESIZED_SIDE` px after the
+    resize, i.e. an aspect ratio beyond ``max_size / MIN_RESIZED_SIDE`` (80:1 at input size 320)."""
+    height, width = int(height), int(width)
+    if height < 1 or width < 1:
+        raise ModelError(f"the image is {width}x{height} px: it has no pixels", source)
+    new_h, new_w = resized_size(height, width, min_size, max_size)
+    if min(new_h, new_w) < MIN_RESIZED_SIDE:
+        ratio = max(height, width) / min(height, width)
+        raise ModelError(
+            f"the image is {width}x{height} px (aspect ratio {ratio:.0f}:1); at the model's input size (shorter "
+            f"side {min_size}, longer side at most {max_size}) it would shrink to {new_w}x{new_h} px, and the model "
+            f"needs at least {MIN_RESIZED_SIDE} px a side (aspect ratio at most "
+            f"{max_size / MIN_RESIZED_SIDE:.0f}:1 at this size): crop or split the image, or use a larger "
+            "--input-size", source)
+
+
+def check_images_fit(images: Sequence[Any], transform: Any, training: bool = False, source: Any = None) -> None:
+    """:func:`check_image_fits` for each image tensor ``[..., H, W]`` at the sizes ``transform`` (a
+    ``GeneralizedRCNNTransform``) resizes to: in eval mode its last ``min_size`` choice, in
+    training its smallest one (any choice may be drawn)."""
+    if transform is None or not hasattr(transform, "min_size") or getattr(transform, "fixed_size", None):
+        return
+    choices = transform.min_size if isinstance(transform.min_size, (list, tuple)) else (transform.min_size,)
+    min_size = min(choices) if training else choices[-1]
+    for img in images:
+        height, width = (int(v) for v in img.shape[-2:])
+        check_image_fits(height, width, min_size, transform.max_size, source)
 
 
 def _positive(value: Any, text: Any, source: str) -> int:

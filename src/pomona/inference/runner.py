@@ -30,6 +30,7 @@ import torch
 import torch.nn as nn
 from torch import Tensor
 
+from pomona.engine.input_size import check_images_fit, find_transform
 from pomona.errors import ModelError
 from pomona.inference.config import InferenceConfig
 from pomona.inference.fusion import fuse_conv_activation, fuse_conv_bn
@@ -109,6 +110,7 @@ class SOLOv2Inference(nn.Module):
         for img in images:
             if not isinstance(img, Tensor) or img.dim() != 3 or img.shape[0] != 3:
                 raise ModelError(f"SOLOv2 expects image tensors [3, H, W], got {getattr(img, 'shape', type(img))}")
+        check_images_fit(images, self.transform)
         original_sizes = [tuple(int(v) for v in img.shape[-2:]) for img in images]
         with torch.inference_mode():
             image_list, _ = self.transform([img.to(self.device, torch.float32) for img in images])
@@ -261,6 +263,7 @@ class GenericInference(nn.Module):
         return out
 
     def forward(self, images: Sequence[Tensor]) -> List[Dict[str, Tensor]]:
+        check_images_fit(images, find_transform(self.model))
         t0 = time.perf_counter()
         with torch.inference_mode(), torch.autocast(self.device.type, dtype=torch.bfloat16,
                                                     enabled=self.precision == "bf16"):

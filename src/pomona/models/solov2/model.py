@@ -179,6 +179,9 @@ class SOLOv2(nn.Module):
         for img in images:
             if not isinstance(img, Tensor) or img.dim() != 3 or img.shape[0] != 3:
                 raise ModelError(f"SOLOv2 expects image tensors [3, H, W], got {getattr(img, 'shape', type(img))}")
+        from pomona.engine.input_size import check_images_fit
+
+        check_images_fit(images, self.transform, training=self.training)
         if self.training:
             if targets is None or len(targets) != len(images):
                 raise ModelError("training SOLOv2 needs one target dict per image")
