@@ -332,6 +332,20 @@ def test_principal_point_far_off_the_image_is_refused():
     assert Intrinsics(**base, cx=700.0, cy=-100.0).cx == 700.0  # off-centre crops stay allowed
 
 
+def test_a_narrow_crop_at_the_image_edge_keeps_valid_intrinsics():
+    """A 20 px wide crop at the right edge of a 640 px frame moves cx to -280: legitimate, it must load
+    (a bound relative to the image side alone refused it and crashed training with small crop scales)."""
+    from pomona.data.sample import Instances, Sample
+    from pomona.data.transforms import crop
+
+    intr = Intrinsics(640, 480, 600.0, 600.0, 319.5, 239.5)
+    empty = Instances(boxes=np.zeros((0, 4), np.float32), labels=np.zeros(0, np.int64))
+    sample = Sample(image=np.zeros((480, 640, 3), np.uint8), instances=empty, intrinsics=intr)
+    out = crop(sample, 620, 0, 20, 480)
+    assert out.intrinsics.width == 20 and out.intrinsics.cx == pytest.approx(319.5 - 620)
+    assert out.intrinsics.deproject(0.0, 239.5, 1.0)[0] == pytest.approx((620 - 319.5) / 600.0)
+
+
 # ---------------------------------------------------------------- absurd values and hostile files (issue 15 part 4)
 BASE = dict(width=640, height=480, fx=600.0, fy=600.0, cx=320.0, cy=240.0)
 

@@ -33,6 +33,7 @@ MAX_INTRINSICS_FILE_BYTES = 1 << 20
 #: nest at most 4 levels).
 MAX_INTRINSICS_NESTING = 16
 #: Focal lengths below this fraction of the image side (a field of view over 177 degrees) are refused.
+_MAX_PRINCIPAL_OFFSET_FOCALS = 4.0
 _MIN_FOCAL_PER_SIDE = 0.01
 #: How many ``intrinsics`` wrappers :meth:`Intrinsics.from_mapping` unwraps.
 _MAX_UNWRAP = 4
@@ -97,10 +98,15 @@ class Intrinsics:
         for name, value in values.items():
             object.__setattr__(self, name, value)
         object.__setattr__(self, "coeffs", coeffs)
-        for name, value, size in (("cx", self.cx, self.width), ("cy", self.cy, self.height)):
-            if not -size <= value <= 2 * size:  # a crop may move it off the image, never this far
+        for name, value, size, f in (("cx", self.cx, self.width, self.fx), ("cy", self.cy, self.height, self.fy)):
+            # A crop moves the principal point off the image (a 20 px crop at the right edge of a 640 px frame
+            # has cx ~ -280), never more than a few focal lengths (4 f: the optical axis 76 degrees off the
+            # nearest edge) nor more than the image's own size where that is larger.
+            margin = max(size, _MAX_PRINCIPAL_OFFSET_FOCALS * f)
+            if not -margin <= value <= size + margin:
                 raise CameraError(f"principal point {name}={value:g} is implausible for an image {size} px "
-                                  f"across (expected within [{-size}, {2 * size}]): wrong units or swapped fields?")
+                                  f"across with focal length {f:g} px (expected within [{-margin:g}, "
+                                  f"{size + margin:g}]): wrong units or swapped fields?")
         if self.model != "none":
             self._check_distortion_invertible()
 
