@@ -51,7 +51,8 @@ def _json_paths(obj, prefix=()):
 
 
 _JSON_JUNK = st.one_of(st.none(), st.booleans(), st.integers(-10**6, 10**6), st.floats(allow_nan=True),
-                       st.text(max_size=8), st.just([]), st.just({}), st.just([[1, 2]]), st.just({"size": [1]}))
+                       st.text(max_size=8), st.builds(list), st.builds(dict), st.builds(lambda: [[1, 2]]),
+                       st.builds(lambda: {"size": [1]}))  # fresh containers: a shared {} could be put inside itself
 
 
 @st.composite

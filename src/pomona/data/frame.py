@@ -42,6 +42,8 @@ class RGBDFrame:
         if not isinstance(rgb, np.ndarray) or rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             desc = f"{rgb.dtype}{list(rgb.shape)}" if isinstance(rgb, np.ndarray) else type(rgb).__name__
             raise ImageReadError(f"colour must be uint8[H, W, 3] in RGB order, got {desc}", src)
+        if rgb.shape[0] == 0 or rgb.shape[1] == 0:
+            raise ImageReadError(f"colour image is empty ({rgb.shape[1]}x{rgb.shape[0]} pixels)", src)
         if self.depth is not None:
             depth = self.depth
             if not isinstance(depth, np.ndarray) or depth.ndim != 2:

@@ -23,6 +23,8 @@ import numpy as np  # noqa: E402
 
 from pomona.camera import Intrinsics  # noqa: E402
 from pomona.data.frame import RGBDFrame  # noqa: E402
+from pomona.data._image_header import FORMAT_NAMES, HeaderError, header_size  # noqa: E402
+from pomona.data.limits import Limits, check_pixels, get_limits, read_file, resolve_limits  # noqa: E402
 from pomona.errors import CameraError, DepthError, EmptyDatasetError, ImageReadError, SizeMismatchError  # noqa: E402
 
 __all__ = [
@@ -56,16 +58,9 @@ MAX_PLAUSIBLE_DEPTH = 100.0
 
 
 # ---------------------------------------------------------------------------------------- files
-def _read_bytes(path: PathLike, error: type) -> bytes:
-    path = Path(path)
-    try:
-        return path.read_bytes()
-    except FileNotFoundError:
-        raise error("file not found", path) from None
-    except IsADirectoryError:
-        raise error("expected a file, got a folder", path) from None
-    except OSError as exc:
-        raise error(f"cannot read file ({exc.strerror or exc})", path) from None
+def _read_bytes(path: PathLike, error: type, kind: str = "image", limits: Optional[Limits] = None) -> bytes:
+    """A regular file's bytes within the size limit of ``kind`` (see :mod:`pomona.data.limits`)."""
+    return read_file(path, error, kind=kind, what="file", limits=limits)
 
 
 def _check_complete(data: bytes, path: PathLike, error: type) -> None:
@@ -85,30 +80,67 @@ def _check_complete(data: bytes, path: PathLike, error: type) -> None:
             raise error("truncated JPEG (no end-of-image marker after the image data)", path)
 
 
-def _decode(data: bytes, path: PathLike, error: type) -> np.ndarray:
-    """``cv2.imdecode`` with ``IMREAD_UNCHANGED``: keeps 16-bit / float data and alpha, no EXIF rotation."""
-    _check_complete(data, path, error)
+def check_header(data: bytes, path: PathLike, error: type, limits: Optional[Limits] = None, what: str = "image") -> None:
+    """The size an encoded image declares in its header, checked against ``max_image_pixels``
+    before anything is decoded (OpenCV allocates the declared size first). A format the header
+    parser does not know is refused: it could declare any size."""
     try:
-        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        size = header_size(data)
+    except HeaderError as exc:
+        raise error(f"cannot decode {what} ({exc})", path) from None
+    if size is None:
+        raise error(f"cannot decode {what} (unknown format, corrupt or truncated file; expected {FORMAT_NAMES})", path)
+    lim = limits or get_limits()
+    if size.pixels > lim.max_image_pixels:
+        raise error(
+            f"{what} header declares {size.width}x{size.height}"
+            + (f" ({size.pixels:,} pixels in all parts)" if size.pixels != size.width * size.height else "")
+            + f", over the {lim.describe('max_image_pixels')}",
+            path,
+        )
+    if size.width == 0 or size.height == 0:
+        raise error(f"{what} is empty ({size.width}x{size.height} pixels)", path)
+
+
+def decode_image(data: bytes, path: PathLike, error: type, flags: int = cv2.IMREAD_UNCHANGED,
+                 limits: Optional[Limits] = None, what: str = "image") -> np.ndarray:
+    """``cv2.imdecode`` (default ``IMREAD_UNCHANGED``: keeps 16-bit / float data and alpha, no EXIF
+    rotation) after the completeness and header-size checks; every failure is ``error`` naming ``path``."""
+    _check_complete(data, path, error)
+    check_header(data, path, error, limits, what)
+    try:
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
     except cv2.error as exc:
-        raise error(f"cannot decode image ({str(exc).strip().splitlines()[-1]})", path) from None
-    if image is None or image.size == 0:
-        raise error("cannot decode image (unknown format, corrupt or truncated file)", path)
+        raise error(f"cannot decode {what} ({str(exc).strip().splitlines()[-1]})", path) from None
+    if image is None:
+        raise error(f"cannot decode {what} (unknown format, corrupt or truncated file)", path)
+    if image.size == 0:
+        raise error(f"{what} is empty ({'x'.join(map(str, image.shape))} pixels)", path)
+    check_pixels(image.shape[1], image.shape[0], path, error, what=what, limits=limits)
     return image
 
 
+_decode = decode_image
+
+
 # ---------------------------------------------------------------------------------------- colour
-def read_color(path: PathLike) -> np.ndarray:
+def read_color(path: PathLike, *, limits: Union[None, Limits, Dict[str, Any]] = None) -> np.ndarray:
     """Read a colour image as ``uint8[H, W, 3]`` in RGB order.
 
     Grey images are repeated over three channels, an alpha channel is dropped, 16-bit colour is
     brought to 8 bits (``/ 257``, so 65535 -> 255) and float colour is taken as 0..1. Pixels are as
     stored (EXIF orientation is not applied, so annotations and depth stay registered).
 
+    Args:
+        limits: :class:`~pomona.data.limits.Limits` (or a dict of changes) instead of the ones in
+            force: ``max_image_bytes`` for the file, ``max_image_pixels`` for the header and the image.
+
     Raises:
-        ImageReadError: missing, unreadable, truncated or not an image.
+        ImageReadError: missing, unreadable, truncated, empty or not an image; not a regular file;
+            over the file-size or pixel limit.
     """
-    image = _decode(_read_bytes(path, ImageReadError), path, ImageReadError)
+    lim = resolve_limits(limits)
+    image = decode_image(_read_bytes(path, ImageReadError, "image", lim), path, ImageReadError, limits=lim)
     if image.ndim == 2:
         image = image[:, :, None]
     channels = image.shape[2]
@@ -144,6 +176,12 @@ def _metres_per_unit(
             raise DepthError(f"depth scale must be a number, got {scale!r}", path) from None
         if not np.isfinite(scale) or scale <= 0:
             raise DepthError(f"depth scale must be a positive number of metres per unit, got {scale}", path)
+        if not _MIN_SCALE <= scale <= _MAX_SCALE:  # depth is float32: a scale outside its range is 0 or inf
+            raise DepthError(
+                f"depth scale {scale:g} m/unit is outside the range float32 depth can hold "
+                f"({_MIN_SCALE:.3g} .. {_MAX_SCALE:.3g}); expected e.g. 0.001 for millimetres",
+                path,
+            )
         return scale, f"scale {scale:g} m/unit"
     if unit is None:
         unit = "m" if floating else "mm"
@@ -153,15 +191,24 @@ def _metres_per_unit(
     return DEPTH_UNITS[key], f"unit {key!r}"
 
 
-def _load_depth_array(path: Path) -> np.ndarray:
+_MIN_SCALE = float(np.finfo(np.float32).tiny)
+_MAX_SCALE = float(np.finfo(np.float32).max)
+
+
+def _load_depth_array(path: Path, lim: Limits) -> np.ndarray:
     suffix = path.suffix.lower()
     if suffix == ".npy":
-        return _load_npy(path)
-    if suffix == ".mat":
-        return _load_mat(path)
-    if suffix == ".exr":
-        return _load_exr(path)
-    return _single_channel(_decode(_read_bytes(path, DepthError), path, DepthError), path)
+        array = _load_npy(path, lim)
+    elif suffix == ".mat":
+        array = _load_mat(path, lim)
+    elif suffix == ".exr":
+        array = _load_exr(path, lim)
+    else:
+        data = _read_bytes(path, DepthError, "depth", lim)
+        return _single_channel(decode_image(data, path, DepthError, limits=lim, what="depth image"), path)
+    if array.ndim >= 2:
+        check_pixels(array.shape[1], array.shape[0], path, DepthError, what="depth", limits=lim)
+    return array
 
 
 def _single_channel(image: np.ndarray, path: PathLike) -> np.ndarray:
@@ -178,10 +225,11 @@ def _single_channel(image: np.ndarray, path: PathLike) -> np.ndarray:
     return image
 
 
-def _load_npy(path: Path) -> np.ndarray:
-    data = _read_bytes(path, DepthError)
+def _load_npy(path: Path, lim: Limits) -> np.ndarray:
+    data = _read_bytes(path, DepthError, "depth", lim)
     import io as _io
 
+    _check_npy_header(data, path, lim)
     try:
         array = np.load(_io.BytesIO(data), allow_pickle=False)
     except Exception as exc:  # numpy raises ValueError/EOFError/OSError/... on malformed headers
@@ -193,18 +241,40 @@ def _load_npy(path: Path) -> np.ndarray:
     return array
 
 
-def _load_exr(path: Path) -> np.ndarray:
+def _check_npy_header(data: bytes, path: PathLike, lim: Limits) -> None:
+    """The shape a .npy header declares, checked before numpy allocates it (numpy allocates the
+    declared array before it finds the data missing)."""
+    import io as _io
+
+    fh = _io.BytesIO(data)
+    try:
+        version = np.lib.format.read_magic(fh)
+        if version == (1, 0):
+            shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
+        else:
+            shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
+    except Exception:  # malformed: np.load reports it below
+        return
+    if len(shape) not in (2, 3) or (len(shape) == 3 and shape[2] != 1):
+        raise DepthError(f"depth must be a 2-D array, got shape {tuple(shape)}", path)
+    check_pixels(shape[1], shape[0], path, DepthError, what="depth array", limits=lim)
+    if len(data) < int(np.prod(shape, dtype=np.float64) * dtype.itemsize):
+        raise DepthError(f"truncated .npy file (shape {tuple(shape)} needs more data than the file holds)", path)
+
+
+def _load_exr(path: Path, lim: Limits) -> np.ndarray:
     """OpenEXR through the ``OpenEXR`` package when installed (OpenCV's pip wheels >= 5 lack EXR),
     else through OpenCV (which needs OPENCV_IO_ENABLE_OPENEXR, set at the top of this module)."""
-    data = _read_bytes(path, DepthError)
+    data = _read_bytes(path, DepthError, "depth", lim)
     try:
         import OpenEXR
     except ImportError:
         if not cv2.haveImageReader(os.fspath(path)):
             raise DepthError("this OpenCV cannot read OpenEXR; pip install 'pomona[formats]' to read .exr depth", path) from None
-        return _single_channel(_decode(data, path, DepthError), path)
+        return _single_channel(decode_image(data, path, DepthError, limits=lim, what="depth image"), path)
     if not data.startswith(b"\x76\x2f\x31\x01"):
         raise DepthError("not an OpenEXR file (bad magic number)", path)
+    check_header(data, path, DepthError, lim, "depth image")  # every part's size, before OpenEXR allocates
     try:
         with OpenEXR.File(os.fspath(path)) as exr:
             channels = {name: np.asarray(channel.pixels) for name, channel in exr.channels().items()}
@@ -221,13 +291,13 @@ def _load_exr(path: Path) -> np.ndarray:
     return _single_channel(array, path)
 
 
-def _load_mat(path: Path) -> np.ndarray:
+def _load_mat(path: Path, lim: Limits) -> np.ndarray:
     """MATLAB .mat as written by the Azure Kinect tools: the variable ``transformed_depth``."""
     try:
         import scipy.io
     except ImportError:
         raise DepthError("reading .mat depth needs scipy (pip install 'pomona[formats]')", path) from None
-    _check_mat5_structure(_read_bytes(path, DepthError), path)
+    _check_mat5_structure(_read_bytes(path, DepthError, "depth", lim), path, lim)
     try:
         variables = scipy.io.loadmat(str(path))
     except NotImplementedError:
@@ -252,18 +322,20 @@ _MI_TYPES = {1, 2, 3, 4, 5, 6, 7, 9, 12, 13, 14, 15, 16, 17, 18}  # MAT v5 data 
 _MI_INT8, _MI_INT32, _MI_UINT32 = 1, 5, 6
 
 
-def _check_mat5_structure(data: bytes, path: PathLike) -> None:
+def _check_mat5_structure(data: bytes, path: PathLike, lim: Optional[Limits] = None) -> None:
     """Check the MAT v5 element tree before scipy parses the file.
 
     scipy's compiled MAT reader trusts element types and sizes and crashes the interpreter
     (segfault) on, e.g., an element of unknown data type (seen with scipy 1.17); a corrupt
     file must be an error instead. Files that are not MAT v5 (v4, v7.3) are left to scipy, which
-    reads those in Python or refuses them.
+    reads those in Python or refuses them. Compressed elements may expand to ``max_depth_bytes``
+    in all (a zlib bomb must not fill the memory).
     """
     if len(data) < 128 or data[126:128] not in (b"IM", b"MI"):
         return
     endian = "<" if data[126:128] == b"IM" else ">"
-    _check_mat5_elements(memoryview(data)[128:], endian, path, level=0)
+    lim = lim or get_limits()
+    _check_mat5_elements(memoryview(data)[128:], endian, path, level=0, budget=[lim.max_depth_bytes], lim=lim)
 
 
 def _mat5_elements(buffer: memoryview, endian: str, path: PathLike):
@@ -291,18 +363,25 @@ def _mat5_elements(buffer: memoryview, endian: str, path: PathLike):
         pos += step
 
 
-def _check_mat5_elements(buffer: memoryview, endian: str, path: PathLike, level: int) -> None:
+def _check_mat5_elements(buffer: memoryview, endian: str, path: PathLike, level: int, budget: List[int],
+                         lim: Limits) -> None:
     import zlib
 
     for mtype, body in _mat5_elements(buffer, endian, path):
         if mtype == _MI_COMPRESSED:
             if level > 0:
                 raise DepthError("corrupt MATLAB .mat file (nested compressed element)", path)
+            inflater = zlib.decompressobj()
             try:
-                inner = zlib.decompress(body)
+                inner = inflater.decompress(body, budget[0] + 1)
             except zlib.error:
                 raise DepthError("corrupt MATLAB .mat file (compressed data does not decompress)", path) from None
-            _check_mat5_elements(memoryview(inner), endian, path, level + 1)
+            if len(inner) > budget[0]:
+                raise DepthError(f"compressed .mat data expands past the {lim.describe('max_depth_bytes')}", path)
+            if not inflater.eof:
+                raise DepthError("corrupt MATLAB .mat file (compressed data does not decompress)", path)
+            budget[0] -= len(inner)
+            _check_mat5_elements(memoryview(inner), endian, path, level + 1, budget, lim)
         elif mtype == _MI_MATRIX:
             _check_mat5_matrix(body, endian, path, level)
 
@@ -336,7 +415,8 @@ def _check_mat5_matrix(body: memoryview, endian: str, path: PathLike, level: int
                 _check_mat5_matrix(part, endian, path, level + 1)
 
 
-def read_depth(path: PathLike, *, scale: Optional[float] = None, unit: Optional[str] = None) -> np.ndarray:
+def read_depth(path: PathLike, *, scale: Optional[float] = None, unit: Optional[str] = None,
+               limits: Union[None, Limits, Dict[str, Any]] = None) -> np.ndarray:
     """Read a depth map as ``float32[H, W]`` metres, ``0`` = no depth.
 
     Formats: 16-bit (or 32-bit integer) PNG/TIFF/PGM, float TIFF / OpenEXR, ``.npy`` (2-D integer or
@@ -350,15 +430,20 @@ def read_depth(path: PathLike, *, scale: Optional[float] = None, unit: Optional[
         unit: the unit of the stored values: ``"mm"``, ``"m"``, ``"cm"``, ``"um"``, ``"100um"``.
             ``None`` means the storage's convention: millimetres for integer data (16-bit PNG, Kinect
             .mat), metres for floating-point data (float TIFF / EXR / .npy).
+        limits: :class:`~pomona.data.limits.Limits` (or a dict of changes) instead of the ones in
+            force: ``max_depth_bytes`` for the file, ``max_image_pixels`` for the header and the array.
 
-    NaN, infinite and negative values become 0.
+    NaN, infinite and negative stored values become 0; the result never holds NaN or inf.
 
     Raises:
-        DepthError: missing / unreadable / truncated file, 8-bit or multi-channel image (not depth),
-            or values implausible for the declared unit (farthest valid depth under 5 cm or over 100 m).
+        DepthError: missing / unreadable / truncated file, not a regular file, over the file-size or
+            pixel limit, 8-bit or multi-channel image (not depth), a scale that is not a positive
+            float32 number or makes values overflow, or values implausible for the declared unit
+            (farthest valid depth under 5 cm or over 100 m).
     """
     path = Path(path)
-    raw = _load_depth_array(path)
+    lim = resolve_limits(limits)
+    raw = _load_depth_array(path, lim)
     if raw.ndim != 2 or raw.size == 0:
         raise DepthError(f"depth must be a 2-D array, got shape {raw.shape}", path)
     if raw.dtype == np.bool_ or raw.dtype == np.uint8 or raw.dtype == np.int8:
@@ -368,11 +453,14 @@ def read_depth(path: PathLike, *, scale: Optional[float] = None, unit: Optional[
     if raw.dtype.kind not in "uif":
         raise DepthError(f"unsupported depth dtype {raw.dtype}", path)
     metres_per_unit, declared = _metres_per_unit(scale, unit, raw.dtype.kind == "f", path)
-    with np.errstate(over="ignore", invalid="ignore"):  # overflowing values become inf, then 0 below
+    with np.errstate(over="ignore", invalid="ignore"):  # overflowing values become inf, refused below
         depth = _to_metres(raw, metres_per_unit)
+    bad = ~np.isfinite(depth)
+    if bad.any() and (raw.dtype.kind != "f" or (bad & np.isfinite(raw)).any()):
+        raise DepthError(f"stored depth values overflow float32 metres with {declared}", path)
     if raw.dtype.kind in "if":
         # NaN / inf / negative mean "no reading" in every tool we know; 0 is ours.
-        depth[~np.isfinite(depth) | (depth < 0)] = 0.0
+        depth[bad | (depth < 0)] = 0.0
     _check_depth_range(depth, declared, path)
     return depth
 
@@ -425,6 +513,7 @@ def load_frame(
     resize_depth: bool = False,
     frame_id: Optional[str] = None,
     timestamp: Optional[float] = None,
+    limits: Union[None, Limits, Dict[str, Any]] = None,
 ) -> RGBDFrame:
     """Read one registered colour + depth pair into an :class:`RGBDFrame`.
 
@@ -437,16 +526,18 @@ def load_frame(
         resize_depth: when colour and depth differ in size, resize depth to the colour size with
             nearest-neighbour (never interpolating between depths) instead of raising.
         frame_id: defaults to the colour file's stem.
+        limits: :class:`~pomona.data.limits.Limits` (or a dict of changes) for both files.
 
     Raises:
         SizeMismatchError: colour and depth (without ``resize_depth``) or colour and intrinsics
             differ in size.
     """
-    rgb = read_color(color_path)
+    lim = resolve_limits(limits)
+    rgb = read_color(color_path, limits=lim)
     height, width = rgb.shape[:2]
     depth = None
     if depth_path is not None:
-        depth = read_depth(depth_path, scale=depth_scale, unit=depth_unit)
+        depth = read_depth(depth_path, scale=depth_scale, unit=depth_unit, limits=lim)
         if depth.shape != (height, width):
             if not resize_depth:
                 raise SizeMismatchError(
@@ -523,6 +614,7 @@ class FrameFolder(Sequence[RGBDFrame]):
         depth_scale: Optional[float],
         depth_unit: Optional[str],
         resize_depth: bool,
+        limits: Optional[Limits] = None,
     ):
         self.folder = folder
         self.pairs = pairs
@@ -531,6 +623,7 @@ class FrameFolder(Sequence[RGBDFrame]):
         self.depth_scale = depth_scale
         self.depth_unit = depth_unit
         self.resize_depth = resize_depth
+        self.limits = limits
 
     def __len__(self) -> int:
         return len(self.pairs)
@@ -547,6 +640,7 @@ class FrameFolder(Sequence[RGBDFrame]):
             depth_unit=self.depth_unit,
             resize_depth=self.resize_depth,
             frame_id=frame_id,
+            limits=getattr(self, "limits", None),
         )
 
     def __iter__(self) -> Iterator[RGBDFrame]:
@@ -562,7 +656,7 @@ def _depth_unit_from_json(path: Path) -> Tuple[Optional[float], Optional[str]]:
     """``depth_scale`` (m/unit) or ``depth_unit`` declared beside the intrinsics, if any."""
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         return None, None  # Intrinsics.load has already reported real problems
     if not isinstance(data, dict):
         return None, None
@@ -587,6 +681,7 @@ def read_frame_folder(
     depth_unit: Optional[str] = None,
     resize_depth: bool = False,
     require_depth: bool = True,
+    limits: Union[None, Limits, Dict[str, Any]] = None,
 ) -> FrameFolder:
     """Pair the colour and depth files of a folder into a lazy sequence of :class:`RGBDFrame`.
 
@@ -607,6 +702,8 @@ def read_frame_folder(
         intrinsics: overrides ``intrinsics.json``.
         require_depth: skip colour files without a depth partner (listed in ``.unpaired``); with
             ``False`` they become colour-only frames.
+        limits: :class:`~pomona.data.limits.Limits` (or a dict of changes) for every frame; by
+            default the limits in force when the folder is opened.
 
     Raises:
         ImageReadError: the folder does not exist.
@@ -637,7 +734,7 @@ def read_frame_folder(
             camera = Intrinsics.load(json_path)
         if depth_scale is None and depth_unit is None:
             depth_scale, depth_unit = _depth_unit_from_json(json_path)
-    return FrameFolder(folder, pairs, unpaired, camera, depth_scale, depth_unit, resize_depth)
+    return FrameFolder(folder, pairs, unpaired, camera, depth_scale, depth_unit, resize_depth, resolve_limits(limits))
 
 
 def _find_layout(folder: Path) -> Tuple[Dict[str, Path], Dict[str, Path]]:

@@ -20,14 +20,17 @@ Conventions shared by all readers:
 - ``has_masks`` is true only when every instance has a mask (or ``box_to_mask`` fills the gaps). In a
   dataset where only some instances have masks, samples carry masks with the missing ones empty and
   ``attributes["mask_missing"] = True`` (``write_coco`` writes those as box-only again);
-- a missing image raises :class:`~pomona.errors.ImageReadError` naming it when its sample is loaded.
+- a missing image raises :class:`~pomona.errors.ImageReadError` naming it when its sample is loaded;
+- every reader enforces the resource limits of :mod:`pomona.data.limits` (pixels and instances per
+  image, mask memory, categories, file sizes, regular files only, paths inside the dataset root),
+  each overridable per call (``limits=``, ``allow_outside_root=``), per process or by environment variable.
 """
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Optional, Sequence, Union
+from typing import Any, Mapping, Optional, Sequence, Union
 
 from pomona.data.formats._common import CLIP_TOLERANCE_PX, read_label_image
 from pomona.data.formats.coco import decode_attribute_mask, read_coco, write_coco
@@ -36,6 +39,7 @@ from pomona.data.formats.label_png import read_label_png
 from pomona.data.formats.labelme import read_labelme
 from pomona.data.formats.voc import read_voc
 from pomona.data.formats.yolo import read_yolo
+from pomona.data.limits import Limits, resolve_limits
 from pomona.data.sample import AnnotatedDataset
 from pomona.errors import DataError
 
@@ -67,6 +71,8 @@ def load_dataset(
     box_to_mask: Optional[str] = None,
     categories: Optional[Sequence[str]] = None,
     split: Optional[str] = None,
+    limits: Union[None, Limits, Mapping[str, Any]] = None,
+    allow_outside_root: Optional[bool] = None,
 ) -> AnnotatedDataset:
     """Load an annotated dataset in any supported format.
 
@@ -81,14 +87,21 @@ def load_dataset(
         categories: class names to use (labels index this list); names not in it raise
             :class:`~pomona.errors.AnnotationError` (unknown category).
         split: for YOLO data yaml: ``"train"`` (default), ``"val"`` or ``"test"``.
+        limits: resource limits for reading (a :class:`~pomona.data.limits.Limits` or a dict of changes,
+            e.g. ``{"max_instances": 50_000}``); default: those in force (:mod:`pomona.data.limits`:
+            defaults, ``POMONA_MAX_*`` environment variables, ``set_limits``). The dataset keeps them
+            for decoding its samples.
+        allow_outside_root: accept image / depth paths written in the annotations that lie outside the
+            dataset root (absolute or ``..`` paths); only for files you trust.
     Returns:
         :class:`~pomona.data.sample.AnnotatedDataset`.
     """
     path = Path(path)
-    fmt = _ALIASES.get(fmt.lower(), fmt.lower()) if fmt else detect_format(path)
+    lim = resolve_limits(limits, allow_outside_root=allow_outside_root)
+    fmt = _ALIASES.get(fmt.lower(), fmt.lower()) if fmt else detect_format(path, lim)
     if fmt not in FORMATS:
         raise DataError(f"unknown dataset format {fmt!r}; expected one of {list(FORMATS)}", path)
-    kwargs = dict(image_root=image_root, box_to_mask=box_to_mask, categories=categories)
+    kwargs = dict(image_root=image_root, box_to_mask=box_to_mask, categories=categories, limits=lim)
     if fmt == "yolo":
         kwargs["split"] = split
     return FORMATS[fmt](path, **kwargs)

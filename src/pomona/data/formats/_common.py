@@ -18,6 +18,7 @@ import base64
 import json
 import math
 import os
+import re
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
@@ -25,6 +26,15 @@ import cv2
 import numpy as np
 
 from pomona.camera import Intrinsics
+from pomona.data.limits import (
+    Limits,
+    check_classes,
+    check_instances,
+    check_pixels,
+    check_regular_file,
+    get_limits,
+    read_file,
+)
 from pomona.data.sample import AnnotatedDataset, Instances, Sample
 from pomona.errors import (
     AnnotationError,
@@ -53,35 +63,32 @@ BOX_TO_MASK_METHODS = ("ellipse",)
 
 
 # ----------------------------------------------------------------------------- parsing
-def read_json(path: Path, what: str = "annotation file") -> Any:
+def read_annotation_bytes(path: Path, what: str = "annotation file", limits: Optional[Limits] = None) -> bytes:
+    """A regular file within ``max_annotation_bytes``, else :class:`AnnotationError` naming it."""
+    return read_file(path, AnnotationError, kind="annotation", what=what, limits=limits)
+
+
+def read_json(path: Path, what: str = "annotation file", limits: Optional[Limits] = None) -> Any:
     """JSON file -> object; every failure is an :class:`AnnotationError` naming the file (and line/column)."""
     try:
-        text = Path(path).read_bytes().decode("utf-8-sig")
-    except FileNotFoundError:
-        raise AnnotationError(f"{what} not found", path) from None
-    except IsADirectoryError:
-        raise AnnotationError(f"{what} is a folder, expected a file", path) from None
+        text = read_annotation_bytes(path, what, limits).decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         raise AnnotationError(f"{what} is not UTF-8 text (byte {exc.start})", path) from None
-    except OSError as exc:
-        raise AnnotationError(f"cannot read {what} ({exc.strerror or exc})", path) from None
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:
         raise AnnotationError(f"malformed JSON at line {exc.lineno} column {exc.colno}: {exc.msg}", path) from None
     except RecursionError:
         raise AnnotationError("malformed JSON: nested too deeply", path) from None
+    except ValueError as exc:  # e.g. an integer of more digits than Python converts (4300)
+        raise AnnotationError(f"malformed JSON ({exc})", path) from None
 
 
-def read_text(path: Path, what: str = "annotation file") -> str:
+def read_text(path: Path, what: str = "annotation file", limits: Optional[Limits] = None) -> str:
     try:
-        return Path(path).read_bytes().decode("utf-8-sig")
-    except FileNotFoundError:
-        raise AnnotationError(f"{what} not found", path) from None
+        return read_annotation_bytes(path, what, limits).decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         raise AnnotationError(f"{what} is not UTF-8 text (byte {exc.start})", path) from None
-    except OSError as exc:
-        raise AnnotationError(f"cannot read {what} ({exc.strerror or exc})", path) from None
 
 
 def as_number(value: Any, what: str, source: Any) -> float:
@@ -97,11 +104,24 @@ def as_number(value: Any, what: str, source: Any) -> float:
     return number
 
 
+INT64_MAX = 2**63 - 1
+
+
 def as_int(value: Any, what: str, source: Any) -> int:
-    number = as_number(value, what, source)
-    if number != int(number):
-        raise AnnotationError(f"{what} must be an integer, got {value!r}", source)
-    return int(number)
+    """An integer that fits int64 (what numpy, pycocotools and most COCO tools hold), from an int,
+    an integral float or a decimal string (parsed exactly), else an :class:`AnnotationError`."""
+    if isinstance(value, int) and not isinstance(value, bool):
+        number = value
+    elif isinstance(value, str) and len(value) < 100 and re.fullmatch(r"\s*[+-]?[0-9]+\s*", value):
+        number = int(value)
+    else:
+        real = as_number(value, what, source)
+        if real != int(real):
+            raise AnnotationError(f"{what} must be an integer, got {_short(value)}", source)
+        number = int(real)
+    if not -INT64_MAX - 1 <= number <= INT64_MAX:
+        raise AnnotationError(f"{what} must be an integer within int64 (|value| < 2**63), got {_short(value)}", source)
+    return number
 
 
 def as_numbers(value: Any, what: str, source: Any, length: Optional[int] = None) -> List[float]:
@@ -171,19 +191,26 @@ def polygons_box(polygons: Sequence[Sequence[float]]) -> np.ndarray:
     return np.array([pts[:, 0].min(), pts[:, 1].min(), pts[:, 0].max(), pts[:, 1].max()], np.float32)
 
 
-def image_size(path: Path) -> tuple:
-    """``(width, height)`` from the image header only (no decoding), via Pillow."""
-    from PIL import Image, UnidentifiedImageError
+def image_size(path: Path, limits: Optional[Limits] = None) -> tuple:
+    """``(width, height)`` from the image header only (no decoding), within the limits
+    (a regular file of at most ``max_image_bytes``, at most ``max_image_pixels``)."""
+    from pomona.data._image_header import FORMAT_NAMES, HeaderError, header_size
 
+    lim = limits or get_limits()
+    check_regular_file(path, ImageReadError, kind="image", what="image file", limits=lim)
     try:
-        with Image.open(path) as im:
-            return int(im.width), int(im.height)
-    except FileNotFoundError:
-        raise ImageReadError("image file not found", path) from None
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
+        with open(path, "rb") as fh:
+            size = header_size(fh)
+    except HeaderError as exc:
         raise ImageReadError(f"not a readable image ({exc})", path) from None
-    except Exception as exc:  # Pillow raises assorted errors on corrupt headers
-        raise ImageReadError(f"not a readable image ({type(exc).__name__}: {exc})", path) from None
+    except OSError as exc:
+        raise ImageReadError(f"cannot read image file ({exc.strerror or exc})", path) from None
+    if size is None:
+        raise ImageReadError(f"not a readable image (unknown format; expected {FORMAT_NAMES})", path)
+    check_pixels(size.width, size.height, path, ImageReadError, what="image", limits=lim)
+    if size.width <= 0 or size.height <= 0:
+        raise ImageReadError(f"image is empty ({size.width}x{size.height} pixels)", path)
+    return size.width, size.height
 
 
 def find_image(candidates: Sequence[Path]) -> Optional[Path]:
@@ -194,38 +221,36 @@ def find_image(candidates: Sequence[Path]) -> Optional[Path]:
 
 
 # ----------------------------------------------------------------------------- pixels
-def decode_image_bytes(data: bytes, source: Any) -> np.ndarray:
-    """Encoded image bytes -> ``uint8[H, W, 3]`` RGB."""
-    buf = np.frombuffer(data, np.uint8)
-    try:
-        bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR) if len(buf) else None
-    except cv2.error as exc:
-        raise ImageReadError(f"cannot decode image ({exc.msg.strip() if hasattr(exc, 'msg') else exc})", source) from None
-    if bgr is None:
-        raise ImageReadError("cannot decode image (truncated, corrupt or not an image)", source)
+def decode_image_bytes(data: bytes, source: Any, limits: Optional[Limits] = None) -> np.ndarray:
+    """Encoded image bytes -> ``uint8[H, W, 3]`` RGB (header size checked before decoding)."""
+    from pomona.data.io import decode_image
+
+    bgr = decode_image(data, source, ImageReadError, cv2.IMREAD_COLOR, limits)
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
-def read_image_rgb(path: Path) -> np.ndarray:
+def read_image_rgb(path: Path, limits: Optional[Limits] = None) -> np.ndarray:
     """Image file -> ``uint8[H, W, 3]`` RGB; missing, truncated or unreadable -> :class:`ImageReadError` naming it."""
     from pomona.data.io import read_color
 
-    return read_color(path)
+    return read_color(path, limits=limits)
 
 
-def read_depth(path: Path, scale: Optional[float] = None, unit: Optional[str] = None) -> np.ndarray:
+def read_depth(path: Path, scale: Optional[float] = None, unit: Optional[str] = None,
+               limits: Optional[Limits] = None) -> np.ndarray:
     """Depth image -> ``float32[H, W]`` metres (0 = no depth), via :func:`pomona.data.io.read_depth`.
 
     ``unit`` ``None`` means the storage's convention (millimetres for integer images).
     """
     from pomona.data.io import read_depth as io_read_depth
 
-    return io_read_depth(path, scale=scale, unit=unit)
+    return io_read_depth(path, scale=scale, unit=unit, limits=limits)
 
 
 # ----------------------------------------------------------------------------- masks
 def decode_segmentation(
-    seg: Dict[str, Any], height: int, width: int, source: Any, cache: Optional[dict] = None
+    seg: Dict[str, Any], height: int, width: int, source: Any, cache: Optional[dict] = None,
+    limits: Optional[Limits] = None,
 ) -> np.ndarray:
     """One record segmentation entry -> ``bool[H, W]`` (``cache`` keeps label images read for one sample)."""
     if "polygons" in seg:
@@ -240,12 +265,12 @@ def decode_segmentation(
     if "union" in seg:
         mask = np.zeros((height, width), bool)
         for part in seg["union"]:
-            mask |= decode_segmentation(part, height, width, source, cache)
+            mask |= decode_segmentation(part, height, width, source, cache, limits)
         return mask
     if "label_png" in seg:
         cache = {} if cache is None else cache
         if seg["label_png"] not in cache:
-            cache[seg["label_png"]] = read_label_image(Path(seg["label_png"]))
+            cache[seg["label_png"]] = read_label_image(Path(seg["label_png"]), limits)
         labels = cache[seg["label_png"]]
         if labels.shape != (height, width):
             raise SizeMismatchError(
@@ -282,40 +307,56 @@ def decode_rle(rle: Dict[str, Any], height: int, width: int, source: Any) -> np.
     return rle_to_mask(rle, height, width)
 
 
-def read_label_image(path: Path) -> np.ndarray:
+def read_label_image(path: Path, limits: Optional[Limits] = None) -> np.ndarray:
     """Instance label PNG -> ``int64[H, W]`` ids (0 = background).
 
-    Single-channel 8/16-bit images give their values directly; colour-coded images (one colour per
+    Single-channel 8/16/32-bit images give their values directly; colour-coded images (one colour per
     instance, black background) get ids 1..K in the order of their colours' first appearance
-    (row-major), which is stable for a given file.
+    (row-major), which is stable for a given file. The file, its header and a colour-coded image's
+    number of colours are checked against the limits (:mod:`pomona.data.limits`) before the ids are made.
     """
-    try:
-        data = Path(path).read_bytes()
-    except FileNotFoundError:
-        raise ImageReadError("label image not found", path) from None
-    except OSError as exc:
-        raise ImageReadError(f"cannot read label image ({exc.strerror or exc})", path) from None
-    raw = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
-    if raw is None:
-        raise ImageReadError("cannot decode label image (truncated, corrupt or not an image)", path)
+    from pomona.data.io import decode_image
+
+    lim = limits or get_limits()
+    data = read_file(path, ImageReadError, kind="image", what="label image", limits=lim)
+    raw = decode_image(data, path, ImageReadError, cv2.IMREAD_UNCHANGED, lim, what="label image")
     if raw.dtype.kind not in "ui":
         raise ImageReadError(f"label image must hold integers, got {raw.dtype}", path)
     if raw.ndim == 2:
+        _check_label_count(raw, path, lim)
         return raw.astype(np.int64)
     channels = raw[..., :3]
     if (channels == channels[..., :1]).all():
+        _check_label_count(channels[..., 0], path, lim)
         return channels[..., 0].astype(np.int64)
-    flat = channels.reshape(-1, 3).astype(np.int64)
-    codes = (flat[:, 0] << 32) | (flat[:, 1] << 16) | flat[:, 2]
-    uniq, first, inverse = np.unique(codes, return_index=True, return_inverse=True)
+    flat = channels.reshape(-1, 3)
+    if raw.dtype.itemsize <= 2:  # one integer code per colour
+        bits = 8 * raw.dtype.itemsize
+        wide = np.uint32 if bits == 8 else np.uint64
+        codes = (flat[:, 0].astype(wide) << (2 * bits)) | (flat[:, 1].astype(wide) << bits) | flat[:, 2].astype(wide)
+        uniq, first, inverse = np.unique(codes, return_index=True, return_inverse=True)
+        nonzero = uniq != 0
+    else:
+        uniq, first, inverse = np.unique(flat, axis=0, return_index=True, return_inverse=True)
+        nonzero = uniq.any(axis=1)
+    check_instances(int(np.count_nonzero(nonzero)), 0, 0, path, AnnotationError, with_masks=False, limits=lim)
     order = np.argsort(first)
+    order = order[nonzero[order]]  # colours other than black, by first appearance
     ids = np.zeros(len(uniq), np.int64)
-    next_id = 1
-    for k in order:
-        if uniq[k] != 0:
-            ids[k] = next_id
-            next_id += 1
-    return ids[inverse].reshape(channels.shape[:2])
+    ids[order] = np.arange(1, len(order) + 1)
+    return ids[inverse.reshape(-1)].reshape(channels.shape[:2])
+
+
+def _check_label_count(ids: np.ndarray, path: Any, lim: Limits) -> None:
+    """Distinct non-zero ids of a single-channel label image within ``max_instances``."""
+    if ids.dtype.itemsize == 1 and lim.max_instances >= 255:
+        return  # 8 bits cannot hold more
+    if ids.dtype.itemsize <= 2 and ids.dtype.kind == "u":
+        count = int(np.count_nonzero(np.bincount(ids.reshape(-1), minlength=1)[1:]))
+    else:
+        values = np.unique(ids)
+        count = int(np.count_nonzero(values))
+    check_instances(count, 0, 0, path, AnnotationError, with_masks=False, limits=lim)
 
 
 # ----------------------------------------------------------------------------- loader
@@ -325,13 +366,20 @@ class RecordLoader:
     Args:
         source: the annotation file or folder (for messages).
         box_to_mask: ``"ellipse"`` to give box-only instances the ellipse inscribed in their box.
+        limits: the :class:`~pomona.data.limits.Limits` samples are decoded with; by default those in
+            force when the loader is made (kept, so that ``DataLoader`` workers use them too).
     """
 
-    def __init__(self, source: Any, box_to_mask: Optional[str] = None):
+    def __init__(self, source: Any, box_to_mask: Optional[str] = None, limits: Optional[Limits] = None):
         if box_to_mask is not None and box_to_mask not in BOX_TO_MASK_METHODS:
             raise DataError(f"unknown box-to-mask method {box_to_mask!r}; expected one of {BOX_TO_MASK_METHODS}")
         self.source = source
         self.box_to_mask = box_to_mask
+        self.limits = limits if limits is not None else get_limits()
+
+    @property
+    def _limits(self) -> Limits:
+        return getattr(self, "limits", None) or get_limits()  # loaders pickled before limits existed
 
     def __call__(self, record: Dict[str, Any]) -> Sample:
         image = self.load_image(record)
@@ -363,16 +411,16 @@ class RecordLoader:
 
     def load_image(self, record: Dict[str, Any]) -> np.ndarray:
         path = Path(record["image_path"])
-        if not path.is_file():
+        if not path.exists():
             if record.get("embedded_image"):
-                return self._embedded_image(Path(record["embedded_image"]))
+                return self._embedded_image(Path(record["embedded_image"]), self._limits)
             listed = record.get("annotation_file", self.source)
             raise ImageReadError(f"image file not found (listed in {os.fspath(listed)})", path)
-        return read_image_rgb(path)
+        return read_image_rgb(path, self._limits)  # refuses folders, devices, pipes and oversized files
 
     @staticmethod
-    def _embedded_image(json_path: Path) -> np.ndarray:
-        data = read_json(json_path)
+    def _embedded_image(json_path: Path, limits: Optional[Limits] = None) -> np.ndarray:
+        data = read_json(json_path, limits=limits)
         encoded = data.get("imageData") if isinstance(data, dict) else None
         if not isinstance(encoded, str):
             raise ImageReadError("image file not found and the json has no imageData", json_path)
@@ -380,7 +428,7 @@ class RecordLoader:
             raw = base64.b64decode(encoded, validate=False)
         except (ValueError, TypeError) as exc:
             raise ImageReadError(f"imageData is not base64 ({exc})", json_path) from None
-        return decode_image_bytes(raw, json_path)
+        return decode_image_bytes(raw, json_path, limits)
 
     def load_instances(self, record: Dict[str, Any]) -> Instances:
         """The record's instances with masks decoded (or derived), without reading the image."""
@@ -390,9 +438,13 @@ class RecordLoader:
         segs = record.get("segmentations") or [None] * len(boxes)
         have = [s is not None for s in segs]
         src = record.get("annotation_file", self.source)
+        lim = self._limits
+        check_pixels(width, height, src, AnnotationError, limits=lim)
+        with_masks = bool(len(boxes)) and (self.box_to_mask is not None or any(have))
+        check_instances(len(boxes), height, width, src, AnnotationError, with_masks=with_masks, limits=lim)
         cache: dict = {}
         if len(boxes) and all(have):
-            masks = np.stack([decode_segmentation(s, height, width, src, cache) for s in segs])
+            masks = np.stack([decode_segmentation(s, height, width, src, cache, lim) for s in segs])
         elif len(boxes) and (self.box_to_mask or any(have)):
             # Some (or all) instances lack a mask: derive it, or (no box_to_mask) leave it empty and
             # say so in ``mask_missing`` so that writers keep them box-only.
@@ -402,7 +454,7 @@ class RecordLoader:
                 masks[missing] = ellipse_masks_from_boxes(boxes[missing], height, width)
             for i, seg in enumerate(segs):
                 if seg is not None:
-                    masks[i] = decode_segmentation(seg, height, width, src, cache)
+                    masks[i] = decode_segmentation(seg, height, width, src, cache, lim)
             for i in missing:
                 attributes[i]["mask_derived" if self.box_to_mask else "mask_missing"] = True
         elif not len(boxes) and (record.get("has_masks") or record.get("partial_masks") or self.box_to_mask):
@@ -414,7 +466,8 @@ class RecordLoader:
     def load_depth(self, record: Dict[str, Any]):
         depth = intrinsics = None
         if record.get("depth_path"):
-            depth = read_depth(Path(record["depth_path"]), record.get("depth_scale"), record.get("depth_unit"))
+            depth = read_depth(Path(record["depth_path"]), record.get("depth_scale"), record.get("depth_unit"),
+                               self._limits)
             if depth.shape != (record["height"], record["width"]):
                 raise SizeMismatchError(
                     f"depth is {depth.shape[1]}x{depth.shape[0]} but the image is "
@@ -462,13 +515,24 @@ def build_dataset(
     warnings: Sequence[str] = (),
     category_ids: Optional[Sequence[int]] = None,
 ) -> AnnotatedDataset:
-    """Wrap records into an :class:`AnnotatedDataset` and set the mask flags consistently."""
+    """Wrap records into an :class:`AnnotatedDataset` and set the mask flags consistently.
+
+    Every record's size, instance count and mask memory are checked against the loader's limits
+    here, before any image or mask is decoded (:mod:`pomona.data.limits`)."""
     if not records:
         raise EmptyDatasetError("the dataset holds no images", source)
+    lim = loader._limits
+    check_classes(len(categories), source, AnnotationError, limits=lim)
     segs = [s for r in records for s in (r.get("segmentations") or [])]
     derived = loader.box_to_mask if loader.box_to_mask and any(s is None for s in segs) else None
     has_masks = dataset_has_masks(records) or bool(derived)
     partial = not has_masks and any(s is not None for s in segs)
+    for record in records:
+        where = record.get("annotation_file", source)
+        check_pixels(record["width"], record["height"], where, AnnotationError, limits=lim)
+        n = len(record.get("boxes", ()))
+        record_masks = n > 0 and (bool(loader.box_to_mask) or any(s is not None for s in record.get("segmentations") or []))
+        check_instances(n, record["height"], record["width"], where, AnnotationError, with_masks=record_masks, limits=lim)
     for record in records:
         record["has_masks"] = has_masks
         record["partial_masks"] = partial

@@ -17,6 +17,11 @@ Schema read and written (a superset of COCO's)::
       "categories": [{"id": int, "name": str, "supercategory": str}]
     }
 
+``file_name`` and ``depth_file`` must lie inside the dataset root: the image root or the folder above the
+json's folder (``annotations/x.json`` may name ``../images/a.png``); absolute paths and ``..`` paths leading
+elsewhere need ``allow_outside_root=True`` (see :mod:`pomona.data.limits`, which also bounds pixels,
+instances, mask memory and file sizes).
+
 ``info.pomona.masks_derived`` names how masks were derived from boxes (``"ellipse"``); a file without it
 whose annotations carry ``mask_derived: true`` reads as ``masks_derived = "from_boxes"``.
 
@@ -29,6 +34,7 @@ Reading maps category ids to 0-based label indices in the order of increasing id
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any, Dict, Iterable, List, Optional, Sequence, Union
@@ -55,6 +61,7 @@ from pomona.data.formats._common import (
     read_json,
     safe_relpath,
 )
+from pomona.data.limits import Limits, check_classes, check_pixels, inside_root, resolve_limits
 from pomona.data.sample import AnnotatedDataset, Sample
 from pomona.errors import AnnotationError, DataError, EmptyDatasetError
 from pomona.ops.masks import mask_to_rle
@@ -78,6 +85,8 @@ def read_coco(
     image_root: Optional[Union[str, os.PathLike]] = None,
     box_to_mask: Optional[str] = None,
     categories: Optional[Sequence[str]] = None,
+    limits: Union[None, Limits, Dict[str, Any]] = None,
+    allow_outside_root: Optional[bool] = None,
 ) -> AnnotatedDataset:
     """Read a COCO instances json into an :class:`AnnotatedDataset` (images decoded lazily).
 
@@ -88,28 +97,34 @@ def read_coco(
         box_to_mask: ``"ellipse"`` to derive masks for box-only annotations.
         categories: the category names the dataset must use (COCO names must be among them; the
             labels then index this list).
+        limits: :class:`~pomona.data.limits.Limits` or a dict of changes (default: those in force).
+        allow_outside_root: accept ``file_name`` / ``depth_file`` paths outside the dataset root
+            (absolute, or ``..`` past the image root and the folder above the json's folder).
     Raises:
-        AnnotationError: malformed json, unknown category or image id, boxes/polygons outside the image.
+        AnnotationError: malformed json, unknown category or image id, boxes/polygons outside the image,
+            a path outside the dataset root, a size or count over the limits.
         EmptyDatasetError: no images.
     """
+    lim = resolve_limits(limits, allow_outside_root=allow_outside_root)
     path = Path(json_path)
     if path.is_dir():
         from pomona.data.formats.detect import single_coco_json
 
-        path = single_coco_json(path)
-    loader = RecordLoader(path, box_to_mask)  # validates box_to_mask first
-    data = read_json(path)
+        path = single_coco_json(path, lim)
+    loader = RecordLoader(path, box_to_mask, lim)  # validates box_to_mask first
+    data = read_json(path, limits=lim)
     if not looks_like_coco(data):
         raise AnnotationError("not a COCO instances file (needs 'images' and 'annotations')", path)
     images = expect(data["images"], list, "'images'", path)
     anns = expect(data.get("annotations", []), list, "'annotations'", path)
     cat_ids, names = _read_categories(data.get("categories", []), path)
+    check_classes(len(names), path, AnnotationError, limits=lim)
     dataset_categories = _map_categories(names, categories, path)
     label_of = {cid: dataset_categories.index(name) for cid, name in zip(cat_ids, names)}
     if not images:
         raise EmptyDatasetError("the COCO file lists no images", path)
     root = _image_root(path, image_root, images)
-    records = _read_images(images, root, path)
+    records = _read_images(images, root, path, lim)
     by_id = {r["image_id"]: r for r in records}
     per_image: Dict[int, list] = {r["image_id"]: [] for r in records}
     for k, ann in enumerate(anns):
@@ -181,8 +196,15 @@ def _image_root(path: Path, image_root: Any, images: list) -> Path:
     return path.parent
 
 
-def _read_images(images: list, root: Path, path: Path) -> List[Dict[str, Any]]:
+def dataset_roots(annotation_file: Path, image_root: Path) -> List[Path]:
+    """Where paths written in an annotation file may point by default: the image root and the
+    folder above the annotation file's folder (see :mod:`pomona.data.limits`)."""
+    return [Path(image_root), Path(annotation_file).parent.parent]
+
+
+def _read_images(images: list, root: Path, path: Path, lim: Limits) -> List[Dict[str, Any]]:
     records, seen = [], set()
+    roots = dataset_roots(path, root)
     for k, im in enumerate(images):
         im = expect(im, dict, f"image #{k}", path)
         image_id = as_int(im.get("id"), f"image #{k} id", path)
@@ -190,30 +212,34 @@ def _read_images(images: list, root: Path, path: Path) -> List[Dict[str, Any]]:
             raise AnnotationError(f"duplicate image id {image_id}", path)
         seen.add(image_id)
         file_name = im.get("file_name")
-        if not isinstance(file_name, str) or not file_name:
+        if not isinstance(file_name, str) or not file_name or "\0" in file_name:
             raise AnnotationError(f"image {image_id} has no file_name", path)
+        image_path = inside_root(root / file_name, roots, f"image {image_id} file_name {file_name!r}", path,
+                                 limits=lim)
         if im.get("width") is None and im.get("height") is None:
-            width, height = image_size(root / file_name)  # some tools omit the size: read the header
+            width, height = image_size(image_path, lim)  # some tools omit the size: read the header
         else:
             width = as_int(im.get("width"), f"image {image_id} width", path)
             height = as_int(im.get("height"), f"image {image_id} height", path)
         if width <= 0 or height <= 0:
             raise AnnotationError(f"image {image_id} has size {width}x{height}", path)
+        check_pixels(width, height, path, AnnotationError, what=f"image {image_id}", limits=lim)
         record = {
-            "file_name": file_name, "image_path": root / file_name, "width": width, "height": height,
+            "file_name": file_name, "image_path": image_path, "width": width, "height": height,
             "image_id": image_id, "annotation_file": path, "meta": {},
         }
-        _read_depth_keys(im, record, root, path)
+        _read_depth_keys(im, record, root, path, roots, lim)
         records.append(record)
     return records
 
 
-def _read_depth_keys(im: dict, record: dict, root: Path, path: Path) -> None:
+def _read_depth_keys(im: dict, record: dict, root: Path, path: Path, roots: List[Path], lim: Limits) -> None:
     depth_file = im.get("depth_file")
     if depth_file is not None:
-        if not isinstance(depth_file, str) or not depth_file:
+        if not isinstance(depth_file, str) or not depth_file or "\0" in depth_file:
             raise AnnotationError(f"image {record['image_id']} depth_file must be a path", path)
-        record["depth_path"] = root / depth_file
+        record["depth_path"] = inside_root(root / depth_file, roots,
+                                           f"image {record['image_id']} depth_file {depth_file!r}", path, limits=lim)
         record["depth_file"] = depth_file
         record["meta"]["depth_file"] = depth_file
     if im.get("depth_scale") is not None:
@@ -321,7 +347,8 @@ def write_coco(
       ``category_ids``), ``segmentation`` = compressed RLE of the mask (``[]`` when there is none),
       ``area`` = mask pixels (box area without mask), ``iscrowd`` (default 0), then every JSON-serialisable
       entry of the instance's ``attributes`` (numpy scalars/arrays become numbers/lists, ``bool[H, W]``
-      arrays become RLE dicts; entries that cannot be serialised are left out).
+      arrays become RLE dicts; entries that cannot be serialised are left out; an integer outside int64
+      raises :class:`~pomona.errors.DataError` naming the attribute).
     - ``info.pomona.masks_derived`` says when the masks were derived from boxes.
 
     Args:
@@ -331,8 +358,10 @@ def write_coco(
         categories: class names, index = label.
         image_dir: with ``write_images``: where images (and depth) are written (default: the json's folder).
             Without: when given, ``file_name`` / ``depth_file`` are rewritten relative to this folder from the
-            samples' known image paths (``sample.meta["image_path"]``), so the json can be read from there;
-            otherwise each sample's ``file_name`` is written as it is.
+            samples' known image paths (``sample.meta["image_path"]``), so the json can be read from there
+            (images more than one folder above the json's folder then need ``allow_outside_root=True`` to
+            be read back, see :mod:`pomona.data.limits`); otherwise each sample's ``file_name`` is written
+            as it is.
         write_images: also write each sample's image (PNG/JPEG by ``file_name``) and depth (16-bit mm PNG).
         masks_derived: recorded in ``info``; default: ``samples.masks_derived`` for a dataset, else
             ``"from_boxes"`` when any instance has ``attributes["mask_derived"]``.
@@ -361,7 +390,10 @@ def write_coco(
     if masks_derived is None and any(a.get("mask_derived") is True for a in annotations):
         masks_derived = DERIVED_UNKNOWN
     file_info = {"description": "written by pomona"}
-    file_info.update(to_jsonable(dict(info)) if info else {})
+    try:
+        file_info.update(to_jsonable(dict(info)) if info else {})
+    except _IntegerTooLarge as exc:
+        raise DataError(f"info holds the integer {exc.args[0]}, outside int64", json_path) from None
     file_info["pomona"] = dict(file_info.get("pomona") or {}, masks_derived=masks_derived)
     document = {
         "info": file_info,
@@ -455,21 +487,47 @@ def _annotation(sample, i: int, image_id: int, ann_id: int, cat_ids, categories,
     for key, value in attrs.items():
         if key in _STANDARD_KEYS or key in ("area", "mask_missing"):
             continue
-        converted = to_jsonable(value)
+        try:
+            converted = to_jsonable(value)
+        except _IntegerTooLarge as exc:
+            raise DataError(
+                f"image {image_id} annotation {ann_id} attribute {str(key)!r} holds the integer {exc.args[0]}, "
+                "outside int64 (what COCO tools read); store it as a string or a float",
+                json_path,
+            ) from None
         if converted is not _SKIP:
             ann[key] = converted
     return ann
 
 
 _SKIP = object()
+_INT64 = (-(2**63), 2**63 - 1)
+
+
+class _IntegerTooLarge(ValueError):
+    pass
+
+
+def _short_int(value: int) -> str:
+    digits = len(str(abs(value))) if value.bit_length() < 10_000 else None
+    if digits is not None and digits <= 30:
+        return str(value)
+    return f"of {digits} digits" if digits is not None else f"of {value.bit_length()} bits"
 
 
 def to_jsonable(value: Any) -> Any:
-    """Attribute value -> JSON-ready value (``bool[H, W]`` -> RLE), or ``_SKIP`` when it has no JSON form."""
+    """Attribute value -> JSON-ready value (``bool[H, W]`` -> RLE), or ``_SKIP`` when it has no JSON form.
+
+    Integers must fit int64 (else ``_IntegerTooLarge``, reported by the writer with the attribute's name);
+    NaN and infinite floats become ``None``."""
     if value is None or isinstance(value, (bool, str)):
         return value
-    if isinstance(value, (int, float)):
-        return value if np.isfinite(value) else None
+    if isinstance(value, int):
+        if not _INT64[0] <= value <= _INT64[1]:
+            raise _IntegerTooLarge(_short_int(value))
+        return int(value)
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
     if isinstance(value, np.generic):
         return to_jsonable(value.item())
     if isinstance(value, np.ndarray):

@@ -5,10 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 import importlib
 from collections.abc import Mapping
-from typing import Callable
+from typing import Callable, Optional
 
 from pomona.data.formats._common import IMAGE_EXTENSIONS, read_json
 from pomona.data.formats.coco import looks_like_coco
+from pomona.data.limits import Limits
 from pomona.errors import AnnotationError, DataError
 
 __all__ = ["FORMATS", "detect_format"]
@@ -40,7 +41,7 @@ class _Formats(Mapping):
 FORMATS = _Formats()
 
 
-def detect_format(path: Path) -> str:
+def detect_format(path: Path, limits: Optional[Limits] = None) -> str:
     """``"coco" | "labelme" | "voc" | "yolo" | "label_png"`` for ``path``, or :class:`DataError`.
 
     - ``.json``: COCO when it has ``images`` + ``annotations``/``categories``; Labelme when it has ``shapes``.
@@ -53,7 +54,7 @@ def detect_format(path: Path) -> str:
     if path.is_file():
         suffix = path.suffix.lower()
         if suffix == ".json":
-            data = read_json(path)
+            data = read_json(path, limits=limits)
             if looks_like_coco(data):
                 return "coco"
             if isinstance(data, dict) and "shapes" in data:
@@ -68,10 +69,10 @@ def detect_format(path: Path) -> str:
         raise DataError("dataset path not found", path)
     if not path.is_dir():
         raise DataError("dataset path is neither a file nor a folder", path)
-    return _detect_folder(path)
+    return _detect_folder(path, limits)
 
 
-def _detect_folder(path: Path) -> str:
+def _detect_folder(path: Path, limits: Optional[Limits] = None) -> str:
     names = [p for p in path.iterdir()]
     files = [p for p in names if p.is_file()]
     if (path / "Annotations").is_dir() or any(p.suffix.lower() == ".xml" for p in files):
@@ -86,7 +87,7 @@ def _detect_folder(path: Path) -> str:
     coco = []
     for p in jsons:
         try:
-            data = read_json(p)
+            data = read_json(p, limits=limits)
         except AnnotationError:
             continue
         if isinstance(data, dict) and "shapes" in data:
@@ -102,12 +103,12 @@ def _detect_folder(path: Path) -> str:
     raise DataError("cannot tell the dataset format of this folder (no COCO/Labelme json, xml, labels/, masks/)", path)
 
 
-def single_coco_json(folder: Path) -> Path:
+def single_coco_json(folder: Path, limits: Optional[Limits] = None) -> Path:
     """The one COCO json in ``folder`` (for ``load_dataset(folder)`` on a COCO folder)."""
     found = []
     for p in sorted(folder.glob("*.json")):
         try:
-            if looks_like_coco(read_json(p)):
+            if looks_like_coco(read_json(p, limits=limits)):
                 found.append(p)
         except AnnotationError:
             continue

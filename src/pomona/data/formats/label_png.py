@@ -28,6 +28,7 @@ import numpy as np
 from pomona.data.formats._common import (
     IMAGE_EXTENSIONS,
     RecordLoader,
+    _short,
     build_dataset,
     check_box,
     finish_record,
@@ -38,6 +39,7 @@ from pomona.data.formats._common import (
     safe_relpath,
 )
 from pomona.data.formats.voc import tag_category
+from pomona.data.limits import Limits, check_instances, get_limits, resolve_limits
 from pomona.data.sample import AnnotatedDataset
 from pomona.errors import AnnotationError, DataError, EmptyDatasetError
 
@@ -52,20 +54,29 @@ def read_label_png(
     image_root: Optional[Union[str, os.PathLike]] = None,
     box_to_mask: Optional[str] = None,
     categories: Optional[Sequence[str]] = None,
+    limits: Union[None, Limits, Dict[str, Any]] = None,
+    allow_outside_root: Optional[bool] = None,
 ) -> AnnotatedDataset:
-    """Read a folder of instance label PNGs and their images (layouts in the module docstring)."""
+    """Read a folder of instance label PNGs and their images (layouts in the module docstring).
+
+    A label image with more distinct ids than ``max_instances`` (or whose masks would pass
+    ``max_mask_pixels``) is refused when the dataset is opened, before any mask is made
+    (:mod:`pomona.data.limits`). Paths come from the folder listing; ``allow_outside_root`` is
+    accepted for a uniform signature."""
+    lim = resolve_limits(limits, allow_outside_root=allow_outside_root)
     path = Path(path)
-    loader = RecordLoader(path, box_to_mask)  # masks are always present; box_to_mask changes nothing
+    loader = RecordLoader(path, box_to_mask, lim)  # masks are always present; box_to_mask changes nothing
     if not path.is_dir():
         raise DataError("a label-PNG dataset is a folder (images/ + masks/, or *_instances.png files)", path)
     pairs = _pairs(path, Path(image_root) if image_root is not None else None)
     if not pairs:
         raise EmptyDatasetError("no label PNGs found (masks/*.png or *_instances.png)", path)
-    shared_map = _read_mapping(path / "categories.json") if (path / "categories.json").is_file() else None
+    shared_map = _read_mapping(path / "categories.json", lim) if (path / "categories.json").is_file() else None
     parsed = []
     for label_png, image_path, mapping_file in pairs:
-        mapping = _read_mapping(mapping_file) if mapping_file is not None else shared_map
-        parsed.append((label_png, image_path, mapping, label_image_boxes(read_label_image(label_png))))
+        mapping = _read_mapping(mapping_file, lim) if mapping_file is not None else shared_map
+        boxes = label_image_boxes(read_label_image(label_png, lim), label_png, lim)
+        parsed.append((label_png, image_path, mapping, boxes))
     default = categories[0] if categories else DEFAULT_CATEGORY
     found = sorted({_category(v, mapping, default, lp)[0] for lp, _, mapping, (ids, _, _) in parsed for v in ids})
     names = resolve_categories(found or [default], categories, path)
@@ -89,8 +100,12 @@ def read_label_png(
     return build_dataset(names, records, loader, path, "label_png")
 
 
-def label_image_boxes(labels: np.ndarray) -> Tuple[np.ndarray, np.ndarray, Tuple[int, int]]:
-    """``int[H, W]`` ids -> ``(ids int64[K], boxes float32[K, 4] xyxy pixel edges, (H, W))`` for ids > 0."""
+def label_image_boxes(labels: np.ndarray, source: Any = None,
+                      limits: Optional[Limits] = None) -> Tuple[np.ndarray, np.ndarray, Tuple[int, int]]:
+    """``int[H, W]`` ids -> ``(ids int64[K], boxes float32[K, 4] xyxy pixel edges, (H, W))`` for ids > 0.
+
+    More ids than ``max_instances`` (or masks over ``max_mask_pixels``) raise :class:`AnnotationError`
+    naming ``source`` before the boxes are computed."""
     ys, xs = np.nonzero(labels > 0)
     values = labels[ys, xs]
     if not len(values):
@@ -98,6 +113,8 @@ def label_image_boxes(labels: np.ndarray) -> Tuple[np.ndarray, np.ndarray, Tuple
     order = np.argsort(values, kind="stable")
     values, ys, xs = values[order], ys[order], xs[order]
     ids, starts = np.unique(values, return_index=True)
+    check_instances(len(ids), labels.shape[0], labels.shape[1], source, AnnotationError,
+                    limits=limits or get_limits())
     boxes = np.stack(
         [np.minimum.reduceat(xs, starts), np.minimum.reduceat(ys, starts),
          np.maximum.reduceat(xs, starts) + 1, np.maximum.reduceat(ys, starts) + 1], axis=1,
@@ -126,8 +143,8 @@ def _pairs(folder: Path, image_root: Optional[Path]) -> List[Tuple[Path, Path, O
     return pairs
 
 
-def _read_mapping(json_path: Path) -> Dict[int, str]:
-    data = read_json(json_path, "label mapping")
+def _read_mapping(json_path: Path, lim: Optional[Limits] = None) -> Dict[int, str]:
+    data = read_json(json_path, "label mapping", lim)
     if isinstance(data, dict) and isinstance(data.get("labels"), dict):
         data = data["labels"]
     if not isinstance(data, dict):
@@ -137,9 +154,11 @@ def _read_mapping(json_path: Path) -> Dict[int, str]:
         if key in ("note", "description"):
             continue
         try:
-            label = int(key)
+            label = int(key) if len(key) < 30 else None
         except ValueError:
-            raise AnnotationError(f"label mapping key {key!r} is not an integer label", json_path) from None
+            label = None
+        if label is None:
+            raise AnnotationError(f"label mapping key {_short(key)} is not an integer label", json_path)
         if not isinstance(value, (str, int)) or isinstance(value, bool):
             raise AnnotationError(f"label {label} maps to {value!r}, expected a category name", json_path)
         mapping[label] = str(value)

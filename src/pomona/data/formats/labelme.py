@@ -34,8 +34,9 @@ from pomona.data.formats._common import (
     resolve_categories,
     safe_relpath,
 )
+from pomona.data.limits import Limits, check_pixels, inside_root, resolve_limits
 from pomona.data.sample import AnnotatedDataset
-from pomona.errors import AnnotationError, EmptyDatasetError
+from pomona.errors import AnnotationError, EmptyDatasetError, SizeMismatchError
 
 __all__ = ["read_labelme"]
 
@@ -48,21 +49,29 @@ def read_labelme(
     image_root: Optional[Union[str, os.PathLike]] = None,
     box_to_mask: Optional[str] = None,
     categories: Optional[Sequence[str]] = None,
+    limits: Union[None, Limits, Dict[str, Any]] = None,
+    allow_outside_root: Optional[bool] = None,
 ) -> AnnotatedDataset:
-    """Read one Labelme json or every Labelme json in a folder (sorted by name)."""
+    """Read one Labelme json or every Labelme json in a folder (sorted by name).
+
+    ``imagePath`` must stay inside the dataset root (``image_root`` or the json's folder, or the folder
+    above it, where Labelme's ``../images/x.jpg`` points) unless ``allow_outside_root``; the declared
+    ``imageWidth`` x ``imageHeight`` must be within ``max_image_pixels`` and agree with the image's
+    header when the image file is there (:mod:`pomona.data.limits`)."""
+    lim = resolve_limits(limits, allow_outside_root=allow_outside_root)
     path = Path(path)
-    loader = RecordLoader(path, box_to_mask)
+    loader = RecordLoader(path, box_to_mask, lim)
     if path.is_dir():
         files = sorted(p for p in path.iterdir() if p.suffix.lower() == ".json")
         parsed = []
         for p in files:
-            data = read_json(p)
+            data = read_json(p, limits=lim)
             if isinstance(data, dict) and "shapes" in data:
-                parsed.append(_parse_file(p, data, image_root))
+                parsed.append(_parse_file(p, data, image_root, lim))
         if not parsed:
             raise EmptyDatasetError("no Labelme json files (with 'shapes') in the folder", path)
     else:
-        parsed = [_parse_file(path, read_json(path), image_root)]
+        parsed = [_parse_file(path, read_json(path, limits=lim), image_root, lim)]
     found = sorted({inst["label"] for _, insts, _ in parsed for inst in insts})
     names = resolve_categories(found, categories, path)
     records, skipped = [], 0
@@ -84,24 +93,39 @@ def read_labelme(
     return build_dataset(names, records, loader, path, "labelme", warnings)
 
 
-def _parse_file(json_path: Path, data: Any, image_root: Any) -> Tuple[dict, List[dict], int]:
+def _parse_file(json_path: Path, data: Any, image_root: Any, lim: Limits) -> Tuple[dict, List[dict], int]:
     data = expect(data, dict, "Labelme file", json_path)
     shapes = expect(data.get("shapes"), list, "'shapes'", json_path)
     image_path_value = data.get("imagePath")
-    if not isinstance(image_path_value, str) or not image_path_value:
+    if not isinstance(image_path_value, str) or not image_path_value or "\0" in image_path_value:
         if not data.get("imageData"):
             raise AnnotationError("Labelme file has neither imagePath nor imageData", json_path)
         image_path_value = json_path.stem + ".png"
     base = Path(image_root) if image_root is not None else json_path.parent
     # Labelme on Windows writes backslashes.
     image_path = base / Path(image_path_value.replace("\\", "/"))
-    if data.get("imageWidth") is None and data.get("imageHeight") is None and image_path.is_file():
-        width, height = image_size(image_path)
-    else:
+    image_path = inside_root(image_path, [base, json_path.parent.parent], f"imagePath {image_path_value!r}",
+                             json_path, limits=lim)
+    declared = not (data.get("imageWidth") is None and data.get("imageHeight") is None)
+    if declared:
         width = as_int(data.get("imageWidth"), "imageWidth", json_path)
         height = as_int(data.get("imageHeight"), "imageHeight", json_path)
-    if width <= 0 or height <= 0:
-        raise AnnotationError(f"image size {width}x{height}", json_path)
+        if width <= 0 or height <= 0:
+            raise AnnotationError(f"image size {width}x{height}", json_path)
+        check_pixels(width, height, json_path, AnnotationError, what="declared image (imageWidth x imageHeight)",
+                     limits=lim)
+        if image_path.is_file():
+            actual = image_size(image_path, lim)
+            if actual != (width, height):
+                raise SizeMismatchError(
+                    f"imageWidth x imageHeight is {width}x{height} but the image {image_path.name} is "
+                    f"{actual[0]}x{actual[1]}",
+                    json_path,
+                )
+    elif image_path.is_file():
+        width, height = image_size(image_path, lim)
+    else:
+        raise AnnotationError("Labelme file without imageWidth / imageHeight and without its image file", json_path)
     record: Dict[str, Any] = {
         "file_name": safe_relpath(image_path, base), "image_path": image_path, "width": width, "height": height,
         "annotation_file": json_path, "meta": {"annotation_file": os.fspath(json_path)},

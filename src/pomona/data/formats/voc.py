@@ -33,10 +33,12 @@ from pomona.data.formats._common import (
     find_image,
     image_size,
     make_intrinsics,
+    read_annotation_bytes,
     read_json,
     resolve_categories,
     safe_relpath,
 )
+from pomona.data.limits import Limits, check_pixels, get_limits, inside_root, resolve_limits
 from pomona.data.sample import AnnotatedDataset
 from pomona.errors import AnnotationError, EmptyDatasetError
 
@@ -61,14 +63,18 @@ def read_voc(
     image_root: Optional[Union[str, os.PathLike]] = None,
     box_to_mask: Optional[str] = None,
     categories: Optional[Sequence[str]] = None,
+    limits: Union[None, Limits, Dict[str, Any]] = None,
+    allow_outside_root: Optional[bool] = None,
 ) -> AnnotatedDataset:
     """Read one VOC xml, a folder of them, or a VOC tree (``Annotations/`` + ``JPEGImages/``).
 
     Labels index the sorted category names found (or ``categories`` when given). Boxes only: masks
-    come from ``box_to_mask``.
+    come from ``box_to_mask``. A ``<filename>`` must stay inside the dataset root (``image_root`` or the
+    folder above the xml's folder) unless ``allow_outside_root`` (:mod:`pomona.data.limits`).
     """
+    lim = resolve_limits(limits, allow_outside_root=allow_outside_root)
     path = Path(path)
-    loader = RecordLoader(path, box_to_mask)
+    loader = RecordLoader(path, box_to_mask, lim)
     if path.is_dir():
         folder = path / "Annotations" if (path / "Annotations").is_dir() else path
         xml_files = sorted(p for p in folder.iterdir() if p.suffix.lower() == ".xml")
@@ -76,7 +82,7 @@ def read_voc(
             raise EmptyDatasetError("no .xml annotation files in the folder", path)
     else:
         xml_files = [path]
-    parsed = [parse_voc_xml(p, image_root) for p in xml_files]
+    parsed = [parse_voc_xml(p, image_root, lim) for p in xml_files]
     found = sorted({obj["category"] for _, objs in parsed for obj in objs})
     names = resolve_categories(found, categories, path)
     records, dropped = [], 0
@@ -102,13 +108,8 @@ def _fill(record: dict, objects: List[dict], names: List[str]) -> int:
     return dropped
 
 
-def _parse_xml(xml_path: Path) -> ET.Element:
-    try:
-        data = xml_path.read_bytes()
-    except FileNotFoundError:
-        raise AnnotationError("annotation file not found", xml_path) from None
-    except OSError as exc:
-        raise AnnotationError(f"cannot read annotation file ({exc.strerror or exc})", xml_path) from None
+def _parse_xml(xml_path: Path, lim: Optional[Limits] = None) -> ET.Element:
+    data = read_annotation_bytes(xml_path, limits=lim)
     if b"<!ENTITY" in data:  # entity expansion is an attack vector and never used by VOC tools
         raise AnnotationError("xml with entity declarations is not accepted", xml_path)
     try:
@@ -120,19 +121,21 @@ def _parse_xml(xml_path: Path) -> ET.Element:
         raise AnnotationError(f"malformed XML ({exc})", xml_path) from None
 
 
-def parse_voc_xml(xml_path: Path, image_root: Optional[Union[str, os.PathLike]] = None) -> Tuple[dict, List[dict]]:
+def parse_voc_xml(xml_path: Path, image_root: Optional[Union[str, os.PathLike]] = None,
+                  limits: Optional[Limits] = None) -> Tuple[dict, List[dict]]:
     """One xml -> ``(record without instances, objects)``; objects hold ``category, box, attributes, what``."""
+    lim = limits or get_limits()
     xml_path = Path(xml_path)
-    root = _parse_xml(xml_path)
+    root = _parse_xml(xml_path, lim)
     if root.tag != "annotation" and root.tag != "annotations":
         raise AnnotationError(f"root element is <{root.tag}>, expected <annotation>", xml_path)
-    image_path, file_name = _find_image_path(root, xml_path, image_root)
-    width, height = _size(root, xml_path, image_path)
+    image_path, file_name = _find_image_path(root, xml_path, image_root, lim)
+    width, height = _size(root, xml_path, image_path, lim)
     record: Dict[str, Any] = {
         "file_name": file_name, "image_path": image_path, "width": width, "height": height,
         "annotation_file": xml_path, "meta": {"annotation_file": os.fspath(xml_path)},
     }
-    _attach_depth(record, xml_path)
+    _attach_depth(record, xml_path, lim)
     objects = []
     for k, obj in enumerate(root.iter("object")):
         objects.append(_parse_object(obj, k, xml_path))
@@ -172,12 +175,16 @@ def _parse_object(obj: ET.Element, k: int, xml_path: Path) -> dict:
     return {"category": category, "box": coords, "attributes": attributes, "what": what}
 
 
-def _find_image_path(root: ET.Element, xml_path: Path, image_root: Any) -> Tuple[Path, str]:
+def _find_image_path(root: ET.Element, xml_path: Path, image_root: Any, lim: Limits) -> Tuple[Path, str]:
     folder = xml_path.parent
     bases = [Path(image_root)] if image_root is not None else []
     bases += [folder, folder.parent / "JPEGImages", folder.parent / "images"]
     declared = _text(root.find("filename"))
-    candidates = [base / declared for base in bases] if declared else []
+    if declared and "\0" in declared:
+        raise AnnotationError("<filename> holds a NUL character", xml_path)
+    allowed = bases[:1] + [folder.parent]
+    candidates = [inside_root(base / declared, allowed, f"<filename> {declared!r}", xml_path, limits=lim)
+                  for base in bases] if declared else []
     stems = [xml_path.stem]
     if xml_path.stem.endswith("_boxes"):
         prefix = xml_path.stem[: -len("_boxes")]
@@ -189,18 +196,19 @@ def _find_image_path(root: ET.Element, xml_path: Path, image_root: Any) -> Tuple
     return image_path, safe_relpath(image_path, Path(base))
 
 
-def _size(root: ET.Element, xml_path: Path, image_path: Path) -> Tuple[int, int]:
+def _size(root: ET.Element, xml_path: Path, image_path: Path, lim: Limits) -> Tuple[int, int]:
     size = root.find("size")
     if size is not None and _text(size.find("width")) and _text(size.find("height")):
         width = as_int(_text(size.find("width")), "<size><width>", xml_path)
         height = as_int(_text(size.find("height")), "<size><height>", xml_path)
         if width <= 0 or height <= 0:
             raise AnnotationError(f"image size {width}x{height} in <size>", xml_path)
+        check_pixels(width, height, xml_path, AnnotationError, what="<size>", limits=lim)
         return width, height
-    return image_size(image_path)  # no <size>: read the image header
+    return image_size(image_path, lim)  # no <size>: read the image header
 
 
-def _attach_depth(record: dict, xml_path: Path) -> None:
+def _attach_depth(record: dict, xml_path: Path, lim: Optional[Limits] = None) -> None:
     stem = Path(record["image_path"]).stem
     prefix = re.sub(r"_(color|C)$", "", stem)
     depth = find_image([record["image_path"].parent / f"{prefix}_depth_mm.png"])
@@ -210,5 +218,5 @@ def _attach_depth(record: dict, xml_path: Path) -> None:
         record["meta"]["depth_unit"] = "mm"
     intrinsics_file = xml_path.parent / "intrinsics.json"
     if intrinsics_file.is_file():
-        intrinsics = make_intrinsics(read_json(intrinsics_file, "intrinsics file"), intrinsics_file)
+        intrinsics = make_intrinsics(read_json(intrinsics_file, "intrinsics file", lim), intrinsics_file)
         record["intrinsics"] = intrinsics.to_dict()  # its size is checked against the image at load

@@ -37,6 +37,7 @@ from pomona.data.formats._common import (
     read_text,
     safe_relpath,
 )
+from pomona.data.limits import Limits, check_classes, get_limits, resolve_limits
 from pomona.data.sample import AnnotatedDataset
 from pomona.errors import AnnotationError, ConfigError, DataError, EmptyDatasetError
 
@@ -50,24 +51,33 @@ def read_yolo(
     box_to_mask: Optional[str] = None,
     categories: Optional[Sequence[str]] = None,
     split: Optional[str] = None,
+    limits: Union[None, Limits, Dict[str, Any]] = None,
+    allow_outside_root: Optional[bool] = None,
 ) -> AnnotatedDataset:
-    """Read a YOLO data yaml (``split`` default ``"train"``) or a folder of images + labels."""
+    """Read a YOLO data yaml (``split`` default ``"train"``) or a folder of images + labels.
+
+    Class ids must index the names (yaml ``names``, ``classes.txt`` or ``categories``), or without names
+    lie below ``max_classes``. Image paths are not confined to a root (Ultralytics' yaml ``path`` and
+    list files are often absolute); ``allow_outside_root`` is accepted for a uniform signature."""
+    lim = resolve_limits(limits, allow_outside_root=allow_outside_root)
     path = Path(path)
-    loader = RecordLoader(path, box_to_mask)
+    loader = RecordLoader(path, box_to_mask, lim)
     if path.is_dir():
         yamls = sorted(p for p in path.iterdir() if p.suffix.lower() in (".yaml", ".yml"))
         if len(yamls) > 1 and not (path / "labels").is_dir():
             raise DataError(f"the folder holds {len(yamls)} yaml files; pass the data yaml itself", path)
         if len(yamls) == 1:
             return read_yolo(yamls[0], image_root=image_root, box_to_mask=box_to_mask, categories=categories,
-                             split=split)
+                             split=split, limits=lim)
         root = path
         images = _images_in(path / "images" if (path / "images").is_dir() else path, recursive=True)
-        names = categories if categories is not None else _classes_txt(path)
+        names = categories if categories is not None else _classes_txt(path, lim)
     else:
-        root, images, names = read_yolo_yaml(path, split or "train")
+        root, images, names = read_yolo_yaml(path, split or "train", lim)
         if categories is not None:
             names = _check_names(names, categories, path)
+    if names is not None:
+        check_classes(len(names), path, AnnotationError, limits=lim)
     if image_root is not None:
         root = Path(image_root)
     if not images:
@@ -75,7 +85,7 @@ def read_yolo(
     records = []
     max_class = -1
     for image_id, image_path in enumerate(images, start=1):
-        record, top = _read_label(image_path, root, image_id, names)
+        record, top = _read_label(image_path, root, image_id, names, lim)
         max_class = max(max_class, top)
         records.append(record)
     if names is None:
@@ -90,9 +100,11 @@ def _check_names(names: List[str], categories: Sequence[str], path: Path) -> Lis
     return list(names)
 
 
-def read_yolo_yaml(yaml_path: Path, split: str) -> Tuple[Path, List[Path], Optional[List[str]]]:
+def read_yolo_yaml(yaml_path: Path, split: str,
+                   limits: Optional[Limits] = None) -> Tuple[Path, List[Path], Optional[List[str]]]:
     """Data yaml -> ``(root, image paths of split, names)``."""
-    text = read_text(yaml_path, "data yaml")
+    lim = limits or get_limits()
+    text = read_text(yaml_path, "data yaml", lim)
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
@@ -117,7 +129,7 @@ def read_yolo_yaml(yaml_path: Path, split: str) -> Tuple[Path, List[Path], Optio
     for entry in entries:
         if not isinstance(entry, str):
             raise AnnotationError(f"{split!r} entries must be paths, got {entry!r}", yaml_path)
-        images += _split_images(root / entry, root, yaml_path)
+        images += _split_images(root / entry, root, yaml_path, lim)
     return root, images, names
 
 
@@ -137,11 +149,13 @@ def _names(names: Any, nc: Any, yaml_path: Path) -> List[str]:
     return [str(n) for n in names]
 
 
-def _split_images(entry: Path, root: Path, yaml_path: Path) -> List[Path]:
+def _split_images(entry: Path, root: Path, yaml_path: Path, lim: Limits) -> List[Path]:
     if entry.is_dir():
         return _images_in(entry, recursive=True)
     if entry.suffix.lower() == ".txt" and entry.is_file():
-        lines = [ln.strip() for ln in read_text(entry, "image list").splitlines() if ln.strip()]
+        lines = [ln.strip() for ln in read_text(entry, "image list", lim).splitlines() if ln.strip()]
+        if any("\0" in ln for ln in lines):
+            raise AnnotationError("image list holds a NUL character", entry)
         return [Path(ln) if Path(ln).is_absolute() else root / ln.lstrip("./") for ln in lines]
     if entry.suffix.lower() in IMAGE_EXTENSIONS:
         return [entry]
@@ -153,11 +167,11 @@ def _images_in(folder: Path, recursive: bool) -> List[Path]:
     return sorted(p for p in pattern if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
 
 
-def _classes_txt(folder: Path) -> Optional[List[str]]:
+def _classes_txt(folder: Path, lim: Optional[Limits] = None) -> Optional[List[str]]:
     path = folder / "classes.txt"
     if not path.is_file():
         return None
-    names = [ln.strip() for ln in read_text(path, "classes file").splitlines() if ln.strip()]
+    names = [ln.strip() for ln in read_text(path, "classes file", lim).splitlines() if ln.strip()]
     return names or None
 
 
@@ -170,8 +184,10 @@ def label_path_for(image_path: Path) -> Path:
     return image_path.with_suffix(".txt")
 
 
-def _read_label(image_path: Path, root: Path, image_id: int, names: Optional[Sequence[str]]) -> Tuple[dict, int]:
-    width, height = image_size(image_path)
+def _read_label(image_path: Path, root: Path, image_id: int, names: Optional[Sequence[str]],
+                lim: Optional[Limits] = None) -> Tuple[dict, int]:
+    lim = lim or get_limits()
+    width, height = image_size(image_path, lim)
     label_path = label_path_for(image_path)
     record: Dict[str, Any] = {
         "file_name": safe_relpath(image_path, root), "image_path": image_path, "width": width, "height": height,
@@ -179,7 +195,7 @@ def _read_label(image_path: Path, root: Path, image_id: int, names: Optional[Seq
     }
     boxes, labels, attrs, segs = [], [], [], []
     top = -1
-    lines = read_text(label_path, "label file").splitlines() if label_path.is_file() else []
+    lines = read_text(label_path, "label file", lim).splitlines() if label_path.is_file() else []
     for n, line in enumerate(lines, start=1):
         tokens = line.split()
         if not tokens:
@@ -188,9 +204,17 @@ def _read_label(image_path: Path, root: Path, image_id: int, names: Optional[Seq
         cls, box, seg = parsed
         if names is not None and cls >= len(names):
             raise AnnotationError(f"line {n}: unknown category id {cls} (the dataset has {len(names)})", label_path)
+        if names is None and cls >= lim.max_classes:
+            raise AnnotationError(
+                f"line {n}: class id {cls} without a names list (classes.txt) is over the {lim.describe('max_classes')}",
+                label_path,
+            )
         top = max(top, cls)
         if box is None:
             continue
+        if len(boxes) >= lim.max_instances:
+            raise AnnotationError(f"more than {lim.max_instances:,} instances in one image, over the "
+                                  f"{lim.describe('max_instances')}", label_path)
         boxes.append(box)
         labels.append(cls)
         attrs.append({})
