@@ -267,3 +267,20 @@ def test_torch_load_advice_is_never_passed_on():
                                          "plain values")
     other = RuntimeError("PytorchStreamReader failed. Try loading with weights_only=False.\nmore detail")
     assert torch_load_refusal(other) == "PytorchStreamReader failed."
+
+
+def test_a_stored_config_cannot_widen_what_the_readers_trust():
+    """A checkpoint may not let annotation paths leave the dataset root or raise the readers' limits:
+    ``stored_config`` drops those dataset options (also inside a mixed split) and keeps the rest."""
+    from pomona.engine.checkpoint import stored_config
+
+    widened = {"allow_outside_root": True, "limits": {"max_image_pixels": 2**40}, "box_to_mask": "ellipse"}
+    config = {"data": {
+        "val": {"source": "folder", "path": "v.json", "kwargs": dict(widened)},
+        "train": {"source": "mixed", "datasets": [{"source": "folder", "path": "t.json", "kwargs": dict(widened)}]},
+    }}
+    clean, left_out = stored_config({"config": config})
+    assert clean["data"]["val"]["kwargs"] == {"box_to_mask": "ellipse"}
+    assert clean["data"]["train"]["datasets"][0]["kwargs"] == {"box_to_mask": "ellipse"}
+    assert clean["data"]["val"]["path"] == "v.json" and left_out == {}
+    assert config["data"]["val"]["kwargs"]["allow_outside_root"] is True  # the checkpoint's dict is not edited

@@ -131,6 +131,31 @@ def test_cli_predict_with_label_png_over_a_frame_folder(tmp_path, capsys):
     assert not list(out.glob(".*.tmp"))  # atomic writes leave nothing behind
 
 
+def test_cli_predict_label_png_masks_stay_within_the_mask_memory_limit(tmp_path, capsys, monkeypatch):
+    """--masks labels.png allocates one bool mask per id: over POMONA_MAX_MASK_PIXELS it is refused with
+    a one-line error naming the file, before the masks are made."""
+    frame, masks = scene()
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    write_frame_files(folder, frame)
+    labels = np.zeros((480, 640), np.uint8)
+    for k, m in enumerate(masks):
+        labels[m] = 10 * (k + 1)
+    cv2.imwrite(str(tmp_path / "labels.png"), labels)
+    monkeypatch.setenv("POMONA_MAX_MASK_PIXELS", str(2 * 480 * 640))  # room for 2 of the 3 masks
+    from pomona.data import limits
+
+    limits.set_limits()  # re-read the environment
+    try:
+        code = main(["predict", "--masks", str(tmp_path / "labels.png"), str(folder), "--out", str(tmp_path / "o")])
+        err = capsys.readouterr().err
+    finally:
+        monkeypatch.delenv("POMONA_MAX_MASK_PIXELS")
+        limits.set_limits()
+    assert code == 2 and "labels.png" in err and "max_mask_pixels" in err.replace("POMONA_MAX_MASK_PIXELS", "")
+    assert "Traceback" not in err
+
+
 def coco_of(masks, **image_keys):
     anns = []
     for i, m in enumerate(masks):

@@ -441,6 +441,9 @@ class ExternalMasks:
 
             labels = read_label_image(self.source)
             self._label_ids = [int(i) for i in np.unique(labels) if i != 0]
+            from pomona.data.limits import check_instances
+
+            check_instances(len(self._label_ids), labels.shape[0], labels.shape[1], self.source)
             self._label_masks = np.zeros((len(self._label_ids),) + labels.shape, bool)
             for k, label in enumerate(self._label_ids):
                 self._label_masks[k] = labels == label

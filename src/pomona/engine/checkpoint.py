@@ -308,7 +308,9 @@ def stored_config(data: Mapping[str, Any]) -> Tuple[Dict[str, Any], Dict[str, An
     ``imports`` is left out, and so is every data split that would call a dotted-path factory (it
     becomes ``{}``: no data); ``left_out`` maps each key left out (``"imports"``,
     ``"data.val.factory"``, ...) to what it asked for, so that a caller that needed it refuses with
-    the key named (:func:`refuse_code`). Overrides the user gives may set them again.
+    the key named (:func:`refuse_code`). Dataset options that widen the readers' trust
+    (:data:`TRUST_WIDENING_KWARGS`: ``allow_outside_root``, raised ``limits``) are dropped as well.
+    Overrides the user gives may set them again.
     """
     config = data.get("config")
     config = copy.deepcopy(dict(config)) if isinstance(config, Mapping) else {}
@@ -319,7 +321,27 @@ def stored_config(data: Mapping[str, Any]) -> Tuple[Dict[str, Any], Dict[str, An
         for split in ("train", "val"):
             if any(key.startswith(f"data.{split}.") for key in left_out):
                 sections[split] = {}
+            else:
+                _drop_trust_widening(sections.get(split))
     return config, left_out
+
+
+#: dataset options that widen what a reader trusts (``pomona.data.limits``): only the user sets them.
+TRUST_WIDENING_KWARGS = ("allow_outside_root", "limits")
+
+
+def _drop_trust_widening(spec: Any) -> None:
+    """Remove :data:`TRUST_WIDENING_KWARGS` from a stored data split (and the parts of a mixed one): a
+    checkpoint may not raise the readers' limits or let annotation paths leave the dataset root."""
+    if not isinstance(spec, dict):
+        return
+    kwargs = spec.get("kwargs")
+    if isinstance(kwargs, dict):
+        for key in TRUST_WIDENING_KWARGS:
+            kwargs.pop(key, None)
+    parts = spec.get("datasets")
+    for part in parts if isinstance(parts, list) else []:
+        _drop_trust_widening(part)
 
 
 def refuse_code(requests: Mapping[str, Any], source: Any, hint: str) -> CheckpointError:
