@@ -2472,8 +2472,8 @@ def repro(args) -> int:
     if tb:
         print(tb)
     print(f"case files: {keep}" if args.keep else "")
-    if not args.keep:
-        shutil.rmtree(work, ignore_errors=True)
+    os.chdir(REPO)
+    shutil.rmtree(work, ignore_errors=True)  # the case itself is under --keep when given
     return 0
 
 
