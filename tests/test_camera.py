@@ -455,8 +455,8 @@ def test_large_intrinsics_files_are_refused_before_parsing(tmp_path, monkeypatch
         Intrinsics.load(big)
     monkeypatch.setattr(camera_module, "MAX_INTRINSICS_FILE_BYTES", 4096)  # the read stops there
     if Path("/dev/zero").exists():
-        with pytest.raises(CameraError, match="/dev/zero: intrinsics file is larger than"):
-            Intrinsics.load("/dev/zero")
+        with pytest.raises(CameraError, match="/dev/zero: intrinsics file is not a regular file"):
+            Intrinsics.load("/dev/zero")  # refused before reading (was: the read stopped at the cap)
     (tmp_path / "ok.yaml").write_text("".join(f"{k}: {v}\n" for k, v in BASE.items()))
     assert Intrinsics.load(tmp_path / "ok.yaml") == Intrinsics(**BASE)
 
@@ -474,3 +474,36 @@ def test_foreign_forms_refuse_non_numbers_and_oversized_matrices():
         Intrinsics.from_open3d({"width": 640, "height": 480, "intrinsic_matrix": [[[600]], 0, 0, 0, 600, 0, 1, 1, 1]})
     rows = Intrinsics.from_camera_info({"width": 640, "height": 480, "K": [[600, 0, 320], [0, 600, 240], [0, 0, 1]]})
     assert (rows.fx, rows.cx, rows.cy) == (600.0, 320.0, 240.0)
+
+
+def test_intrinsics_fifo_is_refused_instead_of_blocking(tmp_path):
+    import os
+    import threading
+
+    if not hasattr(os, "mkfifo"):
+        pytest.skip("no named pipes here")
+    from pomona.data.io import read_frame_folder
+
+    fifo = tmp_path / "intrinsics.json"
+    os.mkfifo(fifo)
+
+    def unblock():  # should the reader ever open the pipe, give it a writer that closes at once
+        try:
+            os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
+        except OSError:
+            pass  # no reader waiting: the fix held
+
+    timer = threading.Timer(5.0, unblock)
+    timer.start()
+    try:
+        with pytest.raises(CameraError, match=r"intrinsics\.json: intrinsics file is not a regular file"):
+            Intrinsics.load(fifo)
+        cv2.imwrite(str(tmp_path / "f_color.png"), np.zeros((48, 64, 3), np.uint8))
+        cv2.imwrite(str(tmp_path / "f_depth.png"), np.full((48, 64), 1500, np.uint16))
+        with pytest.raises(CameraError, match="not a regular file"):  # the frame folder's intrinsics.json too
+            read_frame_folder(tmp_path)
+        assert len(read_frame_folder(tmp_path, intrinsics=camera())) == 1  # given intrinsics: the pipe is never opened
+    finally:
+        timer.cancel()
+    with pytest.raises(CameraError, match="expected an intrinsics file, got a folder"):
+        Intrinsics.load(tmp_path)

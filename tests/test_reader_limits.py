@@ -431,3 +431,126 @@ def test_empty_images_are_image_read_errors():
         RGBDFrame(rgb=np.zeros((0, 0, 3), np.uint8))
     with pytest.raises(ImageReadError, match="empty"):
         RGBDFrame(rgb=np.zeros((5, 0, 3), np.uint8))
+
+
+# ----------------------------------------------------------------------------- paths that cannot be looked up
+LONG_NAME = "a" * 5000 + ".png"  # stat() fails with ENAMETOOLONG (errno 36), not FileNotFoundError
+
+
+def test_paths_too_long_to_stat_are_annotation_errors_naming_the_file(tmp_path):
+    write_png(tmp_path / "images" / "a.png", rgb_image())
+    path = coco_doc(tmp_path / "coco", {"file_name": LONG_NAME})
+    with pytest.raises(AnnotationError, match=r"ann\.json: cannot read image 0 file_name '.*\.png' \(File name"):
+        load_dataset(path)
+    lm = tmp_path / "lm" / "a.json"
+    lm.parent.mkdir()
+    lm.write_text(json.dumps({"shapes": [], "imagePath": LONG_NAME, "imageHeight": H, "imageWidth": W}))
+    with pytest.raises(AnnotationError, match=r"a\.json: cannot read imagePath '.*' \(File name too long\)"):
+        load_dataset(lm)
+    xml = tmp_path / "voc" / "a.xml"
+    xml.parent.mkdir()
+    xml.write_text(f"<annotation><filename>{LONG_NAME}</filename>"
+                   f"<size><width>{W}</width><height>{H}</height></size></annotation>")
+    with pytest.raises(AnnotationError, match=r"a\.xml: cannot read <filename> image '.*' \(File name too long\)"):
+        load_dataset(xml)
+
+
+def test_is_regular_file_tells_absent_from_unreadable(tmp_path):
+    from pomona.data.limits import is_regular_file
+
+    write_png(tmp_path / "a.png", rgb_image())
+    assert is_regular_file(tmp_path / "a.png") and not is_regular_file(tmp_path / "b.png")
+    assert not is_regular_file(tmp_path / "a.png" / "x.png") and not is_regular_file(tmp_path)  # ENOTDIR, folder
+    with pytest.raises(AnnotationError, match=r"src\.json: cannot read image '.*\.\.\..*aaa\.png' \(File name"):
+        is_regular_file(tmp_path / LONG_NAME, what="image", source="src.json")
+    with pytest.raises(AnnotationError, match=r"src\.json: invalid path"):
+        is_regular_file("a\0b.png", what="image", source="src.json")
+
+
+# ----------------------------------------------------------------------------- integers too large for a float
+def test_integers_too_large_for_a_float_are_data_errors(tmp_path):
+    write_png(tmp_path / "a.png", rgb_image())
+    lm = tmp_path / "a.json"
+    lm.write_text('{"imagePath": "a.png", "imageHeight": %d, "imageWidth": %d, "shapes": [{"label": "apple", '
+                  '"shape_type": "polygon", "points": [[1, 1], [%s, 1], [5, 5]]}]}' % (H, W, "9" * 400))
+    with pytest.raises(AnnotationError, match=r"a\.json: .*must be finite, got <an integer of 400 digits>"):
+        load_dataset(lm)
+    path = mm_png(tmp_path / "d.png")
+    with pytest.raises(DepthError, match=r"d\.png: depth scale is too large \(<an integer of 401 digits>\)"):
+        read_depth(path, scale=10**400)
+    with pytest.raises(DepthError, match="depth scale is too large"):
+        load_frame(tmp_path / "a.png", path, depth_scale=10**400)
+
+
+def test_frame_folder_depth_scale_too_large_for_a_float_is_a_camera_error(tmp_path):
+    from pomona.data.io import read_frame_folder
+    from pomona.errors import CameraError
+
+    write_png(tmp_path / "f_color.png", rgb_image())
+    mm_png(tmp_path / "f_depth.png")
+    (tmp_path / "intrinsics.json").write_text(
+        '{"width": %d, "height": %d, "fx": 50, "fy": 50, "cx": 32, "cy": 24, "depth_scale": %s}' % (W, H, "1" * 400))
+    with pytest.raises(CameraError, match=r"intrinsics\.json: depth_scale in the intrinsics file is too large"):
+        read_frame_folder(tmp_path)
+
+
+# ----------------------------------------------------------------------------- YOLO data yaml
+def yolo_yaml(tmp_path: Path, text: str) -> Path:
+    write_png(tmp_path / "images" / "a.png", rgb_image())
+    path = tmp_path / "data.yaml"
+    path.write_text("path: .\ntrain: images\n" + text)
+    return path
+
+
+def test_yolo_data_yaml_size_is_capped_before_parsing(tmp_path):
+    import time
+
+    from pomona.data.formats.yolo import MAX_DATA_YAML_BYTES
+
+    names = "".join(f"  - c{i}\n" for i in range(1_000_000))  # 7 MB: > 10 s in yaml.safe_load
+    path = yolo_yaml(tmp_path, "names:\n" + names)
+    start = time.process_time()
+    with pytest.raises(AnnotationError, match=r"data\.yaml: data yaml is over 1,048,576 bytes .*MAX_DATA_YAML_BYTES"):
+        load_dataset(path)
+    assert time.process_time() - start < 1.0 and MAX_DATA_YAML_BYTES == 1 << 20
+
+
+def test_yolo_data_yaml_names_are_bounded_by_max_classes(tmp_path):
+    path = yolo_yaml(tmp_path, "names: [" + ", ".join(f"c{i}" for i in range(20_000)) + "]\n")
+    with pytest.raises(AnnotationError, match=r"data\.yaml: 20,000 categories, over the limit max_classes"):
+        load_dataset(path)
+    path.write_text("path: .\ntrain: images\nnames: {" + ", ".join(f"{i}: c{i}" for i in range(20_000)) + "}\n")
+    with pytest.raises(AnnotationError, match="20,000 categories"):
+        load_dataset(path)
+    assert len(load_dataset(path, limits={"max_classes": 20_000}).categories) == 20_000
+
+
+def test_yolo_data_yaml_aliases_are_refused(tmp_path):
+    # 10 lines that expand to 9**9 items: repr() of it for the 'nc' message never finished
+    lines = ["a0: &a0 [1, 1, 1, 1, 1, 1, 1, 1, 1]"]
+    lines += [f"a{i}: &a{i} [{', '.join([f'*a{i - 1}'] * 9)}]" for i in range(1, 9)]
+    path = yolo_yaml(tmp_path, "\n".join(lines) + "\nnames: [apple]\nnc: *a8\n")
+    with pytest.raises(AnnotationError, match=r"data\.yaml: malformed YAML at line 4 .*aliases"):
+        load_dataset(path)
+    path.write_text("path: .\ntrain: images\nnames: &n [apple]\nval: *n\n")
+    with pytest.raises(AnnotationError, match="aliases"):
+        load_dataset(path)
+    path.write_text("path: .\ntrain: images\nnames: [apple]\nnc: 1\n")  # anchors-free yamls still load
+    assert load_dataset(path).categories == ["apple"]
+
+
+def test_error_messages_show_huge_values_in_bounded_time():
+    import time
+
+    from pomona.data.formats._common import _short
+    from pomona.errors import short_repr
+
+    bomb: list = [1] * 9
+    for _ in range(9):
+        bomb = [bomb] * 9  # 9**10 leaves, all shared: repr() would build ~30 GB of text
+    start = time.process_time()
+    assert _short(bomb).startswith("[[[[") and len(_short(bomb)) <= 40
+    assert short_repr(10**5000) == "<an integer of 5001 digits>"
+    assert short_repr({i: i for i in range(100_000)}) == "{0: 0, 1: 1, 2: 2, 3: 3, ...}"
+    assert short_repr(b"x" * 10**7, 20).startswith("b'xxx") and len(short_repr("y" * 10**7)) <= 40
+    assert time.process_time() - start < 1.0

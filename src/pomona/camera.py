@@ -16,6 +16,7 @@ import dataclasses
 import json
 import os
 import reprlib
+import stat
 from typing import Any, Mapping, Sequence, Tuple
 
 import numpy as np
@@ -589,16 +590,30 @@ def _realsense_model_name(model: Any, source: Any) -> str:
 
 def _read_text(path: Any) -> str:
     """The text of an intrinsics file, read no further than :data:`MAX_INTRINSICS_FILE_BYTES` (+1 byte
-    to tell a larger file, also a device such as ``/dev/zero``)."""
+    to tell a larger file). Only a regular file is read (links followed), as the data readers do
+    (:mod:`pomona.data.limits`): a FIFO would block ``open`` forever, a device such as ``/dev/zero``
+    never ends. The file is opened non-blocking and checked again after opening, so a path swapped
+    for a pipe in between cannot block either."""
+    not_regular = "intrinsics file is not a regular file (a device, pipe or socket); refusing to read it"
     try:
-        with open(path, "rb") as fh:
+        info = os.stat(path)
+        if stat.S_ISDIR(info.st_mode):
+            raise CameraError("expected an intrinsics file, got a folder", path)
+        if not stat.S_ISREG(info.st_mode):
+            raise CameraError(not_regular, path)
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0))
+        with open(fd, "rb") as fh:
+            if not stat.S_ISREG(os.fstat(fh.fileno()).st_mode):
+                raise CameraError(not_regular, path)
             raw = fh.read(MAX_INTRINSICS_FILE_BYTES + 1)
     except FileNotFoundError:
         raise CameraError("intrinsics file not found", path) from None
     except IsADirectoryError:
         raise CameraError("expected an intrinsics file, got a folder", path) from None
     except OSError as exc:
-        raise CameraError(f"cannot read intrinsics ({exc})", path) from None
+        raise CameraError(f"cannot read intrinsics ({exc.strerror or exc})", path) from None
+    except (ValueError, TypeError) as exc:  # an embedded NUL byte, a path of the wrong type
+        raise CameraError(f"invalid intrinsics path ({exc})", repr(path)[:200]) from None
     if len(raw) > MAX_INTRINSICS_FILE_BYTES:
         raise CameraError(f"intrinsics file is larger than {MAX_INTRINSICS_FILE_BYTES / 2**20:g} MiB "
                           "(pomona.camera.MAX_INTRINSICS_FILE_BYTES): not an intrinsics file", path)

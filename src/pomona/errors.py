@@ -7,8 +7,10 @@ to catch them all.
 
 from __future__ import annotations
 
+import itertools
 import os
-from typing import Optional, Union
+import reprlib
+from typing import Any, Optional, Union
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -25,6 +27,7 @@ __all__ = [
     "ModelError",
     "CheckpointError",
     "SourceError",
+    "short_repr",
 ]
 
 
@@ -84,3 +87,68 @@ class CheckpointError(PomonaError):
 
 class SourceError(PomonaError):
     """A camera, recording or bag cannot deliver frames."""
+
+
+class _BoundedRepr(reprlib.Repr):
+    """``reprlib.Repr`` whose cost is bounded by its limits, whatever the value: dict keys are not
+    sorted (sorting a million-key dict is slow), huge integers are not converted to decimal and
+    ``bytes`` are cut before they are shown. Nested containers stop at ``maxlevel`` and show at most
+    ``maxlist`` / ``maxdict`` ... items, so an expanded YAML alias bomb costs no more than a small list."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.maxlevel = 3
+        self.maxtuple = self.maxlist = self.maxarray = self.maxset = self.maxfrozenset = self.maxdeque = 6
+        self.maxdict = 4
+        self.maxstring = self.maxother = self.maxlong = 40
+
+    def repr_int(self, x: int, level: int) -> str:
+        if abs(x) >= 10**30:  # no decimal conversion (quadratic in the digits; refused past 4300)
+            digits = int((x.bit_length() - 1) * 0.30102999566398120) + 1
+            digits += abs(x) >= 10**digits  # exact: 10**(digits - 1) <= |x| < 10**digits
+            return f"<an integer of {digits} digits>"
+        return super().repr_int(x, level)
+
+    def repr_dict(self, x: dict, level: int) -> str:
+        if not x:
+            return "{}"
+        if level <= 0:
+            return "{...}"
+        parts = [f"{self.repr1(k, level - 1)}: {self.repr1(v, level - 1)}"
+                 for k, v in itertools.islice(x.items(), self.maxdict)]
+        if len(x) > self.maxdict:
+            parts.append("...")
+        return "{" + ", ".join(parts) + "}"
+
+    def repr_bytes(self, x: bytes, level: int) -> str:
+        text = repr(x[: self.maxstring])
+        return text if len(x) <= self.maxstring else text[:-1] + "...'"
+
+    def repr_instance(self, x: Any, level: int) -> str:
+        if isinstance(x, (bytes, bytearray)):
+            return self.repr_bytes(bytes(x[: self.maxstring + 1]), level)
+        if isinstance(x, dict):  # dict subclasses (e.g. OrderedDict)
+            return self.repr_dict(x, level)
+        return f"<{type(x).__name__}>" if _costly(x) else super().repr_instance(x, level)
+
+
+def _costly(x: Any) -> bool:
+    """Whether ``repr(x)`` may be expensive (a container of unknown type with many items)."""
+    try:
+        return len(x) > 1000
+    except Exception:  # noqa: BLE001 (no len(), or a len() that fails)
+        return False
+
+
+_SHORT = _BoundedRepr()
+
+
+def short_repr(value: Any, limit: int = 40) -> str:
+    """A ``repr`` of a user's value for a message: at most ``limit`` characters, computed in time
+    bounded by that limit however large or deep ``value`` is (an expanded YAML alias bomb, a
+    400-digit integer, a million-name list)."""
+    try:
+        text = _SHORT.repr(value)
+    except Exception:  # noqa: BLE001 (a value whose repr fails)
+        text = f"<{type(value).__name__}>"
+    return text if len(text) <= limit else text[: limit - 3] + "..."

@@ -25,7 +25,7 @@ from pomona.camera import Intrinsics  # noqa: E402
 from pomona.data.frame import RGBDFrame  # noqa: E402
 from pomona.data._image_header import FORMAT_NAMES, HeaderError, header_size  # noqa: E402
 from pomona.data.limits import Limits, check_pixels, get_limits, read_file, resolve_limits  # noqa: E402
-from pomona.errors import CameraError, DepthError, EmptyDatasetError, ImageReadError, SizeMismatchError  # noqa: E402
+from pomona.errors import CameraError, DepthError, EmptyDatasetError, ImageReadError, SizeMismatchError, short_repr  # noqa: E402
 
 __all__ = [
     "read_color",
@@ -173,7 +173,12 @@ def _metres_per_unit(
         try:
             scale = float(scale)
         except (TypeError, ValueError):
-            raise DepthError(f"depth scale must be a number, got {scale!r}", path) from None
+            raise DepthError(f"depth scale must be a number, got {short_repr(scale)}", path) from None
+        except OverflowError:  # an int too large for a float (e.g. 10**400)
+            raise DepthError(
+                f"depth scale is too large ({short_repr(scale)}); expected metres per unit, e.g. 0.001 for millimetres",
+                path,
+            ) from None
         if not np.isfinite(scale) or scale <= 0:
             raise DepthError(f"depth scale must be a positive number of metres per unit, got {scale}", path)
         if not _MIN_SCALE <= scale <= _MAX_SCALE:  # depth is float32: a scale outside its range is 0 or inf
@@ -654,15 +659,24 @@ class FrameFolder(Sequence[RGBDFrame]):
 
 def _depth_unit_from_json(path: Path) -> Tuple[Optional[float], Optional[str]]:
     """``depth_scale`` (m/unit) or ``depth_unit`` declared beside the intrinsics, if any."""
+    from pomona.camera import _read_text  # regular files only, size-capped: a FIFO cannot block here
+
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError, RecursionError):
+        data = json.loads(_read_text(path))
+    except (CameraError, ValueError, RecursionError):
         return None, None  # Intrinsics.load has already reported real problems
     if not isinstance(data, dict):
         return None, None
     scale = data.get("depth_scale")
     if isinstance(scale, (int, float)) and not isinstance(scale, bool):
-        return float(scale), None
+        try:
+            return float(scale), None
+        except OverflowError:  # a JSON integer of hundreds of digits
+            raise CameraError(
+                f"depth_scale in the intrinsics file is too large ({short_repr(scale)}); expected metres per "
+                "unit, e.g. 0.001",
+                path,
+            ) from None
     unit = data.get("depth_unit")
     if isinstance(unit, str):
         word = re.split(r"[\s,;(]", unit.strip().lower(), maxsplit=1)[0]
@@ -729,7 +743,7 @@ def read_frame_folder(
         )
     camera = _resolve_intrinsics(intrinsics)
     json_path = folder / "intrinsics.json"
-    if json_path.is_file():
+    if json_path.exists() and not json_path.is_dir():  # a pipe or device named so is refused by Intrinsics.load
         if camera is None:
             camera = Intrinsics.load(json_path)
         if depth_scale is None and depth_unit is None:

@@ -39,7 +39,9 @@ Limits (field of :class:`Limits`, default, environment variable):
   or label image), depth or annotation file (json, xml, txt, yaml), checked before it is read;
   reading stops at the limit even when the size on disk is not known in advance.
 - Only regular files are read (symbolic links are followed): a device such as ``/dev/zero``, a pipe
-  or a socket is refused with the reader's error, whatever the limits.
+  or a socket is refused with the reader's error, whatever the limits. A path named in an annotation
+  that cannot even be looked up (a 5000-character name, a link loop, no permission) is the reader's
+  error naming the annotation file (:func:`is_regular_file`), never an ``OSError``.
 - ``allow_outside_root``: COCO ``file_name`` / ``depth_file``, Labelme ``imagePath`` and VOC
   ``<filename>`` are paths written inside an annotation file. By default they must stay inside the
   *dataset root*: the image root (``image_root`` when given, else the folder the reader looks in)
@@ -109,6 +111,7 @@ __all__ = [
     "check_classes",
     "read_file",
     "check_regular_file",
+    "is_regular_file",
     "inside_root",
 ]
 
@@ -307,6 +310,30 @@ def check_regular_file(path: PathLike, error: type = DataError, *, kind: str = "
     if info.st_size > getattr(lim, name):
         raise error(f"{what} is {info.st_size:,} bytes, over the {lim.describe(name)}", path)
     return int(info.st_size)
+
+
+def is_regular_file(path: PathLike, error: type = AnnotationError, *, what: str = "file",
+                    source: Any = None) -> bool:
+    """``Path.is_file()`` for a path named in a data file: ``True`` for a regular file (links
+    followed), ``False`` when nothing is there (or it is a folder, device, pipe or socket); any other
+    failure to stat it (a name too long, a link loop, permission denied, a NUL byte) raises ``error``
+    naming ``what`` and ``source`` (the annotation file) instead of an ``OSError`` / ``ValueError``."""
+    try:
+        info = os.stat(path)
+    except (FileNotFoundError, NotADirectoryError):
+        return False
+    except OSError as exc:
+        where = _short_path(path) if source is None else source
+        raise error(f"cannot read {what} {_short_path(path)} ({exc.strerror or exc})", where) from None
+    except ValueError as exc:  # an embedded NUL byte
+        where = _short_path(path) if source is None else source
+        raise error(f"invalid path for {what} {_short_path(path)} ({exc})", where) from None
+    return stat.S_ISREG(info.st_mode)
+
+
+def _short_path(path: PathLike, limit: int = 120) -> str:
+    text = os.fspath(path).replace("\0", "\\0")
+    return repr(text) if len(text) <= limit else repr(text[: limit // 2] + "..." + text[-limit // 2:])
 
 
 def read_file(path: PathLike, error: type = DataError, *, kind: str = "image", what: str = "file",

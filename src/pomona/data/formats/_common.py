@@ -33,6 +33,7 @@ from pomona.data.limits import (
     check_pixels,
     check_regular_file,
     get_limits,
+    is_regular_file,
     read_file,
 )
 from pomona.data.sample import AnnotatedDataset, Instances, Sample
@@ -44,6 +45,7 @@ from pomona.errors import (
     ImageReadError,
     PomonaError,
     SizeMismatchError,
+    short_repr,
 )
 from pomona.ops.masks import (
     ellipse_masks_from_boxes,
@@ -99,8 +101,10 @@ def as_number(value: Any, what: str, source: Any) -> float:
         number = float(value)
     except (TypeError, ValueError):
         raise AnnotationError(f"{what} must be a number, got {_short(value)}", source) from None
+    except OverflowError:  # an integer too large for a float (a JSON / YAML 10**400)
+        raise AnnotationError(f"{what} must be finite, got {_short(value)}", source) from None
     if not math.isfinite(number):
-        raise AnnotationError(f"{what} must be finite, got {value!r}", source)
+        raise AnnotationError(f"{what} must be finite, got {_short(value)}", source)
     return number
 
 
@@ -143,8 +147,9 @@ def _kind_name(kind: type) -> str:
 
 
 def _short(value: Any, limit: int = 40) -> str:
-    text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
+    """A short ``repr`` for a message, bounded in length *and* time (see :func:`pomona.errors.short_repr`:
+    an expanded YAML alias bomb or a 400-digit integer is never converted to text in full)."""
+    return short_repr(value, limit)
 
 
 # ----------------------------------------------------------------------------- geometry checks
@@ -213,9 +218,12 @@ def image_size(path: Path, limits: Optional[Limits] = None) -> tuple:
     return size.width, size.height
 
 
-def find_image(candidates: Sequence[Path]) -> Optional[Path]:
+def find_image(candidates: Sequence[Path], source: Any = None, what: str = "image file") -> Optional[Path]:
+    """The first candidate that is a regular file, else ``None``; a candidate that cannot even be
+    looked up (a name too long, a link loop, ...) raises :class:`AnnotationError` naming ``source``
+    (the annotation file that named it) instead of an ``OSError``."""
     for path in candidates:
-        if path.is_file():
+        if is_regular_file(path, AnnotationError, what=what, source=source):
             return path
     return None
 

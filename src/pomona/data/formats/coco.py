@@ -61,7 +61,7 @@ from pomona.data.formats._common import (
     read_json,
     safe_relpath,
 )
-from pomona.data.limits import Limits, check_classes, check_pixels, inside_root, resolve_limits
+from pomona.data.limits import Limits, check_classes, check_pixels, inside_root, is_regular_file, resolve_limits
 from pomona.data.sample import AnnotatedDataset, Sample
 from pomona.errors import AnnotationError, DataError, EmptyDatasetError
 from pomona.ops.masks import mask_to_rle
@@ -191,7 +191,7 @@ def _image_root(path: Path, image_root: Any, images: list) -> Path:
     candidates = [path.parent, path.parent / "images", path.parent.parent / "images"]
     if isinstance(first, str):
         for root in candidates:
-            if (root / first).is_file():
+            if is_regular_file(root / first, AnnotationError, what="image 0 file_name", source=path):
                 return root
     return path.parent
 

@@ -34,7 +34,7 @@ from pomona.data.formats._common import (
     resolve_categories,
     safe_relpath,
 )
-from pomona.data.limits import Limits, check_pixels, inside_root, resolve_limits
+from pomona.data.limits import Limits, check_pixels, inside_root, is_regular_file, resolve_limits
 from pomona.data.sample import AnnotatedDataset
 from pomona.errors import AnnotationError, EmptyDatasetError, SizeMismatchError
 
@@ -106,6 +106,7 @@ def _parse_file(json_path: Path, data: Any, image_root: Any, lim: Limits) -> Tup
     image_path = base / Path(image_path_value.replace("\\", "/"))
     image_path = inside_root(image_path, [base, json_path.parent.parent], f"imagePath {image_path_value!r}",
                              json_path, limits=lim)
+    image_exists = is_regular_file(image_path, AnnotationError, what="imagePath", source=json_path)
     declared = not (data.get("imageWidth") is None and data.get("imageHeight") is None)
     if declared:
         width = as_int(data.get("imageWidth"), "imageWidth", json_path)
@@ -114,7 +115,7 @@ def _parse_file(json_path: Path, data: Any, image_root: Any, lim: Limits) -> Tup
             raise AnnotationError(f"image size {width}x{height}", json_path)
         check_pixels(width, height, json_path, AnnotationError, what="declared image (imageWidth x imageHeight)",
                      limits=lim)
-        if image_path.is_file():
+        if image_exists:
             actual = image_size(image_path, lim)
             if actual != (width, height):
                 raise SizeMismatchError(
@@ -122,7 +123,7 @@ def _parse_file(json_path: Path, data: Any, image_root: Any, lim: Limits) -> Tup
                     f"{actual[0]}x{actual[1]}",
                     json_path,
                 )
-    elif image_path.is_file():
+    elif image_exists:
         width, height = image_size(image_path, lim)
     else:
         raise AnnotationError("Labelme file without imageWidth / imageHeight and without its image file", json_path)

@@ -190,7 +190,7 @@ def _find_image_path(root: ET.Element, xml_path: Path, image_root: Any, lim: Lim
         prefix = xml_path.stem[: -len("_boxes")]
         stems = [prefix + "_color", prefix + "_C", prefix] + stems
     candidates += [base / (stem + ext) for base in bases for stem in stems for ext in IMAGE_EXTENSIONS]
-    found = find_image(candidates)
+    found = find_image(candidates, xml_path, "<filename> image")
     image_path = found or (candidates[0] if candidates else folder / (xml_path.stem + ".jpg"))
     base = image_root if image_root is not None else folder
     return image_path, safe_relpath(image_path, Path(base))
@@ -211,7 +211,7 @@ def _size(root: ET.Element, xml_path: Path, image_path: Path, lim: Limits) -> Tu
 def _attach_depth(record: dict, xml_path: Path, lim: Optional[Limits] = None) -> None:
     stem = Path(record["image_path"]).stem
     prefix = re.sub(r"_(color|C)$", "", stem)
-    depth = find_image([record["image_path"].parent / f"{prefix}_depth_mm.png"])
+    depth = find_image([record["image_path"].parent / f"{prefix}_depth_mm.png"], xml_path, "depth image")
     if depth is not None:
         record.update(depth_path=depth, depth_unit="mm", depth_file=depth.name)
         record["meta"]["depth_file"] = depth.name

@@ -12,6 +12,12 @@ Image sizes are read from the image headers when the dataset is opened (YOLO coo
 normalised), so a missing image listed in a split file raises :class:`ImageReadError` then.
 Category names: the yaml's ``names``; for a bare folder ``classes.txt`` (one name a line) or
 ``categories``; otherwise ``class0, class1, ...`` up to the largest id found.
+
+The data yaml is a small config file (a few KB even with a thousand names): it may be at most
+:data:`MAX_DATA_YAML_BYTES` (1 MiB; YAML parsing in Python is slow, about 1 s per MiB, so the general
+``max_annotation_bytes`` limit would let a 1 GiB yaml take many minutes), may not use YAML aliases
+(``*name``: a few lines of nested aliases expand to billions of items, the "billion laughs"), and may
+list at most ``max_classes`` names (:mod:`pomona.data.limits`). Each is an :class:`AnnotationError`.
 """
 
 from __future__ import annotations
@@ -33,15 +39,31 @@ from pomona.data.formats._common import (
     check_points,
     finish_record,
     image_size,
+    _short,
     polygons_box,
     read_text,
     safe_relpath,
 )
-from pomona.data.limits import Limits, check_classes, get_limits, resolve_limits
+from pomona.data.limits import Limits, check_classes, check_regular_file, get_limits, resolve_limits
 from pomona.data.sample import AnnotatedDataset
 from pomona.errors import AnnotationError, ConfigError, DataError, EmptyDatasetError
 
-__all__ = ["read_yolo", "read_yolo_yaml", "write_yolo", "write_yolo_yaml", "mask_polygon"]
+__all__ = ["read_yolo", "read_yolo_yaml", "write_yolo", "write_yolo_yaml", "mask_polygon", "MAX_DATA_YAML_BYTES"]
+
+#: The largest YOLO data yaml read (bytes). A data yaml is a few KB; PyYAML parses about 1 MiB a
+#: second, so this keeps a crafted yaml (a million names) from taking minutes to open.
+MAX_DATA_YAML_BYTES = 1 << 20
+
+
+class _NoAliasLoader(yaml.SafeLoader):
+    """Safe YAML without aliases: a data yaml has no use for them, and ``*a`` repeated inside nested
+    lists is a tiny file that expands to a huge structure (as :mod:`pomona.camera` refuses too)."""
+
+    def compose_node(self, parent, index):  # type: ignore[override]
+        if self.check_event(yaml.AliasEvent):
+            raise yaml.composer.ComposerError(None, None, "aliases (*name) are not allowed in a YOLO data yaml",
+                                              self.peek_event().start_mark)
+        return super().compose_node(parent, index)
 
 
 def read_yolo(
@@ -95,8 +117,8 @@ def read_yolo(
 
 def _check_names(names: List[str], categories: Sequence[str], path: Path) -> List[str]:
     if list(names) != list(categories):
-        raise AnnotationError(f"the yaml names {list(names)} differ from the requested categories {list(categories)}",
-                              path)
+        raise AnnotationError(f"the yaml names {_short(list(names), 200)} differ from the requested categories "
+                              f"{_short(list(categories), 200)}", path)
     return list(names)
 
 
@@ -104,9 +126,16 @@ def read_yolo_yaml(yaml_path: Path, split: str,
                    limits: Optional[Limits] = None) -> Tuple[Path, List[Path], Optional[List[str]]]:
     """Data yaml -> ``(root, image paths of split, names)``."""
     lim = limits or get_limits()
+    too_big = (f"data yaml is over {MAX_DATA_YAML_BYTES:,} bytes (pomona.data.formats.yolo.MAX_DATA_YAML_BYTES); "
+               "a YOLO data yaml is a small config file")
+    if check_regular_file(yaml_path, AnnotationError, kind="annotation", what="data yaml",
+                          limits=lim) > MAX_DATA_YAML_BYTES:
+        raise AnnotationError(too_big, yaml_path)
     text = read_text(yaml_path, "data yaml", lim)
+    if len(text) > MAX_DATA_YAML_BYTES:  # grew since the stat
+        raise AnnotationError(too_big, yaml_path)
     try:
-        data = yaml.safe_load(text)
+        data = yaml.load(text, Loader=_NoAliasLoader)  # noqa: S506 (a SafeLoader)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1} column {mark.column + 1}" if mark is not None else ""
@@ -114,9 +143,11 @@ def read_yolo_yaml(yaml_path: Path, split: str,
         raise AnnotationError(f"malformed YAML{where}: {problem}", yaml_path) from None
     except RecursionError:
         raise AnnotationError("malformed YAML: nested too deeply", yaml_path) from None
+    except (ValueError, TypeError, OverflowError) as exc:  # a value its constructor cannot build (2001-13-45)
+        raise AnnotationError(f"malformed YAML ({_short(str(exc), 200)})", yaml_path) from None
     if not isinstance(data, dict):
         raise AnnotationError("YOLO data yaml must be a mapping with names and train/val", yaml_path)
-    names = _names(data.get("names"), data.get("nc"), yaml_path)
+    names = _names(data.get("names"), data.get("nc"), yaml_path, lim)
     base = data.get("path")
     if base is not None and not isinstance(base, str):
         raise AnnotationError("'path' must be a string", yaml_path)
@@ -128,24 +159,26 @@ def read_yolo_yaml(yaml_path: Path, split: str,
     images: List[Path] = []
     for entry in entries:
         if not isinstance(entry, str):
-            raise AnnotationError(f"{split!r} entries must be paths, got {entry!r}", yaml_path)
+            raise AnnotationError(f"{split!r} entries must be paths, got {_short(entry)}", yaml_path)
         images += _split_images(root / entry, root, yaml_path, lim)
     return root, images, names
 
 
-def _names(names: Any, nc: Any, yaml_path: Path) -> List[str]:
+def _names(names: Any, nc: Any, yaml_path: Path, lim: Optional[Limits] = None) -> List[str]:
+    if isinstance(names, (dict, list)):  # bounded before anything is sorted or converted
+        check_classes(len(names), yaml_path, AnnotationError, limits=lim)
     if isinstance(names, dict):
         try:
             ids = sorted(int(k) for k in names)
         except (TypeError, ValueError):
             raise AnnotationError("'names' keys must be class ids", yaml_path) from None
         if ids != list(range(len(ids))):
-            raise AnnotationError(f"'names' ids must be 0..{len(ids) - 1}, got {ids}", yaml_path)
+            raise AnnotationError(f"'names' ids must be 0..{len(ids) - 1}, got {_short(ids, 80)}", yaml_path)
         names = [names[k] if k in names else names[str(k)] for k in ids]
     if not isinstance(names, list) or not names or not all(isinstance(n, (str, int)) for n in names):
         raise AnnotationError("'names' must be a non-empty list (or id -> name mapping) of class names", yaml_path)
     if nc is not None and as_int(nc, "'nc'", yaml_path) != len(names):
-        raise AnnotationError(f"'nc' is {nc} but 'names' lists {len(names)} classes", yaml_path)
+        raise AnnotationError(f"'nc' is {_short(nc)} but 'names' lists {len(names)} classes", yaml_path)
     return [str(n) for n in names]
 
 
