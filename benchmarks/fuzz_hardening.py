@@ -74,6 +74,7 @@ table, and with ``--out`` a JSON file of every non-ok case. Cases depend only on
 from __future__ import annotations
 
 import argparse
+import copy
 import base64
 import json
 import math
@@ -226,7 +227,7 @@ def mutate_json(rng: random.Random, doc: Any) -> Tuple[bytes, str]:
                 del parent[key]
                 words.append(f"del {fmt_path(prefix + (key,))}")
             else:
-                value = choice(rng, JSON_JUNK)
+                value = copy.deepcopy(choice(rng, JSON_JUNK))  # a shared junk {} could end up inside itself
                 parent[key] = value
                 words.append(f"{fmt_path(prefix + (key,))}={short(value)}")
         except (KeyError, IndexError, TypeError):

@@ -525,6 +525,29 @@ def test_yolo_data_yaml_names_are_bounded_by_max_classes(tmp_path):
     assert len(load_dataset(path, limits={"max_classes": 20_000}).categories) == 20_000
 
 
+def test_yolo_data_yaml_nodes_are_bounded_before_loading(tmp_path):
+    """A data yaml under the byte cap can still hold 500,000 one-letter names (a flow list; over 10 s of
+    CPU in the Python loader): refused from the node count in one streaming pass, raised with max_classes."""
+    path = yolo_yaml(tmp_path, "names: [" + ",".join("a" * 500_000) + "]\n")
+    assert path.stat().st_size < (1 << 20)
+    with pytest.raises(AnnotationError, match=r"data\.yaml: data yaml holds over 50,000 YAML nodes"):
+        load_dataset(path)
+    path.write_text("path: .\ntrain: images\nnames: [" + ", ".join(f"c{i}" for i in range(12_000)) + "]\n")
+    with pytest.raises(AnnotationError, match="12,000 categories"):  # within the nodes, over max_classes
+        load_dataset(path)
+
+
+def test_yolo_image_folder_that_cannot_be_listed_is_a_data_error(tmp_path):
+    """An image folder whose listing fails (here a name too long for the file system; for a user without
+    permission, PermissionError) is a DataError naming it, not an OSError from deep inside pathlib."""
+    (tmp_path / "labels").mkdir()
+    folder = tmp_path / ("x" * 300)  # ENAMETOOLONG on every common file system
+    from pomona.data.formats.yolo import _images_in
+
+    with pytest.raises(DataError, match="cannot list the image folder"):
+        _images_in(folder, recursive=True)
+
+
 def test_yolo_data_yaml_aliases_are_refused(tmp_path):
     # 10 lines that expand to 9**9 items: repr() of it for the 'nc' message never finished
     lines = ["a0: &a0 [1, 1, 1, 1, 1, 1, 1, 1, 1]"]

@@ -55,6 +55,32 @@ __all__ = ["read_yolo", "read_yolo_yaml", "write_yolo", "write_yolo_yaml", "mask
 MAX_DATA_YAML_BYTES = 1 << 20
 
 
+#: YAML nodes a data yaml may hold besides four per class name (paths, keys, download scripts).
+MAX_DATA_YAML_EXTRA_NODES = 10_000
+#: libyaml's safe loader where PyYAML has it (some 20x faster than the Python one); aliases are refused
+#: by :func:`_check_yaml_nodes` before it runs.
+_FAST_LOADER = getattr(yaml, "CSafeLoader", None)
+
+
+def _check_yaml_nodes(text: str, max_nodes: int, path: Path) -> None:
+    """One pass over the YAML events (in C with libyaml), stopping early: no aliases, at most
+    ``max_nodes`` nodes. Bounds the time of the load that follows by the node count, not the bytes
+    (a 1 MiB flow list of 500,000 one-letter names took over 10 s of CPU in the Python loader)."""
+    nodes = 0
+    events = yaml.parse(text, Loader=_FAST_LOADER) if _FAST_LOADER is not None else yaml.parse(text)
+    for event in events:
+        if isinstance(event, yaml.AliasEvent):
+            mark = event.start_mark
+            raise AnnotationError(f"malformed YAML at line {mark.line + 1} column {mark.column + 1}: aliases (*name) "
+                                  "are not allowed in a YOLO data yaml", path)
+        if isinstance(event, (yaml.ScalarEvent, yaml.SequenceStartEvent, yaml.MappingStartEvent)):
+            nodes += 1
+            if nodes > max_nodes:
+                raise AnnotationError(f"data yaml holds over {max_nodes:,} YAML nodes (four per class name "
+                                      f"within max_classes, plus {MAX_DATA_YAML_EXTRA_NODES:,}); a YOLO data yaml "
+                                      "is a small config file", path)
+
+
 class _NoAliasLoader(yaml.SafeLoader):
     """Safe YAML without aliases: a data yaml has no use for them, and ``*a`` repeated inside nested
     lists is a tiny file that expands to a huge structure (as :mod:`pomona.camera` refuses too)."""
@@ -135,7 +161,8 @@ def read_yolo_yaml(yaml_path: Path, split: str,
     if len(text) > MAX_DATA_YAML_BYTES:  # grew since the stat
         raise AnnotationError(too_big, yaml_path)
     try:
-        data = yaml.load(text, Loader=_NoAliasLoader)  # noqa: S506 (a SafeLoader)
+        _check_yaml_nodes(text, 4 * lim.max_classes + MAX_DATA_YAML_EXTRA_NODES, yaml_path)
+        data = yaml.load(text, Loader=_FAST_LOADER if _FAST_LOADER is not None else _NoAliasLoader)  # noqa: S506
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1} column {mark.column + 1}" if mark is not None else ""
@@ -196,8 +223,12 @@ def _split_images(entry: Path, root: Path, yaml_path: Path, lim: Limits) -> List
 
 
 def _images_in(folder: Path, recursive: bool) -> List[Path]:
-    pattern = folder.rglob("*") if recursive else folder.iterdir()
-    return sorted(p for p in pattern if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
+    try:
+        pattern = folder.rglob("*") if recursive else folder.iterdir()
+        return sorted(p for p in pattern if p.suffix.lower() in IMAGE_EXTENSIONS and p.is_file())
+    except OSError as exc:  # no permission, a name too long, a link loop: not a readable image folder
+        raise DataError(f"cannot list the image folder {_short(str(folder), 200)}: "
+                        f"{exc.strerror or type(exc).__name__}", folder) from None
 
 
 def _classes_txt(folder: Path, lim: Optional[Limits] = None) -> Optional[List[str]]:
