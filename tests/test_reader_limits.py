@@ -548,6 +548,20 @@ def test_yolo_image_folder_that_cannot_be_listed_is_a_data_error(tmp_path):
         _images_in(folder, recursive=True)
 
 
+def test_yolo_image_folder_walk_is_bounded(tmp_path, monkeypatch):
+    """A split entry may name any folder (``train: /`` walked the whole file system for minutes): the
+    recursive listing stops at MAX_FOLDER_ENTRIES entries with a DataError; the env var raises it."""
+    from pomona.data.formats.yolo import _images_in
+
+    for i in range(12):
+        write_png(tmp_path / f"im{i}.png", rgb_image())
+    monkeypatch.setenv("POMONA_MAX_FOLDER_ENTRIES", "10")
+    with pytest.raises(DataError, match="over 10 entries"):
+        _images_in(tmp_path, recursive=True)
+    monkeypatch.setenv("POMONA_MAX_FOLDER_ENTRIES", "100")
+    assert len(_images_in(tmp_path, recursive=True)) == 12
+
+
 def test_yolo_data_yaml_aliases_are_refused(tmp_path):
     # 10 lines that expand to 9**9 items: repr() of it for the 'nc' message never finished
     lines = ["a0: &a0 [1, 1, 1, 1, 1, 1, 1, 1, 1]"]

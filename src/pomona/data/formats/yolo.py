@@ -222,10 +222,23 @@ def _split_images(entry: Path, root: Path, yaml_path: Path, lim: Limits) -> List
     raise AnnotationError(f"split entry {entry} is not a folder, image list or image", yaml_path)
 
 
+#: entries (files and folders) a YOLO image folder may hold, recursively; ``POMONA_MAX_FOLDER_ENTRIES``
+#: raises it. Bounds the walk of a split entry such as ``train: /`` (a yaml may name folders anywhere).
+MAX_FOLDER_ENTRIES = 200_000
+
+
 def _images_in(folder: Path, recursive: bool) -> List[Path]:
+    cap = int(float(os.environ.get("POMONA_MAX_FOLDER_ENTRIES", MAX_FOLDER_ENTRIES)))
     try:
-        pattern = folder.rglob("*") if recursive else folder.iterdir()
-        return sorted(p for p in pattern if p.suffix.lower() in IMAGE_EXTENSIONS and p.is_file())
+        found = []
+        for n, p in enumerate(folder.rglob("*") if recursive else folder.iterdir(), start=1):
+            if n > cap:
+                raise DataError(f"the image folder holds over {cap:,} entries (pomona.data.formats.yolo."
+                                f"MAX_FOLDER_ENTRIES; raise it with POMONA_MAX_FOLDER_ENTRIES): is this the "
+                                f"dataset's folder?", folder)
+            if p.suffix.lower() in IMAGE_EXTENSIONS and p.is_file():
+                found.append(p)
+        return sorted(found)
     except OSError as exc:  # no permission, a name too long, a link loop: not a readable image folder
         raise DataError(f"cannot list the image folder {_short(str(folder), 200)}: "
                         f"{exc.strerror or type(exc).__name__}", folder) from None
