@@ -33,3 +33,33 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+@pytest.fixture
+def watched_fifo(tmp_path):
+    """``make(name) -> path``: a named pipe in tmp_path. Should a reader ever block opening it, a watchdog
+    gives it a writer that closes at once after 5 s, so a regression fails the test instead of hanging."""
+    import os
+    import threading
+
+    if not hasattr(os, "mkfifo"):
+        pytest.skip("no named pipes here")
+    timers = []
+
+    def make(name: str) -> Path:
+        fifo = tmp_path / name
+        os.mkfifo(fifo)
+
+        def unblock():
+            try:
+                os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
+            except OSError:
+                pass  # no reader waiting: the fix held
+
+        timers.append(threading.Timer(5.0, unblock))
+        timers[-1].start()
+        return fifo
+
+    yield make
+    for timer in timers:
+        timer.cancel()

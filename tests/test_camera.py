@@ -476,34 +476,16 @@ def test_foreign_forms_refuse_non_numbers_and_oversized_matrices():
     assert (rows.fx, rows.cx, rows.cy) == (600.0, 320.0, 240.0)
 
 
-def test_intrinsics_fifo_is_refused_instead_of_blocking(tmp_path):
-    import os
-    import threading
-
-    if not hasattr(os, "mkfifo"):
-        pytest.skip("no named pipes here")
+def test_intrinsics_fifo_is_refused_instead_of_blocking(tmp_path, watched_fifo):
     from pomona.data.io import read_frame_folder
 
-    fifo = tmp_path / "intrinsics.json"
-    os.mkfifo(fifo)
-
-    def unblock():  # should the reader ever open the pipe, give it a writer that closes at once
-        try:
-            os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
-        except OSError:
-            pass  # no reader waiting: the fix held
-
-    timer = threading.Timer(5.0, unblock)
-    timer.start()
-    try:
-        with pytest.raises(CameraError, match=r"intrinsics\.json: intrinsics file is not a regular file"):
-            Intrinsics.load(fifo)
-        cv2.imwrite(str(tmp_path / "f_color.png"), np.zeros((48, 64, 3), np.uint8))
-        cv2.imwrite(str(tmp_path / "f_depth.png"), np.full((48, 64), 1500, np.uint16))
-        with pytest.raises(CameraError, match="not a regular file"):  # the frame folder's intrinsics.json too
-            read_frame_folder(tmp_path)
-        assert len(read_frame_folder(tmp_path, intrinsics=camera())) == 1  # given intrinsics: the pipe is never opened
-    finally:
-        timer.cancel()
+    fifo = watched_fifo("intrinsics.json")
+    with pytest.raises(CameraError, match=r"intrinsics\.json: intrinsics file is not a regular file"):
+        Intrinsics.load(fifo)
+    cv2.imwrite(str(tmp_path / "f_color.png"), np.zeros((48, 64, 3), np.uint8))
+    cv2.imwrite(str(tmp_path / "f_depth.png"), np.full((48, 64), 1500, np.uint16))
+    with pytest.raises(CameraError, match="not a regular file"):  # the frame folder's intrinsics.json too
+        read_frame_folder(tmp_path)
+    assert len(read_frame_folder(tmp_path, intrinsics=camera())) == 1  # given intrinsics: the pipe is never opened
     with pytest.raises(CameraError, match="expected an intrinsics file, got a folder"):
         Intrinsics.load(tmp_path)

@@ -107,7 +107,8 @@ def write_frame_files(tmp_path, frame):
     INTR.save(tmp_path / "intrinsics.json")
 
 
-def test_cli_predict_with_label_png_over_a_frame_folder(tmp_path, capsys):
+def frame_folder_with_label_png(tmp_path):
+    """A synthetic frame in tmp_path/frames and its masks as tmp_path/labels.png (ids 10, 20, 30)."""
     frame, masks = scene()
     folder = tmp_path / "frames"
     folder.mkdir()
@@ -116,6 +117,11 @@ def test_cli_predict_with_label_png_over_a_frame_folder(tmp_path, capsys):
     for k, m in enumerate(masks):
         labels[m] = 10 * (k + 1)
     cv2.imwrite(str(tmp_path / "labels.png"), labels)
+    return frame, masks, folder
+
+
+def test_cli_predict_with_label_png_over_a_frame_folder(tmp_path, capsys):
+    frame, masks, folder = frame_folder_with_label_png(tmp_path)
     out = tmp_path / "out"
     labels_png = str(tmp_path / "labels.png")
     code = main(["predict", "--masks", labels_png, str(folder), "--out", str(out), "--method", "paper", "--json"])
@@ -134,14 +140,7 @@ def test_cli_predict_with_label_png_over_a_frame_folder(tmp_path, capsys):
 def test_cli_predict_label_png_masks_stay_within_the_mask_memory_limit(tmp_path, capsys, monkeypatch):
     """--masks labels.png allocates one bool mask per id: over POMONA_MAX_MASK_PIXELS it is refused with
     a one-line error naming the file, before the masks are made."""
-    frame, masks = scene()
-    folder = tmp_path / "frames"
-    folder.mkdir()
-    write_frame_files(folder, frame)
-    labels = np.zeros((480, 640), np.uint8)
-    for k, m in enumerate(masks):
-        labels[m] = 10 * (k + 1)
-    cv2.imwrite(str(tmp_path / "labels.png"), labels)
+    frame, masks, folder = frame_folder_with_label_png(tmp_path)
     monkeypatch.setenv("POMONA_MAX_MASK_PIXELS", str(2 * 480 * 640))  # room for 2 of the 3 masks
     from pomona.data import limits
 

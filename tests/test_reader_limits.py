@@ -149,27 +149,9 @@ attempt(lambda: load_dataset({os.fspath(nosize)!r}))  # the header is read at op
     assert results[1][0] == "ImageReadError" and "not a regular file" in results[1][1]
 
 
-def test_fifo_is_refused_instead_of_blocking(tmp_path):
-    if not hasattr(os, "mkfifo"):
-        pytest.skip("no named pipes here")
-    import threading
-
-    fifo = tmp_path / "pipe.png"
-    os.mkfifo(fifo)
-
-    def unblock():  # should the reader ever open the pipe, give it a writer that closes at once
-        try:
-            os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
-        except OSError:
-            pass  # no reader waiting: the fix held
-
-    timer = threading.Timer(5.0, unblock)
-    timer.start()
-    try:
-        with pytest.raises(ImageReadError, match="not a regular file"):
-            read_color(fifo)
-    finally:
-        timer.cancel()
+def test_fifo_is_refused_instead_of_blocking(watched_fifo):
+    with pytest.raises(ImageReadError, match="not a regular file"):
+        read_color(watched_fifo("pipe.png"))
 
 
 def test_coco_paths_escaping_the_dataset_root(tmp_path):
