@@ -7,6 +7,9 @@ another size; any other ``model.*`` override is refused rather than ignored.
 A checkpoint target's stored config is data only (:func:`pomona.engine.checkpoint.stored_config`):
 its ``imports`` and factory datasets are never used; where the evaluation data would have come from
 a stored factory, the checkpoint is refused unless ``--data`` or ``data.val.*`` overrides replace it.
+
+Outputs go to ``--out``, else to ``eval/`` in the run's ``output_dir`` (a YAML target) or in the current
+folder (a checkpoint target) -- never beside the checkpoint, which may lie inside the installed package.
 """
 
 from __future__ import annotations
@@ -40,7 +43,9 @@ def register(subparsers) -> None:
 
 def _add_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", metavar="PATH", help="dataset to evaluate on (any format pomona reads)")
-    parser.add_argument("--out", metavar="DIR", help="where to write metrics.json, predictions.json, plots")
+    parser.add_argument("--out", metavar="DIR",
+                        help="where to write metrics.json, predictions.json, plots (default: eval/ in the run's "
+                             "output_dir for a YAML config, eval/ in the current folder for a checkpoint)")
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: the config's train.device)")
     add_input_size_flag(parser, "evaluate at this network input size (default: the size the checkpoint was trained at)")
     add_inference_flags(parser, default="reference")
@@ -117,6 +122,19 @@ def _resolve(args: argparse.Namespace):
     return config, Path(ckpt), load_checkpoint(ckpt), {}
 
 
+def _out_dir(args: argparse.Namespace, config: Dict[str, Any]) -> Path:
+    """``--out``; else a YAML run's ``output_dir/eval``; else ``eval/`` in the current folder.
+
+    Never the checkpoint's folder: a checkpoint may lie inside an installed package (the built-in
+    model in site-packages), a read-only mount or someone else's run.
+    """
+    if args.out:
+        return Path(args.out)
+    if Path(args.target).suffix.lower() not in _CHECKPOINT_SUFFIXES:
+        return Path(config["output_dir"]) / "eval"
+    return Path.cwd() / "eval"
+
+
 def run(args: argparse.Namespace) -> int:
     from pomona.engine.checkpoint import check_stored_imports, model_from_checkpoint, refuse_code
     from pomona.engine.data import build_dataset, take_first
@@ -157,7 +175,7 @@ def run(args: argparse.Namespace) -> int:
     input_size = input_size_of(model)  # read off the model that runs, not off the request
     categories = ckpt_data.get("categories")
     ev = config["eval"]
-    out_dir = Path(args.out) if args.out else ckpt_path.parent / "eval"
+    out_dir = _out_dir(args, config)
     metrics = evaluate(model, dataset, device=device, categories=categories, iou_threshold=ev["iou_threshold"],
                        score_threshold=ev["score_threshold"], mask_threshold=ev["mask_threshold"],
                        batch_size=ev["batch_size"], out_dir=out_dir, max_overlays=ev["max_overlays"],
