@@ -324,10 +324,11 @@ def test_every_config_in_the_repo_is_valid():
     assert len(configs) >= 5
     known = set(list_models())
     for path in configs:
-        # Folder splits left to the command line get a path; a mixed split names its parts' own paths.
+        # Folder splits left to the command line get a path (a path given to another source is an error);
+        # a mixed split names its parts' own paths.
         raw = _read_yaml(path.resolve(), [])
         overrides = [f"data.{split}.path={split}.json" for split in ("train", "val")
-                     if ((raw.get("data") or {}).get(split) or {}).get("source") != "mixed"]
+                     if ((raw.get("data") or {}).get(split) or {}).get("source") == "folder"]
         cfg = load_config(path, overrides)
         assert cfg["model"]["name"] in known, path.name
     base = load_config(configs[0].parent / "base.yaml", ["data.train.path=a", "data.val.path=b"])["solver"]

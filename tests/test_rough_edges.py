@@ -63,3 +63,78 @@ def test_val_out_wins_and_a_copied_checkpoints_folder_stays_untouched(tmp_path, 
     capsys.readouterr()
     assert (tmp_path / "mine" / "metrics.json").is_file()
     assert _tree(ckpt_dir) == ["model.pt"] and not (tmp_path / "eval").exists()
+
+
+# --- 2. a dataset's source changed: no inherited kwargs of the other source; a path nobody reads is an error --------
+
+REPO = Path(__file__).resolve().parents[1]
+SYNTHETIC_CONFIG = REPO / "configs" / "cpu_synthetic.yaml"
+
+
+def test_synthetic_config_pointed_at_a_real_dataset_reads_it(coco_circles):
+    from pomona.engine.config import load_config
+    from pomona.engine.data import build_dataset
+
+    config = load_config(SYNTHETIC_CONFIG, ["data.train.source=folder", f"data.train.path={coco_circles}"])
+    assert config["data"]["train"]["kwargs"] == {}  # not the generator's num / seed / size
+    dataset = build_dataset(config["data"]["train"], "data.train")
+    assert len(dataset) == 1 and dataset[0].image.shape == (48, 64, 3)
+    # Keys given with the new source are kept, in any order; source-neutral keys (limit) are kept too.
+    config = load_config(SYNTHETIC_CONFIG, ["data.train.kwargs.box_to_mask=ellipse", "data.val.limit=2",
+                                            "data.train.source=folder", f"data.train.path={coco_circles}",
+                                            "data.val.source=folder", f"data.val.path={coco_circles}"])
+    assert config["data"]["train"]["kwargs"] == {"box_to_mask": "ellipse"}
+    assert config["data"]["val"]["kwargs"] == {} and config["data"]["val"]["limit"] == 2
+
+
+def test_a_path_or_factory_the_source_does_not_read_is_an_error():
+    from pomona.engine.config import load_config
+    from pomona.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"data\.train\.path is read only when the source is 'folder' "
+                                          r"\(the source is 'synthetic'"):
+        load_config(SYNTHETIC_CONFIG, ["data.train.path=/nope"])
+    with pytest.raises(ConfigError, match=r"data\.val\.factory is read only when the source is 'factory'"):
+        load_config(SYNTHETIC_CONFIG, ["data.val.factory=a:b"])
+    with pytest.raises(ConfigError, match=r"data\.train\.datasets\[1\]\.path is read only"):
+        load_config(REPO / "configs" / "cpu_synthetic_mixed.yaml", ["data.train.datasets[1].path=/nope"])
+
+
+def test_kwargs_a_reader_or_factory_does_not_take_are_a_config_error_naming_the_key(coco_circles):
+    from pomona.engine.data import build_dataset
+    from pomona.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"data\.train\.kwargs: a folder dataset \(load_dataset\) takes no "
+                                          r"argument 'num' \(it takes: fmt, image_root, box_to_mask"):
+        build_dataset({"source": "folder", "path": str(coco_circles), "kwargs": {"num": 3}}, "data.train")
+    with pytest.raises(ConfigError, match=r"data\.val\.kwargs: the factory test_engine_tiny_model:tiny_circles "
+                                          r"takes no argument 'size'"):
+        build_dataset({"source": "factory", "factory": "test_engine_tiny_model:tiny_circles",
+                       "kwargs": {"size": [4, 4]}}, "data.val")
+
+
+def test_a_child_config_or_a_mixed_part_that_changes_source_starts_afresh(tmp_path, coco_circles):
+    from pomona.engine.config import load_config
+
+    (tmp_path / "real.yaml").write_text(f"_base_: {SYNTHETIC_CONFIG}\n"
+                                        f"data:\n  train: {{source: folder, path: {coco_circles}}}\n")
+    assert load_config(tmp_path / "real.yaml")["data"]["train"]["kwargs"] == {}
+    config = load_config(REPO / "configs" / "cpu_synthetic_mixed.yaml",
+                         ["data.train.datasets[1].source=folder", f"data.train.datasets[1].path={coco_circles}"])
+    parts = config["data"]["train"]["datasets"]
+    assert parts[1]["kwargs"] == {} and parts[1]["weight"] == 1.0 and parts[0]["kwargs"]["num"] == 48
+    # Back from mixed to one dataset: the parts and epoch_size go with the old source.
+    single = load_config(REPO / "configs" / "cpu_synthetic_mixed.yaml", ["data.train.source=synthetic"])["data"]
+    assert single["train"]["datasets"] == [] and single["train"]["epoch_size"] is None
+
+
+def test_a_checkpoint_config_with_an_inherited_unread_path_still_loads():
+    from pomona.engine.checkpoint import stored_config
+    from pomona.engine.config import load_config
+
+    stored = {"config": {"data": {"train": {"source": "synthetic", "path": "old/train.json", "kwargs": {"num": 2}},
+                                  "val": {"source": "folder", "path": "val.json"}}}}
+    config, _ = stored_config(stored)
+    loaded = load_config(None, [], base=config)["data"]
+    assert loaded["train"]["path"] is None and loaded["train"]["kwargs"] == {"num": 2}
+    assert loaded["val"]["path"] == "val.json"

@@ -323,7 +323,21 @@ def stored_config(data: Mapping[str, Any]) -> Tuple[Dict[str, Any], Dict[str, An
                 sections[split] = {}
             else:
                 _drop_trust_widening(sections.get(split))
+                _drop_unread_keys(sections.get(split))
     return config, left_out
+
+
+def _drop_unread_keys(spec: Any) -> None:
+    """Remove a stored ``path`` / ``factory`` its dataset's source never read (a run configured before
+    such keys became errors may have inherited one), so the stored config validates as it ran."""
+    if not isinstance(spec, dict):
+        return
+    for key, reader in (("path", "folder"), ("factory", "factory")):
+        if spec.get(key) is not None and spec.get("source") != reader:
+            del spec[key]
+    parts = spec.get("datasets")
+    for part in parts if isinstance(parts, list) else []:
+        _drop_unread_keys(part)
 
 
 #: dataset options that widen what a reader trusts (``pomona.data.limits``): only the user sets them.

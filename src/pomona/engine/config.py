@@ -30,6 +30,13 @@ entry is addressed by its index, and the index one past the end appends an entry
 
     pomona train mixed.yaml 'data.train.datasets[1].weight=0.5' data.train.epoch_size=3000
     pomona train mixed.yaml 'data.train.datasets[2]={source: synthetic, kwargs: {num: 500}}'
+
+A dataset whose ``source`` changes (in a child config or an override) starts its source-specific
+keys (:data:`SOURCE_SPECIFIC_KEYS`: ``path``, ``factory``, ``kwargs``, ``datasets``, ``epoch_size``)
+afresh: ``pomona train configs/cpu_synthetic.yaml data.train.source=folder data.train.path=apples.json``
+does not pass the synthetic generator's ``num`` / ``seed`` / ``size`` to the folder reader. Keys given
+together with the new source are kept. A key the source does not read (``path`` of a synthetic dataset,
+``factory`` of a folder) is a :class:`~pomona.errors.ConfigError`, never silently ignored.
 """
 
 from __future__ import annotations
@@ -39,7 +46,7 @@ import math
 import os
 import re
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional, Sequence, Union
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import yaml
 
@@ -52,6 +59,7 @@ __all__ = [
     "DATA_SOURCES",
     "SPLIT_SOURCES",
     "DATA_PART",
+    "SOURCE_SPECIFIC_KEYS",
     "AMP_MODES",
     "load_config",
     "apply_overrides",
@@ -86,6 +94,10 @@ DATA_PART: Dict[str, Any] = {
     **copy.deepcopy(_DATASET),
     "weight": 1.0,  # sampling weight (> 0): a part's expected share of an epoch is weight / sum of weights
 }
+
+#: Keys of a dataset spec that belong to its source: a spec whose ``source`` changes does not inherit
+#: them (``limit`` and ``subset_seed`` apply to every source and are kept).
+SOURCE_SPECIFIC_KEYS = ("path", "factory", "kwargs", "datasets", "epoch_size")
 
 DEFAULTS: Dict[str, Any] = {
     # modules imported before anything is built (register custom models / datasets); like a factory's
@@ -212,8 +224,28 @@ def _deep_merge(base: Dict[str, Any], update: Mapping[str, Any]) -> Dict[str, An
 
 
 def merge_config(base: Mapping[str, Any], update: Mapping[str, Any]) -> Dict[str, Any]:
-    """Deep-merge ``update`` into a copy of ``base`` (mappings merge key by key, the rest replaces)."""
-    return _deep_merge(dict(base), update)
+    """Deep-merge ``update`` into a copy of ``base`` (mappings merge key by key, the rest replaces).
+
+    A data split whose ``source`` the update changes keeps none of the base's
+    :data:`SOURCE_SPECIFIC_KEYS` (the update's own are used).
+    """
+    return _deep_merge(_without_other_source_keys(dict(base), update), update)
+
+
+def _without_other_source_keys(base: Dict[str, Any], update: Mapping[str, Any]) -> Dict[str, Any]:
+    """``base`` without the source-specific keys of each ``data.<split>`` whose source ``update`` changes."""
+    new_data = update.get("data") if isinstance(update, Mapping) else None
+    old_data = base.get("data")
+    if not isinstance(new_data, Mapping) or not isinstance(old_data, Mapping):
+        return base
+    base = dict(base)
+    base["data"] = dict(old_data)
+    for split in ("train", "val"):
+        new_spec, old_spec = new_data.get(split), old_data.get(split)
+        if (isinstance(new_spec, Mapping) and isinstance(old_spec, Mapping) and "source" in new_spec
+                and new_spec["source"] != old_spec.get("source")):
+            base["data"][split] = {k: v for k, v in old_spec.items() if k not in SOURCE_SPECIFIC_KEYS}
+    return base
 
 
 def _read_yaml(path: Path, chain: Sequence[Path]) -> Dict[str, Any]:
@@ -235,8 +267,8 @@ def _read_yaml(path: Path, chain: Sequence[Path]) -> Dict[str, Any]:
         raise ConfigError("_base_ must be a file name or a list of file names", path)
     merged: Dict[str, Any] = {}
     for base in bases:
-        merged = _deep_merge(merged, _read_yaml((path.parent / base).resolve(), [*chain, path]))
-    return _deep_merge(merged, data)
+        merged = merge_config(merged, _read_yaml((path.parent / base).resolve(), [*chain, path]))
+    return merge_config(merged, data)
 
 
 def _parse_override(item: str) -> tuple[List[str], Any]:
@@ -254,10 +286,19 @@ def _parse_override(item: str) -> tuple[List[str], Any]:
 
 
 def apply_overrides(config: Mapping[str, Any], overrides: Sequence[str]) -> Dict[str, Any]:
-    """Apply ``key.sub=value`` overrides; unknown keys raise :class:`ConfigError` naming them."""
+    """Apply ``key.sub=value`` overrides; unknown keys raise :class:`ConfigError` naming them.
+
+    A dataset whose ``source`` the overrides change keeps none of its :data:`SOURCE_SPECIFIC_KEYS`
+    but those the overrides set.
+    """
     out = copy.deepcopy(dict(config))
+    sources_before = _dataset_sources(out)
+    touched: List[_Location] = []
     for item in overrides:
         parts, value = _parse_override(item)
+        target = _override_target(parts)
+        if target is not None:
+            touched.append(target)
         node: Any = out
         schema: Any = DEFAULTS
         path = ""  # the schema's dotted path of `node`
@@ -287,7 +328,65 @@ def apply_overrides(config: Mapping[str, Any], overrides: Sequence[str]) -> Dict
                 free = name in _FREE_FORM
                 schema = None if free else schema[name]
                 path = f"{path}{name}."
+    _forget_other_source_keys(out, sources_before, touched)
     return out
+
+
+# Where a dataset spec lies under ``data``: ("train",) is data.train, ("train", "datasets", 1) is
+# data.train.datasets[1]; an override's target is written the same way, ("train", "kwargs", "num").
+_Location = Tuple[Any, ...]
+
+
+def _dataset_specs(config: Mapping[str, Any]) -> Dict[_Location, Dict[str, Any]]:
+    """Every dataset spec of ``config`` (the splits and the parts of mixed splits) by location."""
+    found: Dict[_Location, Dict[str, Any]] = {}
+    data = config.get("data")
+    if not isinstance(data, Mapping):
+        return found
+    for split in ("train", "val"):
+        spec = data.get(split)
+        if not isinstance(spec, dict):
+            continue
+        found[(split,)] = spec
+        parts = spec.get("datasets")
+        for j, part in enumerate(parts if isinstance(parts, list) else []):
+            if isinstance(part, dict):
+                found[(split, "datasets", j)] = part
+    return found
+
+
+def _dataset_sources(config: Mapping[str, Any]) -> Dict[_Location, Any]:
+    return {location: spec.get("source") for location, spec in _dataset_specs(config).items()}
+
+
+def _override_target(parts: Sequence[str]) -> Optional[_Location]:
+    """The location under ``data`` an override sets (None: not under ``data``)."""
+    if parts[0] != "data":
+        return None
+    target: List[Any] = []
+    for part in parts[1:]:
+        indexed = _INDEXED.match(part)
+        target += [indexed.group(1), int(indexed.group(2))] if indexed else [part]
+    return tuple(target)
+
+
+def _forget_other_source_keys(config: Dict[str, Any], sources_before: Mapping[_Location, Any],
+                              touched: Sequence[_Location]) -> None:
+    """Drop the source-specific keys of every spec whose source changed, but what the overrides set."""
+    for location, spec in _dataset_specs(config).items():
+        if location not in sources_before or spec.get("source") == sources_before[location]:
+            continue
+        for key in SOURCE_SPECIFIC_KEYS:
+            if key not in spec:
+                continue
+            full = (*location, key)
+            if any(full[: len(t)] == t for t in touched):
+                continue  # the key itself, or the spec / a section above it, was given
+            below = [t[len(full)] for t in touched if len(t) > len(full) and t[: len(full)] == full]
+            if below and isinstance(spec[key], dict):
+                spec[key] = {k: v for k, v in spec[key].items() if k in below}  # kwargs.x=...: only x
+            elif not below:
+                del spec[key]
 
 
 def _enter_entry(node: Dict[str, Any], name: str, index: int, path: str, dotted: str, value: Any) -> Any:
@@ -452,6 +551,11 @@ def _validate_values(cfg: Mapping[str, Any], source: Any) -> None:
 
 
 def _validate_dataset(spec: Mapping[str, Any], key: str, need: Any) -> None:
+    need(spec.get("path") is None or spec["source"] == "folder", f"{key}.path",
+         f"is read only when the source is 'folder' (the source is {spec['source']!r}: set {key}.source=folder "
+         f"to read a dataset from files, or drop the path)")
+    need(spec.get("factory") is None or spec["source"] == "factory", f"{key}.factory",
+         f"is read only when the source is 'factory' (the source is {spec['source']!r})")
     if spec["source"] == "folder":
         need(spec.get("path") is not None, f"{key}.path", "is required when the source is 'folder'")
     if spec["source"] == "factory":

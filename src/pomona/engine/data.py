@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import bisect
 import importlib
+import inspect
 import math
 import operator
 from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
@@ -169,6 +170,22 @@ def _import_callable(spec: str, key: str) -> Callable:
     return fn
 
 
+def _check_kwargs(fn: Callable, kwargs: Mapping[str, Any], key: str, what: str, given: Sequence[str] = ()) -> None:
+    """A ConfigError naming ``key`` where ``fn`` takes no argument of one of ``kwargs``' names (the
+    arguments in ``given`` are the caller's own), instead of a TypeError from the call."""
+    try:
+        params = list(inspect.signature(fn).parameters.values())
+    except (TypeError, ValueError):  # no signature to read: the call decides
+        return
+    if any(p.kind is p.VAR_KEYWORD for p in params):
+        return
+    accepted = [p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and p.name not in given]
+    unknown = [name for name in kwargs if name not in accepted]
+    if unknown:
+        raise ConfigError(f"{what} takes no argument {', '.join(map(repr, unknown))} (it takes: "
+                          f"{', '.join(accepted) or 'none'})", key)
+
+
 def _synthetic_dataset(kwargs: Mapping[str, Any], key: str) -> Sequence[Sample]:
     try:
         synthetic = importlib.import_module("pomona.data.synthetic")
@@ -205,11 +222,14 @@ def build_dataset(spec: Optional[Mapping[str, Any]], key: str = "data.train", *,
             from pomona.data.formats import load_dataset
         except ImportError as exc:
             raise ConfigError(f"dataset readers are not available ({exc})", key) from None
+        _check_kwargs(load_dataset, kwargs, f"{key}.kwargs", "a folder dataset (load_dataset)", given=("path",))
         dataset = load_dataset(spec["path"], **kwargs)
     elif source == "synthetic":
         dataset = _synthetic_dataset(kwargs, key)
     elif source == "factory":
-        dataset = _import_callable(spec["factory"], f"{key}.factory")(**kwargs)
+        factory = _import_callable(spec["factory"], f"{key}.factory")
+        _check_kwargs(factory, kwargs, f"{key}.kwargs", f"the factory {spec['factory']}")
+        dataset = factory(**kwargs)
     else:  # validated earlier; kept for direct callers
         raise ConfigError(f"unknown data source {source!r}", f"{key}.source")
     return _limit(dataset, spec.get("limit"), spec.get("subset_seed"), key)
