@@ -92,8 +92,21 @@ def build_model_from_config(config: Mapping[str, Any], train_dataset: Optional[S
     ckpt.attach_identity(model, spec["name"], kwargs)
     if spec.get("weights"):
         state = ckpt.load_checkpoint(spec["weights"])
-        ckpt.load_state_into(model, ckpt.inference_state(state), spec["weights"])
+        ckpt.load_state_into(model, _warm_start_state(model, ckpt.inference_state(state)), spec["weights"])
     return model
+
+
+#: Buffers that are training progress, not weights (the BoxInst ramp counter): a warm start
+#: (``model.weights``) begins a new run, so they keep the new model's initial value, and they may be
+#: absent on either side (a run fine-tuned with another mask loss). Resuming (``--resume``) restores them.
+TRAINING_PROGRESS_BUFFERS = ("boxinst_iter",)
+
+
+def _warm_start_state(model: Any, state: Mapping[str, Any]) -> dict[str, Any]:
+    own = getattr(model, "module", model).state_dict()
+    out = {k: v for k, v in state.items() if k.rsplit(".", 1)[-1] not in TRAINING_PROGRESS_BUFFERS}
+    out.update({k: v for k, v in own.items() if k.rsplit(".", 1)[-1] in TRAINING_PROGRESS_BUFFERS})
+    return out
 
 
 def _seed_everything(seed: int) -> None:
