@@ -138,3 +138,44 @@ def test_a_checkpoint_config_with_an_inherited_unread_path_still_loads():
     loaded = load_config(None, [], base=config)["data"]
     assert loaded["train"]["path"] is None and loaded["train"]["kwargs"] == {"num": 2}
     assert loaded["val"]["path"] == "val.json"
+
+
+# --- 3. one argument convention: key=value overrides before, between or after the options, for every verb -----------
+
+def _verb_parsers(parser=None, prefix=()):
+    """Every (sub)command's parser by its words, e.g. ("experiment", "ablation")."""
+    import argparse
+
+    from pomona.cli import build_parser
+
+    parser = parser or build_parser()
+    found = {prefix: parser}
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                found.update(_verb_parsers(sub, (*prefix, name)))
+    return found
+
+
+def test_every_verb_that_takes_overrides_takes_them_after_its_options(tmp_path):
+    from pomona.cli import parse_args
+
+    takes = {words for words, p in _verb_parsers().items() if any(a.dest == "overrides" for a in p._actions)}
+    assert {("train",), ("val",), ("experiment", "ablation"), ("experiment", "compare"),
+            ("experiment", "learning-curve"), ("experiment", "foreground")} <= takes
+    for words in takes:
+        argv = [*words, "FILE", "solver.epochs=1", "--out", str(tmp_path), "eval.limit=2", "--json", "seed=3"]
+        args = parse_args(argv)
+        assert args.overrides == ["solver.epochs=1", "eval.limit=2", "seed=3"], words
+        assert args.out == str(tmp_path) and args.json, words
+
+
+def test_left_over_options_and_overrides_to_verbs_without_them_are_still_usage_errors(capsys):
+    from pomona.cli import parse_args
+
+    with pytest.raises(SystemExit) as exc:
+        parse_args(["train", "FILE", "a=1", "--no-such-option"])
+    assert exc.value.code == 2 and "unrecognized arguments: --no-such-option" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        parse_args(["synth", "--out", "scenes", "solver.epochs=1"])  # synth has no config to override
+    assert "unrecognized arguments: solver.epochs=1" in capsys.readouterr().err

@@ -19,7 +19,7 @@ from typing import List, Optional
 from pomona import __version__
 from pomona.errors import PomonaError
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "parse_args"]
 
 
 def _verb_modules():
@@ -45,9 +45,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def parse_args(argv: Optional[List[str]] = None, parser: Optional[argparse.ArgumentParser] = None):
+    """The command line as a namespace; ``key=value`` overrides may stand before, between or after a
+    verb's options (:func:`pomona.cli._common.gather_overrides`)."""
+    from pomona.cli._common import gather_overrides
+
+    parser = parser or build_parser()
+    args, extra = parser.parse_known_args(argv)
+    gather_overrides(parser, args, extra)
+    return args
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parse_args(argv, parser)
     if not getattr(args, "func", None):
         parser.print_help()
         return 1

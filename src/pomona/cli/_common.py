@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from typing import Any, Callable, Optional
+from typing import Any, Callable, List, Optional
 
 import numpy as np
 
@@ -32,6 +32,28 @@ def emit(args: argparse.Namespace, data: Any, text: Optional[Callable[[Any], str
         sys.stdout.write(to_json(data) + "\n")
     else:
         sys.stdout.write(text(data).rstrip("\n") + "\n")
+
+
+def add_overrides_argument(parser: argparse.ArgumentParser, help: str) -> None:
+    """``key=value ...`` config overrides: the one convention of every verb that takes them.
+
+    They may stand anywhere after the verb's positional arguments -- before, between or after its
+    options (``pomona train CONFIG a=1 --out DIR b=2``): :func:`gather_overrides` adds the ones
+    argparse leaves over, in the order given.
+    """
+    parser.add_argument("overrides", nargs="*", metavar="key=value", help=help)
+    parser.set_defaults(takes_overrides=True)
+
+
+def gather_overrides(parser: argparse.ArgumentParser, args: argparse.Namespace, extra: List[str]) -> None:
+    """Append the arguments ``parse_known_args`` left over to ``args.overrides`` where the verb takes
+    overrides (:func:`add_overrides_argument`); anything else left over is argparse's usual error."""
+    if not extra:
+        return
+    stray = [item for item in extra if item.startswith("-") or not getattr(args, "takes_overrides", False)]
+    if stray:
+        parser.error(f"unrecognized arguments: {' '.join(stray)}")
+    args.overrides = [*args.overrides, *extra]
 
 
 INPUT_SIZE_HELP = ("N: shorter side N, longer side at most N (square N tiles, a 640x480 frame at 640); "
@@ -75,3 +97,4 @@ def inference_config(args: argparse.Namespace):
     if not asked and getattr(args, "inference_default", "fast") == "reference":
         return REFERENCE
     return InferenceConfig(precision=args.precision or "auto", backend=args.backend or "eager")
+

@@ -11,7 +11,7 @@ import argparse
 from pathlib import Path
 from typing import Callable, Dict, Tuple
 
-from pomona.cli._common import add_json_flag, emit
+from pomona.cli._common import add_json_flag, add_overrides_argument, emit
 
 ORDER = 80
 
@@ -86,8 +86,8 @@ def _localization_text(result, out) -> str:
 def _add_table_arguments(p: argparse.ArgumentParser, kind: str, example: str) -> None:
     p.add_argument("experiment_file", metavar="EXPERIMENT.yaml",
                    help=f"experiment definition (e.g. {example}): base training config, rows, budgets")
-    p.add_argument("overrides", nargs="*", metavar="key=value",
-                   help="overrides of the base training config (e.g. data.train.path=... solver.epochs=2)")
+    add_overrides_argument(p, "overrides of the base training config (e.g. data.train.path=... solver.epochs=2), "
+                              "also after the options")
     p.add_argument("--out", default=None, help="output folder (default: the file's output_dir)")
     p.add_argument("--checkpoints", nargs="+", default=[], metavar="ROW=CKPT",
                    help="evaluate these checkpoints instead of training the named rows (give it after "

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any, Dict, Optional
 
-from pomona.cli._common import add_input_size_flag, add_json_flag, emit
+from pomona.cli._common import add_input_size_flag, add_json_flag, add_overrides_argument, emit
 from pomona.errors import ConfigError
 
 ORDER = 40
@@ -19,25 +19,6 @@ def _add_options(parser: argparse.ArgumentParser) -> None:
     add_json_flag(parser)
 
 
-def split_overrides(args: argparse.Namespace, add_options) -> None:
-    """Let options follow the overrides (``CONFIG a=1 --out DIR b=2``): argparse hands everything after
-    CONFIG to ``args.overrides``; options found there are parsed into ``args`` and removed."""
-    options = argparse.ArgumentParser(prog=f"pomona {args.verb}", add_help=False)
-    add_options(options)
-    parsed, rest = options.parse_known_args(args.overrides)
-    for key, value in vars(parsed).items():
-        if value not in (None, False):
-            setattr(args, key, value)
-        elif not hasattr(args, key):
-            setattr(args, key, value)
-    unknown = [item for item in rest if item.startswith("-")]
-    if unknown:
-        from pomona.errors import ConfigError
-
-        raise ConfigError(f"unknown option {unknown[0]!r}", "command line")
-    args.overrides = rest
-
-
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
         "train",
@@ -46,7 +27,7 @@ def register(subparsers) -> None:
                     "Multi-GPU / multi-node: torchrun --nproc_per_node N -m pomona train CONFIG.yaml",
     )
     parser.add_argument("config", help="YAML config (may use _base_: other.yaml)")
-    parser.add_argument("overrides", nargs=argparse.REMAINDER, metavar="key=value", help="config overrides")
+    add_overrides_argument(parser, "config overrides (also after the options)")
     _add_options(parser)
     parser.set_defaults(func=run)
 
@@ -91,7 +72,6 @@ def run(args: argparse.Namespace) -> int:
     from pomona.engine.input_size import parse_input_size
     from pomona.engine.train import train
 
-    split_overrides(args, _add_options)
     overrides = list(args.overrides)
     if args.input_size is not None:
         min_size, max_size = parse_input_size(args.input_size)

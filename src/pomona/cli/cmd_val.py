@@ -18,8 +18,8 @@ import argparse
 from pathlib import Path
 from typing import Any, Dict, List
 
-from pomona.cli._common import (add_inference_flags, add_input_size_flag, add_json_flag, emit, inference_config,
-                                to_json)
+from pomona.cli._common import (add_inference_flags, add_input_size_flag, add_json_flag, add_overrides_argument,
+                                emit, inference_config, to_json)
 from pomona.errors import CheckpointError, ConfigError
 
 ORDER = 41
@@ -35,8 +35,8 @@ def register(subparsers) -> None:
                     "(its eval.checkpoint, else OUTPUT_DIR/checkpoint_last.pt is used).",
     )
     parser.add_argument("target", metavar="CONFIG_OR_CKPT", help="checkpoint file or YAML config")
-    parser.add_argument("overrides", nargs=argparse.REMAINDER, metavar="key=value",
-                        help="config overrides (eval.*, data.val.*; of model.* only model.kwargs.min_size/max_size)")
+    add_overrides_argument(parser, "config overrides (eval.*, data.val.*; of model.* only "
+                                   "model.kwargs.min_size/max_size), also after the options")
     _add_options(parser)
     parser.set_defaults(func=run)
 
@@ -143,9 +143,6 @@ def run(args: argparse.Namespace) -> int:
     from pomona.engine.train import import_config_modules
     from pomona.inference import prepare_inference
 
-    from pomona.cli.cmd_train import split_overrides
-
-    split_overrides(args, _add_options)
     # The model comes from the checkpoint: a model.* override must take effect or be refused.
     size_request, size_source, args.overrides = input_size_overrides(args.overrides, args.input_size)
     config, ckpt_path, ckpt_data, left_out = _resolve(args)
