@@ -4,13 +4,16 @@
 built-in demo model (or any checkpoint, or the scenes' ground-truth masks), localizes every apple,
 and compares the result with the generator's exact truth. It writes, under ``out_dir``:
 
-- ``frames/<id>.json``: the per-frame result (schema ``pomona.picking/1``, see :mod:`pomona.predict`)
+- ``frames/<id>.json``: the per-frame result (schema ``pomona.picking/1``, see :mod:`pomona.pipeline.record`)
   with a ``truth`` section (matches, picking-point errors);
 - ``frames/<id>_overlay.png``: the paper's Fig. 12 style picture (blue = pickable, red = not);
 - ``summary.json`` and ``report.md``: detection precision/recall, pickable decisions and 3D errors;
 - with a model and the real data of ``shared/data`` present (AppleBBCH81 validation crops, real orchard
   photos the built-in model never trained on): ``real/<name>_overlay.png`` and a "real photos" section,
   the share of annotated apples the model finds there (box IoU >= 0.5, above its score threshold).
+
+The scenes go through the same :class:`pomona.pipeline.Pipeline` as ``pomona predict``; the demo
+adds a sink that writes the ``truth`` section into each record before the JSON and overlay sinks.
 """
 
 from __future__ import annotations
@@ -18,33 +21,20 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import time
-from importlib import resources
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
 from pomona.data.frame import RGBDFrame
-from pomona.errors import ModelError
-from pomona.localize import Apple, LocalizeConfig, localize
+from pomona.localize import Apple, LocalizeConfig
+from pomona.resources import BUILTIN_MODEL as DEMO_CHECKPOINT
+from pomona.resources import builtin_model_path as demo_checkpoint_path
 from pomona.utils.io import atomic_write_text
 
 __all__ = ["DEMO_CHECKPOINT", "demo_checkpoint_path", "run_demo", "match_masks"]
 
 PathLike = Union[str, "os.PathLike[str]"]
-#: file name of the built-in demo model inside the package's resources
-DEMO_CHECKPOINT = "demo_model.pt"
-
-
-def demo_checkpoint_path() -> Path:
-    """Path of the built-in demo checkpoint (raises :class:`ModelError` when this install lacks it)."""
-    path = Path(str(resources.files("pomona") / "resources" / DEMO_CHECKPOINT))
-    if not path.is_file():
-        raise ModelError(
-            "the built-in demo model is not in this install; pass --model CKPT or --masks gt", path
-        )
-    return path
 
 
 def mask_iou_matrix(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
@@ -141,7 +131,8 @@ def _report(summary: Dict[str, Any], settings: Dict[str, Any]) -> str:
              f"{summary['frames']} synthetic scenes (seed {settings['seed']}, camera {settings['camera']}, "
              f"{settings['size'][0]}x{settings['size'][1]})"
              + (f"; the model resizes to: {describe_input_size(settings['input_size'])}"
-                if settings.get("input_size") else "") + ".", "",
+                if settings.get("input_size") else "")
+             + (f"; {settings['threads']} CPU thread(s)" if settings.get("threads") else "") + ".", "",
              "| quantity | value |", "|---|---|",
              f"| apples in the truth (visible, incl. next row) | {summary['truth_apples']} |",
              f"| apples predicted | {summary['predicted_apples']} |",
@@ -212,6 +203,33 @@ def _real_photo_section(predictor: Any, data_dir: Path, num: int, out: Path) -> 
             "share": found / max(1, boxes), "iou_threshold": 0.5, "score_threshold": predictor.score_threshold}
 
 
+def demo_frame(index: int, seed: int = 2026, camera: str = "realsense-d435", size: Tuple[int, int] = (640, 480)
+               ) -> Tuple[RGBDFrame, str, Any]:
+    """Scene ``index`` of the demo: (the RGB-D frame ``scene_<index>``, its source name, its truth
+    :class:`~pomona.data.sample.Instances`)."""
+    from pomona.data.synthetic import generate_scene
+
+    sample = generate_scene(index, seed=seed, camera=camera, size=size)
+    frame = RGBDFrame(sample.image, sample.depth, sample.intrinsics, frame_id=f"scene_{index:04d}")
+    return frame, f"synthetic scene {index} (seed {seed})", sample.instances
+
+
+class _TruthSink:
+    """Adds the ``truth`` section (matches with the generator's exact truth) to each record."""
+
+    def __init__(self) -> None:
+        self.records: List[Dict[str, Any]] = []
+
+    def write(self, record: Any) -> None:
+        truth = record.item.truth
+        record.data["truth"] = _truth_section(record.apples, record.masks, record.scores, truth.masks,
+                                              truth.attributes)
+        self.records.append(record.data)
+
+    def close(self) -> None:
+        pass
+
+
 def run_demo(
     out_dir: PathLike,
     *,
@@ -227,6 +245,7 @@ def run_demo(
     input_size: Optional[Tuple[int, int]] = None,
     real_photos: int = 6,
     data_dir: Optional[PathLike] = None,
+    threads: Optional[int] = None,
 ) -> Dict[str, Any]:
     """Run the whole pipeline on ``num`` synthetic scenes and write results under ``out_dir``.
 
@@ -239,48 +258,36 @@ def run_demo(
         input_size: ``(min_size, max_size)`` to run the model at (default: the size it was trained at).
         real_photos: also run the model on this many AppleBBCH81 validation crops from ``data_dir``
             (default: ``shared/data`` beside the checkout, or ``$POMONA_SHARED_DATA``), when present.
+        threads: torch's intra-op threads for the run (default: as set); the count used is in
+            ``settings["threads"]``.
 
     Returns:
         The summary dict that is also written to ``summary.json``.
     """
-    from pomona.data.synthetic import generate_scene
-    from pomona.predict import Predictor, load_predictor, picking_result, write_overlay
+    import torch
 
+    from pomona.pipeline import InputFrame, JsonFileSink, OverlaySink, Pipeline, Predictor, TruthMasks, load_predictor
+
+    if threads is not None:
+        torch.set_num_threads(int(threads))
     out = Path(out_dir)
-    (out / "frames").mkdir(parents=True, exist_ok=True)
     config = dataclasses.replace(LocalizeConfig(), method=method)
     predictor: Optional[Predictor] = None
     if use_truth_masks:
-        model_name = "masks:ground-truth"
+        masks_source: Any = TruthMasks(name="masks:ground-truth")
     else:
         ckpt = Path(checkpoint) if checkpoint is not None else demo_checkpoint_path()
         predictor = load_predictor(ckpt, localize_config=config, score_threshold=score_threshold,
                                    input_size=input_size, input_size_source="--input-size" if input_size else None)
         score_threshold = predictor.score_threshold
-        model_name = predictor.model_name
-    frames: List[Dict[str, Any]] = []
-    indices = range(int(num))
-    if progress:
-        from tqdm import tqdm
-
-        indices = tqdm(indices, desc="demo", unit="frame")
-    for i in indices:
-        sample = generate_scene(i, seed=seed, camera=camera, size=size)
-        frame = RGBDFrame(sample.image, sample.depth, sample.intrinsics, frame_id=f"scene_{i:04d}")
-        gt_masks = sample.instances.masks
-        if predictor is None:
-            start = time.perf_counter()
-            apples = localize(gt_masks, frame, None, config)
-            timings = {"model": 0.0, "postprocess": 0.0, "localize": (time.perf_counter() - start) * 1e3}
-            record = picking_result(frame, apples, model_name, config, timings)
-            masks, scores = gt_masks, None
-        else:
-            record, apples, masks = predictor.predict_frame(frame)
-            scores = np.array([a.score for a in apples], np.float32) if apples else np.zeros(0, np.float32)
-        record["truth"] = _truth_section(apples, masks, scores, gt_masks, sample.instances.attributes)
-        atomic_write_text(out / "frames" / f"{frame.frame_id}.json", json.dumps(record, indent=2) + "\n")
-        write_overlay(frame, apples, out / "frames" / f"{frame.frame_id}_overlay.png", masks=masks)
-        frames.append(record)
+        masks_source = predictor
+    model_name = masks_source.name
+    truth_sink = _TruthSink()
+    pipeline = Pipeline(masks_source, config,
+                        [truth_sink, JsonFileSink(out / "frames"), OverlaySink(out / "frames")])
+    pipeline.run((InputFrame(*demo_frame(i, seed, camera, size)) for i in range(int(num))), progress=progress,
+                 total=int(num))
+    frames = truth_sink.records
     summary = _aggregate(frames)
     if predictor is not None and real_photos > 0:
         from pomona.experiments.real_data import default_shared_data
@@ -292,7 +299,8 @@ def run_demo(
             summary["real_photos_skipped"] = f"no AppleBBCH81 data at {data / 'applebbch81'}"
     settings = {"model": model_name, "method": method, "seed": seed, "camera": camera, "size": list(size),
                 "num": int(num), "score_threshold": score_threshold,
-                "input_size": predictor.input_size if predictor is not None else None}
+                "input_size": predictor.input_size if predictor is not None else None,
+                "threads": torch.get_num_threads()}
     summary["settings"] = settings
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     atomic_write_text(out / "report.md", _report(summary, settings))

@@ -98,3 +98,25 @@ def inference_config(args: argparse.Namespace):
         return REFERENCE
     return InferenceConfig(precision=args.precision or "auto", backend=args.backend or "eager")
 
+
+def add_threads_flag(parser: argparse.ArgumentParser) -> None:
+    """``--threads N``: torch's intra-op threads for the run (see :func:`apply_threads`)."""
+    parser.add_argument(
+        "--threads", type=int, default=None, metavar="N",
+        help="CPU threads for the model (default: torch's, one per core); on a machine busy with other "
+             "work, fewer threads than cores can be many times faster. The output says which count ran",
+    )
+
+
+def apply_threads(args: argparse.Namespace) -> int:
+    """Set ``--threads`` (when given) and return the thread count the run uses, for its output."""
+    import torch
+
+    from pomona.errors import ConfigError
+
+    threads = getattr(args, "threads", None)
+    if threads is not None:
+        if threads < 1:
+            raise ConfigError(f"--threads must be >= 1, got {threads}", "--threads")
+        torch.set_num_threads(int(threads))
+    return int(torch.get_num_threads())

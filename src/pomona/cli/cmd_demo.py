@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from pomona.cli._common import add_input_size_flag, add_json_flag, emit
+from pomona.cli._common import add_input_size_flag, add_json_flag, add_threads_flag, apply_threads, emit
 from pomona.errors import ConfigError
 
 ORDER = 0
@@ -31,6 +31,7 @@ def register(subparsers) -> None:
                    help="also run the model on N real AppleBBCH81 validation crops when shared/data is present "
                         "(default 6; 0 = off)")
     p.add_argument("--data", default=None, help="shared real-data folder (default: ../shared/data beside the checkout)")
+    add_threads_flag(p)
     add_json_flag(p)
     p.set_defaults(func=run)
 
@@ -47,10 +48,12 @@ def run(args: argparse.Namespace) -> int:
     if args.input_size is not None and args.masks == "gt":
         raise ConfigError("--input-size is the input size of the model; --masks gt runs none", "--input-size")
     input_size = None if args.input_size is None else parse_input_size(args.input_size)
+    threads = apply_threads(args)
     summary = run_demo(
         args.out, num=args.num, seed=args.seed, camera=args.camera, size=parse_size(args.size), checkpoint=args.model,
         use_truth_masks=args.masks == "gt", method=args.method, score_threshold=args.score_threshold,
         progress=not args.json, input_size=input_size, real_photos=args.real, data_dir=args.data,
+        threads=threads,
     )
     emit(args, summary, lambda s: _report(s, s["settings"]) + f"\nwritten to {args.out}/")
     return 0

@@ -1,17 +1,20 @@
-"""`pomona predict`: masks (from a model or a file) + RGB-D -> picking points, JSON + overlay per frame."""
+"""`pomona predict`: masks (from a model or a file) + RGB-D -> picking points, JSON + overlay per frame.
+
+Parses the flags and runs :class:`pomona.pipeline.Pipeline` with the sinks they ask for.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
 import os
-import re
 import sys
-import time
 from pathlib import Path
 from typing import Any, Dict, List
 
-from pomona.cli._common import add_inference_flags, add_input_size_flag, add_json_flag, emit, inference_config
+from pomona.cli._common import (
+    add_inference_flags, add_input_size_flag, add_json_flag, add_threads_flag, apply_threads, emit, inference_config,
+)
 from pomona.errors import ConfigError
 
 ORDER = 60
@@ -24,14 +27,16 @@ def register(subparsers) -> None:
         description=(
             "For each frame: segment apples with --model (or take --masks), decide which are pickable "
             "(enclosing-circle IoU, centre on the apple, depth) and compute 3D picking points. Writes "
-            "<out>/<frame>.json (schema pomona.picking/1) and <out>/<frame>_overlay.png (blue = pickable, "
-            "red = not)."
+            "<out>/<frame>.json (schema pomona.picking/1: picking data plus each mask's box, score and COCO RLE) "
+            "and <out>/<frame>_overlay.png (blue = pickable, red = not); --format coco writes "
+            "<out>/coco_results.json instead, which pycocotools scores directly."
         ),
     )
     src = p.add_mutually_exclusive_group()
     src.add_argument("--model", metavar="CKPT",
-                     help="checkpoint written by `pomona train` (default, without --masks: the built-in model, "
-                          "trained on real orchard photos and synthetic scenes; see its MODEL_CARD.md)")
+                     help="'builtin' (the default without --masks: the built-in model, trained on real orchard "
+                          "photos and synthetic scenes; see its MODEL_CARD.md), a checkpoint written by "
+                          "`pomona train`, or an .onnx file written by pomona.models.export.export_onnx")
     src.add_argument(
         "--masks",
         metavar="MASKS",
@@ -40,6 +45,12 @@ def register(subparsers) -> None:
     )
     p.add_argument("inputs", nargs="*", metavar="INPUT", help="colour image(s), frame folder(s) or dataset(s)")
     p.add_argument("--out", metavar="DIR", help="output folder (per-frame JSON + overlay; not with --source)")
+    p.add_argument(
+        "--format", choices=("picking", "coco"), default="picking",
+        help="picking: <frame>.json (pomona.picking/1) + overlay per frame (default); coco: one COCO results "
+        "file <out>/coco_results.json (image ids of an annotated dataset input, category_id = model label; "
+        "the score threshold defaults to 0 there, since AP needs every detection)",
+    )
     stream = p.add_argument_group(
         "streaming", "frames from a camera or a recording, one JSON line per frame (--source ... --jsonl FILE)"
     )
@@ -77,35 +88,34 @@ def register(subparsers) -> None:
     p.add_argument("--device", default="cpu", help="torch device for --model")
     add_input_size_flag(p, "run --model at this network input size (default: the size it was trained at)")
     p.add_argument("--no-overlay", action="store_true", help="write only the JSON")
+    add_threads_flag(p)
     add_inference_flags(p)
     add_json_flag(p)
     p.set_defaults(func=run)
 
 
-def _predictor_or_masks(args: argparse.Namespace, config):
-    """(predictor, None) for --model on the inference path the flags ask for, else (None, external masks)."""
+def _mask_source(args: argparse.Namespace, config):
+    """The mask source the flags ask for: a :class:`~pomona.pipeline.Predictor` for ``--model``
+    (default ``builtin``) on the inference path of the flags, else the ``--masks`` source."""
     from pomona.engine.input_size import parse_input_size
-    from pomona.predict import ExternalMasks, load_predictor
+    from pomona.pipeline import BUILTIN, load_predictor, open_masks
 
-    if args.model is None and args.masks is None:
-        from pomona.demo import demo_checkpoint_path
-
-        args.model = str(demo_checkpoint_path())
-    if args.model:
-        size = None if args.input_size is None else parse_input_size(args.input_size)
-        return load_predictor(args.model, device=args.device, score_threshold=args.score_threshold,
-                              localize_config=config, inference=inference_config(args), input_size=size,
-                              input_size_source="--input-size" if size else "the checkpoint"), None
-    if args.input_size is not None:
-        raise ConfigError("--input-size is the input size of --model; given masks (--masks) are used as they are",
-                          "--input-size")
-    return None, ExternalMasks(args.masks)
+    if args.masks is not None:
+        if args.input_size is not None:
+            raise ConfigError("--input-size is the input size of --model; given masks (--masks) are used as they are",
+                              "--input-size")
+        return open_masks(args.masks)
+    size = None if args.input_size is None else parse_input_size(args.input_size)
+    score_threshold = args.score_threshold
+    if score_threshold is None and args.format == "coco":
+        score_threshold = 0.0  # AP is computed over every detection the model gives, as in `pomona val`
+    return load_predictor(args.model or BUILTIN, device=args.device, score_threshold=score_threshold,
+                          localize_config=config, inference=inference_config(args), input_size=size,
+                          input_size_source="--input-size" if size else "the checkpoint")
 
 
 def run(args: argparse.Namespace) -> int:
-    from pomona.localize import LocalizeConfig, localize
-    from pomona.predict import iter_input_frames, picking_result, write_overlay
-    from pomona.utils.io import atomic_write_text
+    from pomona.localize import LocalizeConfig
 
     config = LocalizeConfig(
         method=args.method,
@@ -118,53 +128,67 @@ def run(args: argparse.Namespace) -> int:
     )
     if args.score_threshold is not None and not 0.0 <= args.score_threshold <= 1.0:
         raise ConfigError(f"--score-threshold must lie in [0, 1], got {args.score_threshold}")
+    threads = apply_threads(args)
     if getattr(args, "source", None) is not None:
-        return _run_stream(args, config)
+        return _run_stream(args, config, threads)
     if not args.inputs or not args.out:
         raise ConfigError("give INPUT(s) and --out DIR, or --source SRC and --jsonl FILE")
-    predictor, external = _predictor_or_masks(args, config)
+    from pomona.pipeline import CocoResultsSink, JsonFileSink, OverlaySink, Pipeline, iter_input_frames
+
+    masks = _mask_source(args, config)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    summary: List[Dict[str, Any]] = []
-    sized: List[Any] = []  # apples with a size, of every frame: the depth-unit check of the summary
-    used_names: Dict[str, int] = {}
+    if args.format == "coco":
+        files = {"coco_results": CocoResultsSink(out / "coco_results.json")}
+    else:
+        files = {"json": JsonFileSink(out)}
+        if not args.no_overlay:
+            files["overlay"] = OverlaySink(out)
+    summary = _Summary(files)
+    pipeline = Pipeline(masks, config, [*files.values(), summary])
     frames = iter_input_frames(
         args.inputs, args.depth, args.intrinsics, args.depth_unit, prefer_datasets=args.masks == "gt"
     )
-    for item in frames:
-        frame = item.frame
-        if predictor is not None:
-            result, apples, masks = predictor.predict_frame(frame, source=item.source)
-        else:
-            masks, scores, description = external.masks_for(item)
-            start = time.perf_counter()
-            apples = localize(masks, frame, scores, config)
-            timings = {"localize": (time.perf_counter() - start) * 1e3}
-            result = picking_result(frame, apples, external.name, config, timings)
-            result["mask_source"] = description
-        sized.extend(a for a in apples if a.diameter_m is not None)
-        stem = _unique_stem(frame.frame_id or Path(item.source).stem, used_names)
-        json_path = out / f"{stem}.json"
-        atomic_write_text(json_path, json.dumps(result, indent=2) + "\n")
-        entry = {
-            "frame_id": frame.frame_id,
-            "num_apples": result["num_apples"],
-            "num_pickable": result["num_pickable"],
-            "timings_ms": result["timings_ms"],
-            "json": os.fspath(json_path),
-        }
-        if not args.no_overlay:
-            overlay_path = out / f"{stem}_overlay.png"
-            from pomona.localize import resize_masks
-
-            tinted = resize_masks(masks, frame.height, frame.width) if len(masks) else None
-            write_overlay(frame, apples, overlay_path, tinted)
-            entry["overlay"] = os.fspath(overlay_path)
-        summary.append(entry)
-    warnings = _depth_unit_warnings(sized, config)
-    emit(args, {"out": os.fspath(out), "input_size": predictor.input_size if predictor else None, "frames": summary,
-                "warnings": warnings}, _text)
+    pipeline.run(frames)
+    data: Dict[str, Any] = {"out": os.fspath(out), "threads": threads,
+                            "input_size": getattr(masks, "input_size", None), "frames": summary.entries}
+    if args.format == "coco":
+        data["coco_results"] = os.fspath(files["coco_results"].path)
+    data["notes"] = _notes(pipeline)
+    data["warnings"] = _depth_unit_warnings(summary.sized, config)
+    emit(args, data, _text)
     return 0
+
+
+class _Summary:
+    """The last sink: one summary entry per frame (counts, timings, the files written for it), and
+    the sized apples of the run for the depth-unit check."""
+
+    def __init__(self, files: Dict[str, Any]):
+        self.files, self.entries, self.sized = files, [], []
+
+    def write(self, record: Any) -> None:
+        from pomona.pipeline.sinks import last_path
+
+        data = record.data
+        self.sized.extend(a for a in record.apples if a.diameter_m is not None)
+        entry = {"frame_id": data["frame_id"], "num_apples": data["num_apples"],
+                 "num_pickable": data["num_pickable"], "timings_ms": data["timings_ms"]}
+        for key in ("json", "overlay"):
+            if key in self.files:
+                entry[key] = last_path(self.files[key])
+        self.entries.append(entry)
+
+    def close(self) -> None:
+        pass
+
+
+def _notes(pipeline: Any) -> List[str]:
+    """The pipeline's notes (e.g. that no depth was given), each printed once to stderr."""
+    notes = pipeline.notes()
+    for note in notes:
+        print(f"note: {note}", file=sys.stderr)
+    return notes
 
 
 def _depth_unit_warnings(apples: List[Any], config: Any) -> List[str]:
@@ -178,25 +202,9 @@ def _depth_unit_warnings(apples: List[Any], config: Any) -> List[str]:
     return [warning]
 
 
-class _SizeWatch:
-    """A record writer that keeps the sizes of the first apples it writes, for the depth-unit check."""
-
-    def __init__(self, writer: Any, keep: int = 10000):
-        self.writer, self.keep, self.apples = writer, keep, []
-
-    @property
-    def count(self) -> int:
-        return self.writer.count
-
-    def write(self, record: Dict[str, Any]) -> None:
-        if len(self.apples) < self.keep:
-            self.apples.extend(a for a in record.get("apples", []) if a.get("diameter_m") is not None)
-        self.writer.write(record)
-
-
-def _run_stream(args: argparse.Namespace, config: Any) -> int:
+def _run_stream(args: argparse.Namespace, config: Any, threads: int) -> int:
     """``--source``: frames from a camera, recording, bag or folder -> one JSON line each."""
-    from pomona.predict import JsonLinesWriter, stream_predict
+    from pomona.pipeline import JsonLinesSink, OverlaySink, Pipeline, stream_items
     from pomona.sources import open_source
 
     if args.inputs or args.out:
@@ -205,6 +213,8 @@ def _run_stream(args: argparse.Namespace, config: Any) -> int:
         raise ConfigError("--source needs --jsonl FILE for its records")
     if args.masks == "gt":
         raise ConfigError("--masks gt needs an annotated dataset as INPUT, not a --source")
+    if args.format != "picking":
+        raise ConfigError("--format coco needs INPUT(s) and --out; a --source writes --jsonl records", "--format")
     options = {
         "color_topic": args.color_topic, "depth_topic": args.depth_topic, "info_topic": args.info_topic,
         "sync_tolerance": None if args.sync_tolerance is None else args.sync_tolerance / 1e3,
@@ -212,20 +222,22 @@ def _run_stream(args: argparse.Namespace, config: Any) -> int:
     }
     if args.depth_unit is not None:
         options["depth_unit"] = args.depth_unit
-    predictor, external = _predictor_or_masks(args, config)
-    if args.overlay_dir:
-        Path(args.overlay_dir).mkdir(parents=True, exist_ok=True)
-    with open_source(args.source, **options) as source, JsonLinesWriter(args.jsonl) as writer:
-        watch = _SizeWatch(writer)
-        report = stream_predict(
-            source, watch, predictor, external, config, overlay_dir=args.overlay_dir,
-            progress=False if args.no_progress or args.json else None,
-        )
+    masks = _mask_source(args, config)
+    with open_source(args.source, **options) as source:
+        sinks: List[Any] = [JsonLinesSink(args.jsonl)]
+        if args.overlay_dir:
+            sinks.append(OverlaySink(args.overlay_dir, suffix=""))
+        watch = _Summary({})
+        pipeline = Pipeline(masks, config, [*sinks, watch])
+        report = pipeline.run(stream_items(source), progress=False if args.no_progress or args.json else None,
+                              total=getattr(source, "length", None))
         report.update({"source": source.name, "spec": os.fspath(args.source), "jsonl": os.fspath(args.jsonl),
-                       "input_size": predictor.input_size if predictor else None})
+                       "threads": threads, "input_size": getattr(masks, "input_size", None),
+                       "skipped": dict(source.stats.skipped), "chosen": dict(source.stats.chosen)})
         for warning in source.stats.warnings[:5]:
             print(f"warning: {warning}", file=sys.stderr)
-        report["warnings"] = _depth_unit_warnings(watch.apples, config)
+        report["notes"] = _notes(pipeline)
+        report["warnings"] = _depth_unit_warnings(watch.sized, config)
     emit(args, report, _stream_text)
     return 0
 
@@ -234,6 +246,7 @@ def _stream_text(data: Dict[str, Any]) -> str:
     t, per = data["time_s"], data["per_frame_ms"]
     lines = [f"{data['frames']} frame(s) from {data['source']} {data['spec']} -> {data['jsonl']}"]
     lines += _input_size_lines(data)
+    lines.append(f"threads: {data['threads']}")
     if data["chosen"]:
         lines.append("using " + ", ".join(f"{k} {v}" for k, v in data["chosen"].items()))
     if data["skipped"]:
@@ -246,13 +259,6 @@ def _stream_text(data: Dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _unique_stem(name: str, used: Dict[str, int]) -> str:
-    stem = re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "frame"
-    count = used.get(stem, 0)
-    used[stem] = count + 1
-    return stem if count == 0 else f"{stem}_{count}"
-
-
 def _input_size_lines(data: Dict[str, Any]) -> List[str]:
     if not data.get("input_size"):
         return []
@@ -262,12 +268,15 @@ def _input_size_lines(data: Dict[str, Any]) -> List[str]:
 
 
 def _text(data: Dict[str, Any]) -> str:
-    lines = _input_size_lines(data)
+    lines = _input_size_lines(data) + [f"threads: {data['threads']}"]
     for f in data["frames"]:
         t = f["timings_ms"]
         lines.append(
             f"{f['frame_id']}: {f['num_apples']} apples, {f['num_pickable']} pickable "
-            f"(model {t['model']:.1f} ms, localize {t['localize']:.1f} ms) -> {f['json']}"
+            f"(model {t['model']:.1f} ms, localize {t['localize']:.1f} ms)" + (f" -> {f['json']}" if f.get("json") else "")
         )
-    lines.append(f"{len(data['frames'])} frame(s) written to {data['out']}")
+    if data.get("coco_results"):
+        lines.append(f"{len(data['frames'])} frame(s): COCO results written to {data['coco_results']}")
+    else:
+        lines.append(f"{len(data['frames'])} frame(s) written to {data['out']}")
     return "\n".join(lines)

@@ -143,6 +143,14 @@ class AnnotatedDataset(Sequence[Sample]):
         for record in self.records:
             yield self._loader(record)
 
+    def instances(self, index: int) -> Instances:
+        """The annotations of image ``index``, decoded without reading the image where the
+        reader can (its loader has ``load_instances(record)``), else from the full sample."""
+        load = getattr(self._loader, "load_instances", None)
+        if callable(load):
+            return load(self.records[index])
+        return self[index].instances
+
     def subset(self, indices: Sequence[int]) -> "AnnotatedDataset":
         return AnnotatedDataset(
             self.categories, [self.records[i] for i in indices], self._loader, self.source, self.has_masks,

@@ -21,7 +21,6 @@ import copy
 import io
 import logging
 import os
-import tempfile
 import time
 import warnings
 from typing import Any, Dict, List, Optional, Sequence, Tuple
@@ -189,46 +188,15 @@ class SOLOv2Inference(nn.Module):
         return buffer.getvalue()
 
     def _export_session(self, shape: Tuple[int, ...]):
-        if self.config.backend == "openvino":
-            return self._openvino_session(shape)
-        try:
-            import onnxruntime as ort
-        except ImportError as exc:
-            raise ModelError("the onnxruntime path needs pomona[deploy] (pip install onnx onnxruntime)") from exc
-        model_bytes = self._onnx_bytes(shape)
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = torch.get_num_threads()
-        options.inter_op_num_threads = 1
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        # Idle onnxruntime threads spin by default and steal the cores post-processing needs.
-        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        session = ort.InferenceSession(model_bytes, options, providers=["CPUExecutionProvider"])
-        return lambda x: session.run(None, {"images": x})
+        from pomona.models.export import open_session
 
-    def _openvino_session(self, shape: Tuple[int, ...]):
-        try:
-            import openvino as ov
-        except ImportError as exc:
-            raise ModelError("the openvino path needs pomona[deploy] (pip install openvino)") from exc
-        model_bytes = self._onnx_bytes(shape)
-        core = ov.Core()
-        with tempfile.TemporaryDirectory() as tmp:  # OpenVINO reads ONNX from a file; the compiled model is in memory
-            path = os.path.join(tmp, "network.onnx")
-            with open(path, "wb") as fh:
-                fh.write(model_bytes)
-            compiled = core.compile_model(core.read_model(path), "CPU", {
-                "INFERENCE_PRECISION_HINT": "bf16" if self.precision == "bf16" else "f32",
-                "INFERENCE_NUM_THREADS": torch.get_num_threads(),
-                "PERFORMANCE_HINT": "LATENCY",
-            })
-        request = compiled.create_infer_request()
-        outputs = list(compiled.outputs)
-
-        def run(x):
-            result = request.infer({"images": x})
-            return [result[o] for o in outputs]
-
-        return run
+        if self.config.backend == "onnxruntime":
+            try:
+                import onnxruntime  # noqa: F401
+            except ImportError as exc:
+                raise ModelError("the onnxruntime path needs pomona[deploy] (pip install onnx onnxruntime)") from exc
+        # the same reader that serves files written by export_onnx (pomona predict --model x.onnx)
+        return open_session(self._onnx_bytes(shape), self.config.backend, self.precision, torch.get_num_threads())
 
 
 class GenericInference(nn.Module):

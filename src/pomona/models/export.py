@@ -28,10 +28,13 @@ from pomona.errors import CheckpointError, ModelError
 from pomona.models.solov2.postprocess import PostprocessConfig, predict_batch
 from pomona.utils.io import atomic_write_bytes
 
-__all__ = ["export_onnx", "SOLOv2Runner", "load_onnx_runner", "METADATA_KEY"]
+__all__ = ["export_onnx", "SOLOv2Runner", "load_onnx_runner", "open_session", "read_metadata", "METADATA_KEY",
+           "ONNX_BACKENDS"]
 
 PathLike = Union[str, "os.PathLike[str]"]
 METADATA_KEY = "pomona"
+#: runtimes that run an ONNX graph
+ONNX_BACKENDS = ("onnxruntime", "openvino")
 
 
 class _NetworkOutputs(nn.Module):
@@ -69,6 +72,7 @@ def _metadata(model: nn.Module, input_size: Tuple[int, int]) -> dict:
         "strides": list(model.strides),
         "num_classes": int(model.num_classes),
         "test_cfg": dataclasses.asdict(model.test_cfg),
+        "model_name": getattr(model, "pomona_name", None),
     }
 
 
@@ -118,13 +122,21 @@ class SOLOv2Runner:
     ``runner.last_network_outputs`` keeps the raw outputs of the last image for inspection.
     """
 
-    def __init__(self, network_fn: Callable[[np.ndarray], Sequence], meta: dict):
+    def __init__(self, network_fn: Callable[[np.ndarray], Sequence], meta: dict, description: Optional[dict] = None):
         self.network_fn = network_fn
         self.meta = meta
         self.input_size = tuple(meta["input_size"])
         self.test_cfg = PostprocessConfig(**meta["test_cfg"])
         self.num_levels = len(meta["num_grids"])
+        self.pomona_name = meta.get("model_name") or "solov2"
         self.last_network_outputs: List[Tensor] = []
+        #: ``{"preprocess_s", "model_s", "postprocess_s"}`` of the last call (what the predictor reads)
+        self.last_timing: Dict[str, float] = {}
+        self._description = dict(description or {"backend": "pytorch", "precision": "fp32"})
+
+    def describe(self) -> dict:
+        """The path this runner takes (backend, precision, the ONNX file), for result files."""
+        return {**self._description, "input_size": list(self.input_size)}
 
     @classmethod
     def from_model(cls, model: nn.Module, input_size: Tuple[int, int]) -> "SOLOv2Runner":
@@ -152,38 +164,123 @@ class SOLOv2Runner:
         return padded.numpy(), size
 
     def __call__(self, images: Sequence[Tensor]) -> List[Dict[str, Tensor]]:
+        import time
+
         results = []
+        timing = {"preprocess_s": 0.0, "model_s": 0.0, "postprocess_s": 0.0}
         for image in images:
             if not isinstance(image, Tensor) or image.dim() != 3 or image.shape[0] != 3:
                 raise ModelError(f"expected image tensors [3, H, W], got {getattr(image, 'shape', type(image))}")
+            t0 = time.perf_counter()
             x, resized = self.preprocess(image)
+            t1 = time.perf_counter()
             outs = [torch.as_tensor(np.asarray(o)) for o in self.network_fn(x)]
+            t2 = time.perf_counter()
             self.last_network_outputs = outs
             n = self.num_levels
             results += predict_batch(
                 outs[:n], outs[n : 2 * n], outs[2 * n], strides=self.meta["strides"], input_size=self.input_size,
                 image_sizes=[resized], original_sizes=[tuple(image.shape[-2:])], cfg=self.test_cfg,
             )
+            for key, value in zip(timing, (t1 - t0, t2 - t1, time.perf_counter() - t2)):
+                timing[key] += value
+        self.last_timing = timing
         return results
 
 
-def load_onnx_runner(path: PathLike, providers: Optional[Sequence[str]] = None) -> SOLOv2Runner:
-    """An onnxruntime :class:`SOLOv2Runner` for a file written by :func:`export_onnx`."""
-    ort = _require("onnxruntime", path)
+def read_metadata(path: PathLike) -> dict:
+    """The export settings stored in a file written by :func:`export_onnx` (key :data:`METADATA_KEY`).
+
+    Raises:
+        CheckpointError: naming the file, when it does not exist, is no ONNX file, or has no
+            pomona metadata (an ONNX graph written by something else).
+    """
     onnx = _require("onnx", path)
     if not os.path.isfile(path):
         raise CheckpointError("ONNX file does not exist", path)
     try:
         proto = onnx.load(os.fspath(path), load_external_data=False)
-        meta = json.loads({p.key: p.value for p in proto.metadata_props}[METADATA_KEY])
+        return json.loads({p.key: p.value for p in proto.metadata_props}[METADATA_KEY])
     except KeyError as exc:
         raise CheckpointError("ONNX file has no pomona metadata (not written by export_onnx)", path) from exc
     except Exception as exc:
         raise CheckpointError(f"cannot read ONNX file ({type(exc).__name__}: {exc})", path) from exc
-    session = ort.InferenceSession(os.fspath(path), providers=list(providers or ["CPUExecutionProvider"]))
-    output_names = _output_names(len(meta["num_grids"]))
 
-    def run(x: np.ndarray):
-        return session.run(output_names, {"images": x})
 
-    return SOLOv2Runner(run, meta)
+def open_session(model: Union[bytes, PathLike], backend: str = "onnxruntime", precision: str = "fp32",
+                 threads: Optional[int] = None, output_names: Optional[Sequence[str]] = None,
+                 providers: Optional[Sequence[str]] = None) -> Callable[[np.ndarray], List[np.ndarray]]:
+    """One reader for ONNX graphs: ``model`` (the bytes or a file) on onnxruntime or OpenVINO
+    -> ``run(float32[1, 3, H, W]) -> [output arrays]`` with the graph's input named ``images``.
+
+    Serves both the files :func:`export_onnx` writes (:func:`load_onnx_runner`) and the graphs the
+    exported inference paths build in memory (:class:`pomona.inference.SOLOv2Inference`).
+
+    Args:
+        backend: ``onnxruntime`` (fp32) or ``openvino`` (``precision`` ``fp32`` or ``bf16``, its
+            inference precision hint).
+        threads: intra-op threads (default: ``torch.get_num_threads()``).
+        output_names: the outputs to return, in this order (default: the graph's own order).
+        providers: onnxruntime execution providers (default: the CPU).
+    """
+    if backend not in ONNX_BACKENDS:
+        raise ModelError(f"ONNX backend must be one of {', '.join(ONNX_BACKENDS)}, got {backend!r}")
+    threads = int(threads or torch.get_num_threads())
+    if backend == "openvino":
+        return _openvino_session(model, precision, threads, output_names)
+    ort = _require("onnxruntime", None if isinstance(model, bytes) else model)
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # Idle onnxruntime threads spin by default and steal the cores post-processing needs.
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    source = model if isinstance(model, bytes) else os.fspath(model)
+    session = ort.InferenceSession(source, options, providers=list(providers or ["CPUExecutionProvider"]))
+    names = list(output_names) if output_names else None
+    return lambda x: session.run(names, {"images": x})
+
+
+def _openvino_session(model: Union[bytes, PathLike], precision: str, threads: int,
+                      output_names: Optional[Sequence[str]]):
+    import tempfile
+
+    try:
+        import openvino as ov
+    except ImportError as exc:
+        raise ModelError("the openvino path needs pomona[deploy] (pip install openvino)") from exc
+    core = ov.Core()
+    config = {"INFERENCE_PRECISION_HINT": "bf16" if precision == "bf16" else "f32",
+              "INFERENCE_NUM_THREADS": threads, "PERFORMANCE_HINT": "LATENCY"}
+    if isinstance(model, bytes):  # OpenVINO reads ONNX from a file; the compiled model is in memory
+        with tempfile.TemporaryDirectory() as tmp:
+            path = os.path.join(tmp, "network.onnx")
+            with open(path, "wb") as fh:
+                fh.write(model)
+            compiled = core.compile_model(core.read_model(path), "CPU", config)
+    else:
+        compiled = core.compile_model(core.read_model(os.fspath(model)), "CPU", config)
+    request = compiled.create_infer_request()
+    outputs = list(compiled.outputs)
+    if output_names:
+        by_name = {name: o for o in outputs for name in o.get_names()}
+        outputs = [by_name[name] for name in output_names]
+
+    def run(x: np.ndarray) -> List[np.ndarray]:
+        result = request.infer({"images": x})
+        return [result[o] for o in outputs]
+
+    return run
+
+
+def load_onnx_runner(path: PathLike, providers: Optional[Sequence[str]] = None, backend: str = "onnxruntime",
+                     precision: str = "fp32") -> SOLOv2Runner:
+    """A :class:`SOLOv2Runner` for a file written by :func:`export_onnx`, on onnxruntime (default)
+    or OpenVINO (``backend="openvino"``, ``precision`` ``fp32`` or ``bf16``)."""
+    meta = read_metadata(path)
+    if backend == "onnxruntime":
+        _require("onnxruntime", path)
+    run = open_session(path, backend, precision, output_names=_output_names(len(meta["num_grids"])),
+                       providers=providers)
+    return SOLOv2Runner(run, meta, {"backend": backend, "precision": precision if backend == "openvino" else "fp32",
+                                    "onnx": os.fspath(path)})
