@@ -24,10 +24,10 @@ import torch
 import torch.nn as nn
 
 from pomona.data.synthetic import SyntheticDataset
-from pomona.demo import demo_checkpoint_path
+from pomona.resources import builtin_model_path as demo_checkpoint_path
 from pomona.engine.checkpoint import load_model
 from pomona.inference import InferenceConfig, prepare_inference
-from pomona.inference.bench import build_pomona_model
+from pomona.bench import build_pomona_model
 from pomona.inference.fusion import FusedConvAct
 from pomona.models.solov2.postprocess import point_nms
 

@@ -18,7 +18,7 @@ import statistics
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from pomona.cli.cmd_model import count_flops, measure_latency, parse_size
+from pomona.model_info import count_flops, measure_latency, parse_size
 from pomona.models import build_model
 from pomona.models.attention import StripSpatialAttention
 

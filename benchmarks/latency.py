@@ -6,7 +6,7 @@
     python benchmarks/latency.py --compile --fast-only # also torch.compile (minutes to compile)
 
 The same as ``pomona bench`` (all its options work here); what is measured is described in
-``pomona.inference.bench``. Stages are medians of repeated runs after warm-up, the thread count
+``pomona.bench``. Stages are medians of repeated runs after warm-up, the thread count
 is printed, and every ratio compares models measured in this one run. The Ultralytics peers are
 benchmark-only: ``pip install --no-deps ultralytics && pip install polars psutil ultralytics-thop
 requests`` (``--no-deps`` because ultralytics pulls opencv-python, a second cv2 beside pomona's

@@ -265,7 +265,7 @@ def test_compile_backend_matches_reference(demo_model, scenes, reference_outputs
 
 
 def test_bench_cli_measures_every_stage(tmp_path, capsys, monkeypatch):
-    from pomona.inference.bench import peers
+    from pomona.bench import peers
 
     monkeypatch.setattr(peers, "_ultralytics", lambda: None)  # as where the benchmark-only peer is absent
     out = tmp_path / "bench.json"

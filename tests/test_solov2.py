@@ -302,7 +302,7 @@ def test_model_info_cli_reports_params_and_flops(capsys):
     import json
 
     from pomona.cli import main
-    from pomona.cli.cmd_model import count_flops
+    from pomona.model_info import count_flops
 
     assert main(["model", "info", "solov2_tiny", "--input", "160x128", "--no-latency", "--json"]) == 0
     info = json.loads(capsys.readouterr().out)

@@ -37,14 +37,14 @@ from typing import Any, Callable, Dict, List
 import torch
 
 from pomona.errors import ConfigError
-from pomona.inference.bench.common import (
+from pomona.bench.common import (
     DEFAULT_MODELS, DEFAULT_PEERS, EDGE_MODEL, EDGE_SHIPPED, PAPER_MODEL, TARGETS, BenchConfig, ModelRow,
     _bench_frame, _bf16_fast, _median_ms, cpu_flags, matmul_peak, parse_spec,
 )
-from pomona.inference.bench.memory import measure_memory
-from pomona.inference.bench.ours import bench_pomona, bench_trained_edge, build_pomona_model
-from pomona.inference.bench.peers import bench_peer
-from pomona.inference.bench.report import evaluate_targets, format_report
+from pomona.bench.memory import measure_memory
+from pomona.bench.ours import bench_pomona, bench_trained_edge, build_pomona_model
+from pomona.bench.peers import bench_peer
+from pomona.bench.report import evaluate_targets, format_report
 
 __all__ = ["BenchConfig", "ModelRow", "run_benchmark", "format_report", "evaluate_targets", "matmul_peak",
            "parse_spec", "measure_memory", "build_pomona_model", "PAPER_MODEL", "EDGE_MODEL", "EDGE_SHIPPED",

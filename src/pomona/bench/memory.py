@@ -13,9 +13,9 @@ from typing import Dict, Optional, Tuple
 import torch
 
 from pomona.errors import ModelError
-from pomona.inference.bench.ours import build_pomona_model
-from pomona.inference.bench.peers import _openvino_network, _ultralytics, _YoloOutputs
-from pomona.inference.bench.common import BenchConfig, _bf16_fast, _fast_config, parse_spec
+from pomona.bench.ours import build_pomona_model
+from pomona.bench.peers import _openvino_network, _ultralytics, _YoloOutputs
+from pomona.bench.common import BenchConfig, _bf16_fast, _fast_config, parse_spec
 
 
 def _memory_child(spec: str, width: int, height: int, detections: int, backend: str = "eager") -> Dict[str, float]:
@@ -99,7 +99,7 @@ def measure_memory(spec: str, size: Tuple[int, int], detections: int, threads: O
                    backend: str = "eager") -> Dict[str, float]:
     """Peak resident memory of ``spec`` inferring ``size`` frames on ``backend`` (``eager`` = the
     PyTorch fast path, or ``openvino``), in a fresh Python process."""
-    code = ("import json, sys, torch; from pomona.inference.bench.memory import _memory_child; "
+    code = ("import json, sys, torch; from pomona.bench.memory import _memory_child; "
             f"torch.set_num_threads({threads or torch.get_num_threads()}); "
             f"print(json.dumps(_memory_child({spec!r}, {size[0]}, {size[1]}, {detections}, {backend!r})))")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=900)

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from pomona.errors import ConfigError, ModelError
-from pomona.inference.bench.common import (
+from pomona.bench.common import (
     CANDIDATES_PER_DETECTION, EDGE_MODEL, BenchConfig, _fast_config, _flops, _has_openvino, _masks_to_numpy,
     _median_ms, ModelRow, parse_spec, _to_tensor
 )
@@ -34,7 +34,7 @@ def build_pomona_model(spec: str, size: Tuple[int, int], detections: int):
     if name == EDGE_MODEL:
         # The built-in demo model is this architecture trained: its masks are apple-sized, so
         # post-processing does realistic work (random weights give masks of a third of the frame).
-        from pomona.demo import demo_checkpoint_path
+        from pomona.resources import builtin_model_path as demo_checkpoint_path
         from pomona.engine.checkpoint import load_checkpoint
 
         try:
@@ -140,7 +140,7 @@ def bench_trained_edge(cfg: BenchConfig, frame, localize_ms: float) -> Optional[
     """The built-in demo checkpoint (the edge model, trained) on the frame as deployed: its own
     input size (320x240), thresholds and stored score threshold, on the fastest path installed
     (openvino, else the eager fast path)."""
-    from pomona.demo import demo_checkpoint_path
+    from pomona.resources import builtin_model_path as demo_checkpoint_path
     from pomona.engine.checkpoint import load_checkpoint, model_from_checkpoint
     from pomona.inference import InferenceConfig, prepare_inference
 

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from pomona.errors import ConfigError
-from pomona.inference.bench.common import (
+from pomona.bench.common import (
     BenchConfig, _bf16_fast, _flops, _has_openvino, _masks_to_numpy, _median_ms, ModelRow, parse_spec, _to_tensor
 )
 

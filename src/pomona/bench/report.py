@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any, Dict, List
 
-from pomona.inference.bench.common import PEAK_FRACTION_TARGET, TARGETS
+from pomona.bench.common import PEAK_FRACTION_TARGET, TARGETS
 
 def evaluate_targets(result: Dict[str, Any]) -> List[Dict[str, Any]]:
     """The issue's targets against the measured rows: ratios, met or not, and by how much."""

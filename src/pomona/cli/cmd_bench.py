@@ -1,6 +1,6 @@
 """`pomona bench`: end-to-end CPU latency of frame -> picking points against Mask R-CNN and YOLO.
 
-See :mod:`pomona.inference.bench` for what is measured. The Ultralytics peers need the
+See :mod:`pomona.bench` for what is measured. The Ultralytics peers need the
 benchmark-only package ``ultralytics`` (``pip install --no-deps ultralytics`` plus ``polars psutil
 ultralytics-thop requests``); without it those rows say they were skipped.
 """
@@ -42,7 +42,7 @@ def register(subparsers) -> None:
 
 
 def _size(text: str, option: str):
-    from pomona.cli.cmd_model import parse_size
+    from pomona.model_info import parse_size
 
     try:
         height, width = parse_size(text)
@@ -52,7 +52,7 @@ def _size(text: str, option: str):
 
 
 def run(args: argparse.Namespace) -> int:
-    from pomona.inference.bench import DEFAULT_MODELS, DEFAULT_PEERS, BenchConfig, format_report, run_benchmark
+    from pomona.bench import DEFAULT_MODELS, DEFAULT_PEERS, BenchConfig, format_report, run_benchmark
     from pomona.utils.io import atomic_write_text
 
     for option, value in (("--repeats", args.repeats), ("--detections", args.detections)):

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, Dict, List
 
 from pomona.cli._common import (add_inference_flags, add_input_size_flag, add_json_flag, add_overrides_argument,
-                                emit, inference_config, to_json)
+                                add_threads_flag, apply_threads, emit, inference_config, to_json)
 from pomona.errors import CheckpointError, ConfigError
 
 ORDER = 41
@@ -49,6 +49,7 @@ def _add_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: the config's train.device)")
     add_input_size_flag(parser, "evaluate at this network input size (default: the size the checkpoint was trained at)")
     add_inference_flags(parser, default="reference")
+    add_threads_flag(parser)
     add_json_flag(parser)
 
 
@@ -66,6 +67,8 @@ def summary_lines(m: Dict[str, Any]) -> List[str]:
         from pomona.engine.input_size import describe_input_size
 
         lines.append(f"input size: {describe_input_size(m['input_size'])}")
+    if m.get("threads"):
+        lines.append(f"threads: {m['threads']}")
     if m.get("inference"):
         path = m["inference"]
         lines.append(f"inference path: {path['precision']} {path['backend']}"
@@ -143,6 +146,7 @@ def run(args: argparse.Namespace) -> int:
     from pomona.engine.train import import_config_modules
     from pomona.inference import prepare_inference
 
+    threads = apply_threads(args)
     # The model comes from the checkpoint: a model.* override must take effect or be refused.
     size_request, size_source, args.overrides = input_size_overrides(args.overrides, args.input_size)
     config, ckpt_path, ckpt_data, left_out = _resolve(args)
@@ -178,6 +182,7 @@ def run(args: argparse.Namespace) -> int:
                        batch_size=ev["batch_size"], out_dir=out_dir, max_overlays=ev["max_overlays"],
                        flops=ev["flops"], fps_warmup=ev["fps_warmup"])
     metrics["checkpoint"] = str(ckpt_path)
+    metrics["threads"] = threads
     if input_size is not None:
         metrics["input_size"] = {**input_size, "source": size_source or "the checkpoint"}
     if metrics.get("files"):  # metrics.json, too, says which checkpoint at which size gave these numbers

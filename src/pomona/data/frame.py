@@ -1,7 +1,7 @@
 """RGBDFrame: one registered colour + depth image with the intrinsics of the colour camera.
 
 The readers (``read_color``, ``read_depth``, ``load_frame``, ``read_frame_folder``) live in
-:mod:`pomona.data.io` and are re-exported here.
+:mod:`pomona.data.io`, which imports this module (and not the other way round).
 """
 
 from __future__ import annotations
@@ -76,16 +76,3 @@ class RGBDFrame:
         if self.depth is None:
             return np.zeros(self.rgb.shape[:2], bool)
         return self.depth > 0
-
-
-_READERS = ("read_color", "read_depth", "load_frame", "read_frame_folder", "FrameFolder")
-
-
-def __getattr__(name: str):
-    # The readers live in pomona.data.io (which imports this module); re-export them lazily so that
-    # ``from pomona.data.frame import load_frame`` works too.
-    if name in _READERS:
-        from pomona.data import io
-
-        return getattr(io, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -29,7 +29,7 @@ import torch
 import torch.nn as nn
 from torch import Tensor
 
-from pomona.engine.input_size import check_images_fit, find_transform
+from pomona.models.input_size import check_images_fit, find_transform
 from pomona.errors import ModelError
 from pomona.inference.config import InferenceConfig
 from pomona.inference.fusion import fuse_conv_activation, fuse_conv_bn

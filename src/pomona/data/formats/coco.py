@@ -79,6 +79,20 @@ def looks_like_coco(data: Any) -> bool:
     return isinstance(data, dict) and "images" in data and ("annotations" in data or "categories" in data)
 
 
+def single_coco_json(folder: Path, limits: Optional[Limits] = None) -> Path:
+    """The one COCO json in ``folder`` (for ``load_dataset(folder)`` on a COCO folder)."""
+    found = []
+    for p in sorted(folder.glob("*.json")):
+        try:
+            if looks_like_coco(read_json(p, limits=limits)):
+                found.append(p)
+        except AnnotationError:
+            continue
+    if len(found) != 1:
+        raise DataError(f"expected one COCO json in the folder, found {len(found)}", folder)
+    return found[0]
+
+
 def read_coco(
     json_path: Union[str, os.PathLike],
     *,
@@ -108,8 +122,6 @@ def read_coco(
     lim = resolve_limits(limits, allow_outside_root=allow_outside_root)
     path = Path(json_path)
     if path.is_dir():
-        from pomona.data.formats.detect import single_coco_json
-
         path = single_coco_json(path, lim)
     loader = RecordLoader(path, box_to_mask, lim)  # validates box_to_mask first
     data = read_json(path, limits=lim)

@@ -8,7 +8,7 @@ from collections.abc import Mapping
 from typing import Callable, Optional
 
 from pomona.data.formats._common import IMAGE_EXTENSIONS, read_json
-from pomona.data.formats.coco import looks_like_coco
+from pomona.data.formats.coco import looks_like_coco, single_coco_json  # noqa: F401 - single_coco_json lived here
 from pomona.data.limits import Limits
 from pomona.errors import AnnotationError, DataError
 
@@ -103,15 +103,3 @@ def _detect_folder(path: Path, limits: Optional[Limits] = None) -> str:
     raise DataError("cannot tell the dataset format of this folder (no COCO/Labelme json, xml, labels/, masks/)", path)
 
 
-def single_coco_json(folder: Path, limits: Optional[Limits] = None) -> Path:
-    """The one COCO json in ``folder`` (for ``load_dataset(folder)`` on a COCO folder)."""
-    found = []
-    for p in sorted(folder.glob("*.json")):
-        try:
-            if looks_like_coco(read_json(p, limits=limits)):
-                found.append(p)
-        except AnnotationError:
-            continue
-    if len(found) != 1:
-        raise DataError(f"expected one COCO json in the folder, found {len(found)}", folder)
-    return found[0]

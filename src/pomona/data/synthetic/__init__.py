@@ -36,15 +36,9 @@ Modules: :mod:`.scene` (sampling), :mod:`.render` (ray casting), :mod:`.shading`
 paper's pickability rule), :mod:`.dataset` (Sample / Dataset / files), :mod:`.preview`.
 """
 
+from typing import Any
+
 from pomona.data.synthetic.cameras import CAMERA_PRESETS, CameraPreset, parse_size, resolve_camera
-from pomona.data.synthetic.dataset import (
-    CATEGORIES,
-    SyntheticConfig,
-    SyntheticDataset,
-    SyntheticOrchard,
-    generate_scene,
-    write_synthetic,
-)
 from pomona.data.synthetic.scene import DISTRACTOR_KINDS, SCENE_PRESETS, SceneConfig, scene_config
 from pomona.data.synthetic.sensor import SensorModel
 from pomona.data.synthetic.truth import OCCLUDER_TYPES, paper_pickable
@@ -68,3 +62,16 @@ __all__ = [
     "OCCLUDER_TYPES",
     "paper_pickable",
 ]
+
+#: names of :mod:`.dataset`, imported on first use: it subclasses torch's Dataset, and the
+#: camera and scene presets are read by `pomona --help`, which imports no torch
+_DATASET_NAMES = ("CATEGORIES", "SyntheticConfig", "SyntheticDataset", "SyntheticOrchard", "generate_scene",
+                  "write_synthetic")
+
+
+def __getattr__(name: str) -> Any:
+    if name in _DATASET_NAMES:
+        from pomona.data.synthetic import dataset
+
+        return getattr(dataset, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -179,7 +179,7 @@ class SOLOv2(nn.Module):
         for img in images:
             if not isinstance(img, Tensor) or img.dim() != 3 or img.shape[0] != 3:
                 raise ModelError(f"SOLOv2 expects image tensors [3, H, W], got {getattr(img, 'shape', type(img))}")
-        from pomona.engine.input_size import check_images_fit
+        from pomona.models.input_size import check_images_fit
 
         check_images_fit(images, self.transform, training=self.training)
         if self.training:

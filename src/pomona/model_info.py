@@ -1,0 +1,162 @@
+"""What a model is and what it costs: parameters, FLOPs, latency (``pomona model info``).
+
+An application module (nothing in the library imports it): the CLI verb ``pomona model`` prints
+what :func:`model_info` returns, and ``benchmarks/bench_model.py`` uses the same counters.
+
+FLOPs are counted with ``torch.utils.flop_counter.FlopCounterMode`` for every model alike. It
+counts convolutions and matrix products as 2 x multiply-adds (FLOPs, not MACs) and ignores
+element-wise ops, norms and resampling; MACs = FLOPs / 2 are printed beside it (mmcv-style
+counters, which many papers use, report MACs under the name "FLOPs").
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from pathlib import Path
+from typing import Dict, List, Optional, Tuple
+
+import torch
+import torch.nn as nn
+from torch.utils.flop_counter import FlopCounterMode
+
+from pomona.errors import ConfigError
+
+__all__ = ["parse_size", "count_params", "count_flops", "measure_latency", "model_info", "resized_size"]
+
+
+def parse_size(text: str) -> Tuple[int, int]:
+    """``"WxH"`` -> ``(H, W)``."""
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ConfigError(f"input size must look like WIDTHxHEIGHT (e.g. 640x480), got {text!r}", "--input")
+    if width < 32 or height < 32:
+        raise ConfigError(f"input size must be at least 32x32, got {text!r}", "--input")
+    return height, width
+
+
+def count_params(model: nn.Module) -> Dict[str, int]:
+    """Total and trainable parameters, plus one entry per top-level part for SOLOv2."""
+    counts = {"total": sum(p.numel() for p in model.parameters()),
+              "trainable": sum(p.numel() for p in model.parameters() if p.requires_grad)}
+    network = getattr(model, "network", None)
+    if network is not None:
+        for name, part in network.named_children():
+            counts[name] = sum(p.numel() for p in part.parameters())
+        head = network.head
+        counts["head.kernel_branch"] = sum(p.numel() for m in (head.kernel_tower, head.kernel_out) for p in m.parameters())
+        counts["head.category_branch"] = sum(p.numel() for m in (head.cate_tower, head.cate_out) for p in m.parameters())
+    return counts
+
+
+def _padded(size: Tuple[int, int], divisor: int) -> Tuple[int, int]:
+    return tuple(-(-v // divisor) * divisor for v in size)  # type: ignore[return-value]
+
+
+def _forward_fn(model: nn.Module, size: Tuple[int, int], resize: bool = False):
+    """A no-argument callable running the model's network once at ``size`` (H, W); ``resize``:
+    ``size`` is the frame, resized by the model's transform first (its input size)."""
+    network = getattr(model, "network", None)
+    if network is not None:  # SOLOv2: the exportable network on the padded input, no post-processing
+        if resize:
+            size = resized_size(model, size)
+        x = torch.zeros(1, 3, *_padded(size, network.backbone.size_divisibility))
+        return lambda: network(x)
+    # Other detectors (torchvision R-CNNs): the whole eval forward on one image of that size,
+    # with the transform's resize set so that the image keeps its size (unless ``resize``).
+    transform = getattr(model, "transform", None)
+    if transform is not None and hasattr(transform, "min_size") and not resize:
+        transform.min_size, transform.max_size = (min(size),), max(size)
+    image = [torch.rand(3, *size)]
+    return lambda: model(image)
+
+
+def resized_size(model: nn.Module, size: Tuple[int, int]) -> Tuple[int, int]:
+    """(H, W) the model's transform resizes a ``size`` frame to (before padding)."""
+    model.eval()
+    with torch.no_grad():
+        image_list, _ = model.transform([torch.zeros(3, *size)])
+    return tuple(int(v) for v in image_list.image_sizes[0])  # type: ignore[return-value]
+
+
+def count_flops(model: nn.Module, size: Tuple[int, int], resize: bool = False) -> int:
+    """FLOPs (2 x MACs of convs/matmuls) of one forward at ``size`` (H, W) (``resize``: of a ``size``
+    frame resized by the model's transform)."""
+    model.eval()
+    fn = _forward_fn(model, size, resize)
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        fn()
+    return int(counter.get_total_flops())
+
+
+def measure_latency(model: nn.Module, size: Tuple[int, int], *, repeats: int = 5, warmup: int = 2,
+                    resize: bool = False) -> List[float]:
+    """Seconds per forward (after ``warmup`` runs), one entry per repeat."""
+    model.eval()
+    fn = _forward_fn(model, size, resize)
+    times = []
+    with torch.no_grad():
+        for index in range(warmup + repeats):
+            start = time.perf_counter()
+            fn()
+            if index >= warmup:
+                times.append(time.perf_counter() - start)
+    return times
+
+
+def _is_checkpoint(name: str) -> bool:
+    return Path(name).suffix.lower() in (".pt", ".pth", ".ckpt")
+
+
+def model_info(name: str, size: Tuple[int, int], *, num_classes: int = 1, latency: bool = True,
+               repeats: int = 5, threads: int = 2, input_size: Optional[Tuple[int, int]] = None) -> dict:
+    """Parameters, FLOPs and latency of a registered model, or of the model in a checkpoint file.
+
+    Without ``input_size`` and for a model name, ``size`` (H, W) is the network input; with
+    ``input_size`` ``(min_size, max_size)`` or a checkpoint, ``size`` is a frame, resized as the
+    model resizes it (at its input size: the flag's, else the checkpoint's).
+    """
+    from pomona.engine.checkpoint import load_checkpoint, model_from_checkpoint
+    from pomona.engine.input_size import input_size_of, set_input_size
+    from pomona.models import build_model
+
+    torch.set_num_threads(threads)
+    if _is_checkpoint(name):
+        data = load_checkpoint(name)
+        model = model_from_checkpoint(data, name)
+        model_name, source = data.get("model_name"), "the checkpoint"
+        num_classes = int((data.get("model_kwargs") or {}).get("num_classes", num_classes))
+    else:
+        model = build_model(name, num_classes=num_classes)
+        model_name, source = name, "the model's defaults"
+    if input_size is not None:
+        set_input_size(model, *input_size)
+        source = "--input-size"
+    resize = source != "the model's defaults"
+    runs_at = input_size_of(model)
+    flops = count_flops(model, size, resize)
+    info = {
+        "model": model_name,
+        **({"checkpoint": name} if _is_checkpoint(name) else {}),
+        "num_classes": num_classes,
+        "input": {"width": size[1], "height": size[0]},
+        "input_size": None if runs_at is None else {**runs_at, "source": source},
+        "params": count_params(model),
+        "flops": flops,
+        "gflops": round(flops / 1e9, 2),
+        "gmacs": round(flops / 2e9, 2),
+        "flop_counter": "torch.utils.flop_counter.FlopCounterMode: FLOPs = 2 x multiply-adds of convs/matmuls",
+    }
+    network = getattr(model, "network", None)
+    if network is not None:
+        padded = _padded(resized_size(model, size) if resize else size, network.backbone.size_divisibility)
+        info["network_input"] = {"width": padded[1], "height": padded[0]}
+        info["measured"] = "network forward (backbone, neck, heads), no pre/post-processing"
+    else:
+        info["measured"] = "full eval forward (transform, network, post-processing; random weights)"
+    if latency:
+        times = measure_latency(model, size, repeats=repeats, resize=resize)
+        info["latency_s"] = {"median": round(statistics.median(times), 4), "min": round(min(times), 4),
+                             "repeats": repeats, "warmup": 2, "threads": threads}
+    return info
