@@ -200,3 +200,86 @@ def test_predict_coco_output_scores_like_pomona_val(tmp_path, capsys):
     assert stats["segm"][0] == pytest.approx(val["segm"]["AP"], abs=1e-9)
     assert stats["segm"][1] == pytest.approx(val["segm"]["AP50"], abs=1e-9)
     assert stats["bbox"][0] == pytest.approx(val["bbox"]["AP"], abs=1e-9)
+
+
+@pytest.fixture(scope="module")
+def exported_onnx(tmp_path_factory):
+    pytest.importorskip("onnx", reason="onnx is not installed (pip install pomona[deploy])")
+    pytest.importorskip("onnxruntime", reason="onnxruntime is not installed (pip install pomona[deploy])")
+    import torch
+
+    from pomona.models import build_model
+    from pomona.models.export import export_onnx
+
+    torch.manual_seed(0)
+    model = build_model("solov2_tiny", num_classes=1).eval()
+    torch.nn.init.normal_(model.network.head.kernel_out.weight, std=0.2)  # masks that are not constant
+    torch.nn.init.constant_(model.network.head.cate_out.bias, 1.0)  # and scores that keep detections
+    model.pomona_name = "solov2_tiny"
+    path = tmp_path_factory.mktemp("onnx") / "tiny.onnx"
+    export_onnx(model, path, input_size=(96, 128))
+    return model, path
+
+
+def test_predict_serves_a_file_written_by_export_onnx(exported_onnx, tmp_path, capsys):
+    """`--model x.onnx`: the export's own runner on onnxruntime (and OpenVINO where installed) gives the
+    records the same runner gives around the PyTorch network."""
+    from pomona.inference import InferenceConfig
+    from pomona.models.export import SOLOv2Runner
+    from pomona.pipeline import load_predictor
+
+    model, path = exported_onnx
+    frame = RGBDFrame(scene()[0].rgb[::5, ::5].copy(), None, INTR.scaled(128, 96), frame_id="small")
+    reference = Pipeline(Predictor(SOLOv2Runner.from_model(model, (96, 128)), score_threshold=0.0)).process(frame)
+    assert reference.data["num_apples"] > 0
+    backends = ["onnxruntime"]
+    try:
+        import openvino  # noqa: F401
+
+        backends.append("openvino")
+    except ImportError:
+        pass
+    for backend in backends:
+        predictor = load_predictor(path, score_threshold=0.0, inference=InferenceConfig(backend=backend,
+                                                                                        precision="fp32"))
+        record = Pipeline(predictor).process(frame)
+        assert record.data["model"] == "solov2_tiny" and record.data["inference"]["backend"] == backend
+        assert record.data["num_apples"] == reference.data["num_apples"]
+        np.testing.assert_allclose(record.scores, reference.scores, atol=1e-3)
+        agree = np.mean(record.masks == reference.masks)
+        assert agree > 0.999, (backend, agree)
+    cv2.imwrite(str(tmp_path / "small.png"), cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
+    assert main(["predict", "--model", str(path), str(tmp_path / "small.png"), "--out", str(tmp_path / "o"),
+                 "--score-threshold", "0", "--no-overlay", "--json"]) == 0
+    record = json.loads(Path(json.loads(capsys.readouterr().out)["frames"][0]["json"]).read_text())
+    assert record["model"] == "solov2_tiny" and record["num_apples"] == reference.data["num_apples"]
+    assert main(["predict", "--model", str(path), str(tmp_path / "small.png"), "--out", str(tmp_path / "o"),
+                 "--input-size", "320"]) == 2
+    assert "exported at" in capsys.readouterr().err
+
+
+def test_threads_is_applied_and_reported_by_demo_and_val(tmp_path, capsys):
+    import torch
+
+    from pomona.demo import run_demo
+    from pomona.engine.checkpoint import save_checkpoint
+    from pomona.models import build_model
+
+    before = torch.get_num_threads()
+    try:
+        summary = run_demo(tmp_path / "d", num=1, size=(160, 120), use_truth_masks=True, threads=1)
+        assert summary["settings"]["threads"] == 1 and "1 CPU thread(s)" in (tmp_path / "d" / "report.md").read_text()
+        torch.manual_seed(0)
+        ckpt = save_checkpoint(tmp_path / "m.pt", build_model("solov2_tiny", num_classes=1), model_name="solov2_tiny",
+                               model_kwargs={"num_classes": 1})
+        assert main(["synth", "--out", str(tmp_path / "s"), "--num", "1", "--size", "160x120"]) == 0
+        capsys.readouterr()
+        torch.set_num_threads(before)
+        assert main(["val", str(ckpt), "--data", str(tmp_path / "s" / "annotations.json"), "--out",
+                     str(tmp_path / "v"), "--threads", "1"]) == 0
+        assert "threads: 1" in capsys.readouterr().out
+        assert torch.get_num_threads() == 1
+        assert main(["val", str(ckpt), "--data", str(tmp_path / "s"), "--threads", "0"]) == 2
+        assert "--threads" in capsys.readouterr().err
+    finally:
+        torch.set_num_threads(before)

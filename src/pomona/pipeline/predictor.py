@@ -69,14 +69,17 @@ def load_predictor(checkpoint: PathLike = BUILTIN, device: str = "cpu", input_si
 
 def _onnx_predictor(path: PathLike, device: str, input_size: Optional[Tuple[int, int]], kwargs: Dict[str, Any]):
     from pomona.errors import ConfigError
-    from pomona.inference.onnx import load_onnx_model
+    from pomona.models.export import ONNX_BACKENDS, load_onnx_runner
 
     if input_size is not None:
         raise ConfigError("an ONNX graph runs at the input size it was exported at; drop --input-size", path)
     inference = kwargs.pop("inference", None)
     backend = getattr(inference, "backend", "eager")
-    precision = getattr(inference, "precision", "auto")
-    model = load_onnx_model(path, backend="onnxruntime" if backend == "eager" else backend, precision=precision)
+    backend = "onnxruntime" if backend == "eager" else backend
+    if backend not in ONNX_BACKENDS:
+        raise ConfigError(f"an ONNX file runs on {' or '.join(ONNX_BACKENDS)}, not {backend}", "--backend")
+    precision = inference.resolved_precision("cpu") if inference is not None else "fp32"
+    model = load_onnx_runner(path, backend=backend, precision="fp32" if backend == "onnxruntime" else precision)
     if kwargs.get("score_threshold") is None:
         kwargs["score_threshold"] = float(model.meta.get("score_threshold", 0.5))
     kwargs.setdefault("model_name", model.pomona_name)
