@@ -1,10 +1,11 @@
-"""The rough edges a new user hits first (issue 17, item 5): each one checked from the command line."""
+"""The rough edges a new user hits first, each checked the way a user meets it (mostly from the command line)."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import pomona
@@ -179,3 +180,76 @@ def test_left_over_options_and_overrides_to_verbs_without_them_are_still_usage_e
     with pytest.raises(SystemExit):
         parse_args(["synth", "--out", "scenes", "solver.epochs=1"])  # synth has no config to override
     assert "unrecognized arguments: solver.epochs=1" in capsys.readouterr().err
+
+
+# --- 4. a 10000x10 image: one clear error naming the image on every path, never torchvision's RuntimeError ----------
+
+@pytest.fixture
+def thin_coco(tmp_path):
+    """A COCO file of two 10000x10 images (one box each)."""
+    import cv2
+
+    folder = tmp_path / "thin"
+    folder.mkdir()
+    images, annotations = [], []
+    for i in (1, 2):
+        cv2.imwrite(str(folder / f"strip{i}.png"), (np.ones((10, 10000, 3)) * 100).astype(np.uint8))
+        images.append({"id": i, "file_name": f"strip{i}.png", "width": 10000, "height": 10})
+        annotations.append({"id": i, "image_id": i, "category_id": 1, "bbox": [10, 1, 8, 8], "area": 64,
+                            "iscrowd": 0, "segmentation": [[10, 1, 18, 1, 18, 9, 10, 9]]})
+    path = folder / "strips.json"
+    path.write_text(json.dumps({"images": images, "annotations": annotations,
+                                "categories": [{"id": 1, "name": "apple"}]}))
+    return path
+
+
+def _thin_config(tmp_path, *extra):
+    from pomona.engine.config import load_config
+
+    return load_config(None, ["model.name=test_tiny_maskrcnn", "imports=[test_engine_tiny_model]",
+                              f"output_dir={tmp_path / 'run'}", "solver.batch_size=2", "solver.epochs=1",
+                              "train.progress=false", "train.evaluate=false", *extra])
+
+
+def test_val_of_a_10000x10_image_names_it(tmp_path, monkeypatch, capsys, thin_coco):
+    from pomona.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["val", str(BUILTIN), "--data", str(thin_coco), "eval.flops=false"]) == 2
+    err = capsys.readouterr().err
+    assert "strip1.png: the image is 10000x10 px (aspect ratio 1000:1)" in err and "Traceback" not in err
+    assert "needs at least 4 px a side" in err
+
+
+def test_predict_of_a_10000x10_image_names_it(tmp_path, capsys, thin_coco):
+    from pomona.cli import main
+
+    assert main(["predict", str(thin_coco.parent / "strip1.png"), "--out", str(tmp_path / "picks")]) == 2
+    err = capsys.readouterr().err
+    assert "strip1.png" in err and "10000x10 px" in err and "Traceback" not in err
+
+
+def test_training_on_10000x10_images_is_refused_before_training_naming_them(tmp_path, thin_coco):
+    from pomona.engine.train import train
+    from pomona.errors import ModelError
+
+    config = _thin_config(tmp_path, "data.train.source=folder", f"data.train.path={thin_coco}")
+    with pytest.raises(ModelError, match=r"data\.train \(.*strips\.json\): 2 of 2 images cannot be resized for the "
+                                         r"model \(strip1\.png, strip2\.png\); strip1\.png: the image is 10000x10 px"):
+        train(config)
+    assert not (tmp_path / "run" / "checkpoint_last.pt").exists()
+
+
+def test_training_on_samples_without_records_is_refused_at_the_batch(tmp_path):
+    """A dataset with no annotation records (a plain list, like the generator) is checked batch by batch."""
+    from pomona.data.sample import Instances, Sample
+    from pomona.engine.train import train
+    from pomona.errors import ModelError
+
+    boxes = np.array([[10, 1, 18, 9]], np.float32)
+    samples = [Sample(image=np.full((10, 10000, 3), 100, np.uint8),
+                      instances=Instances(boxes=boxes, labels=np.zeros(1, np.int64),
+                                          masks=np.ones((1, 10, 10000), bool)), image_id=i + 1)
+               for i in range(2)]
+    with pytest.raises(ModelError, match=r"data\.train: the image is 10000x10 px"):
+        train(_thin_config(tmp_path), train_dataset=samples)

@@ -19,7 +19,7 @@ import torch
 from torch.utils.data import Dataset, Sampler
 
 from pomona.data.sample import Sample
-from pomona.errors import ConfigError, EmptyDatasetError
+from pomona.errors import ConfigError, EmptyDatasetError, ModelError, PomonaError
 
 __all__ = [
     "sample_to_tensors",
@@ -34,6 +34,7 @@ __all__ = [
     "take_first",
     "training_box_sizes",
     "derived_scale_ranges",
+    "check_dataset_fits",
 ]
 
 
@@ -532,6 +533,36 @@ def training_box_sizes(dataset: Sequence[Sample], min_size: Any, max_size: float
             scale = resize_scale(float(r["height"]), float(r["width"]), short, float(max_size))
             sizes.append(np.sqrt(np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)) * scale)
     return np.concatenate(sizes) if sizes else np.zeros(0)
+
+
+def check_dataset_fits(dataset: Sequence[Sample], transform: Any, training: bool, key: str = "data.train") -> None:
+    """Refuse, before any image is decoded, a dataset with images the model cannot take at its input
+    size (:func:`pomona.engine.input_size.check_image_fits`: a side under 4 px after the resize, e.g.
+    a 10000x10 image at 320), naming the first such files. Reads annotation records only; a dataset
+    without them (the synthetic generator) is checked image by image where it is used.
+
+    Raises:
+        ModelError: ``key`` and the dataset's source named, with how many images fail and which.
+    """
+    from pomona.engine.input_size import check_image_fits
+
+    records = _records_of(dataset)
+    if records is None or transform is None or not hasattr(transform, "min_size") \
+            or getattr(transform, "fixed_size", None):
+        return
+    choices = transform.min_size if isinstance(transform.min_size, (list, tuple)) else (transform.min_size,)
+    min_size = min(choices) if training else choices[-1]
+    failing: List[Tuple[str, PomonaError]] = []  # (file name, its error)
+    for record in records:
+        try:
+            check_image_fits(int(record["height"]), int(record["width"]), min_size, transform.max_size)
+        except PomonaError as exc:
+            failing.append((str(record.get("file_name", "?")), exc))
+    if failing:
+        names = ", ".join(name for name, _ in failing[:3]) + (", ..." if len(failing) > 3 else "")
+        source = getattr(dataset, "source", None)
+        raise ModelError(f"{len(failing)} of {len(records)} images cannot be resized for the model ({names}); "
+                         f"{failing[0][0]}: {failing[0][1].problem}", f"{key} ({source})" if source else key)
 
 
 def derived_scale_ranges(model: Any, dataset: Sequence[Sample]) -> List[Tuple[float, float]]:

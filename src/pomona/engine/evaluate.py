@@ -26,6 +26,7 @@ import torch.nn as nn
 from pomona.data.sample import Sample
 from pomona.engine import metrics as M
 from pomona.engine.data import dataset_categories, sample_to_tensors
+from pomona.engine.input_size import check_images_fit, find_transform
 from pomona.errors import DataError, EmptyDatasetError
 from pomona.ops.masks import mask_to_rle
 from pomona.utils.io import atomic_write_bytes, atomic_write_text
@@ -115,9 +116,14 @@ def iter_predictions(
 
         hook = boundary.register_forward_hook(mark_end)
     timing.setdefault("model_s", 0.0), timing.setdefault("postprocess_s", 0.0), timing.setdefault("images_timed", 0)
+    transform = find_transform(model)
+    source = getattr(samples, "source", None)
     try:
         for start in range(0, len(samples), batch_size):
             batch = [samples[i] for i in range(start, min(start + batch_size, len(samples)))]
+            for sample in batch:  # an image the resize shrinks to nothing: its name, not a RuntimeError
+                check_images_fit([sample.image.transpose(2, 0, 1)], transform,
+                                 source=f"{source}: {sample.file_name}" if source else sample.file_name or None)
             images = [sample_to_tensors(s)[0].to(device) for s in batch]
             boundary_end.clear()
             _sync(device)

@@ -37,8 +37,10 @@ from pomona.data.transforms import TrainAugmentation
 from pomona.engine import checkpoint as ckpt
 from pomona.engine import distributed as D
 from pomona.engine.config import dump_config
-from pomona.engine.data import (AugmentedDataset, MixedDataset, ShardedBatchSampler, build_dataset, collate,
-                                dataset_categories, derived_scale_ranges, format_mixture_summary, take_first)
+from pomona.engine.data import (AugmentedDataset, MixedDataset, ShardedBatchSampler, build_dataset,
+                                check_dataset_fits, collate, dataset_categories, derived_scale_ranges,
+                                format_mixture_summary, take_first)
+from pomona.engine.input_size import check_images_fit, find_transform
 from pomona.engine.logging import MetricLogger
 from pomona.engine.solver import ModelEMA, build_optimizer, build_scheduler, lr_factor
 from pomona.errors import CheckpointError, ConfigError, EmptyDatasetError, ModelError
@@ -160,6 +162,8 @@ class _Trainer:
         seed = int(config["seed"])
         _seed_everything(seed)  # identical initial weights on every process
         self.model = build_model_from_config(config, train_dataset).to(self.device)
+        self.transform = find_transform(self.model)
+        check_dataset_fits(train_dataset, self.transform, training=True, key="data.train")  # before decoding
         self.identity = ckpt.model_identity(self.model)
         self.sampler = ShardedBatchSampler(len(train_dataset), self.solver["batch_size"], info.rank,
                                            info.world_size, seed=seed, shuffle=True)
@@ -238,6 +242,9 @@ class _Trainer:
 
     # -- one step ------------------------------------------------------------------------------
     def step(self, images: List[torch.Tensor], targets: List[Dict[str, torch.Tensor]]) -> Dict[str, float]:
+        # Datasets without annotation records (the generator) were not checked up front: refuse an image
+        # the resize would shrink to nothing here, for every model, not torchvision's RuntimeError.
+        check_images_fit(images, self.transform, training=True, source="data.train")
         images = [im.to(self.device, non_blocking=True) for im in images]
         targets = [{k: v.to(self.device, non_blocking=True) for k, v in t.items()} for t in targets]
         with _autocast(self.solver["amp"], self.device):
