@@ -253,3 +253,50 @@ def test_training_on_samples_without_records_is_refused_at_the_batch(tmp_path):
                for i in range(2)]
     with pytest.raises(ModelError, match=r"data\.train: the image is 10000x10 px"):
         train(_thin_config(tmp_path), train_dataset=samples)
+
+
+# --- 5. readable help; `model list` says which model is the paper's, the default edge model and the baselines -------
+
+def test_no_verb_prints_rest_markup_in_its_help():
+    import re
+
+    for words, parser in _verb_parsers().items():
+        text = parser.format_help()
+        markup = re.findall(r"``|:(?:mod|func|class|meth|data|attr|obj):`", text)
+        assert not markup, f"pomona {' '.join(words)} --help prints reST markup {markup}"
+    bench = _verb_parsers()[("bench",)].format_help()
+    assert "picking points" in bench and "pip install --no-deps ultralytics" in bench
+
+
+def _sections(text):
+    sections, heading = {}, None
+    for line in text.splitlines():
+        if line and not line.startswith(" "):
+            heading = line
+            sections[heading] = []
+        elif line.strip():
+            sections[heading].append(line.split()[0])
+    return sections
+
+
+def test_model_list_names_the_papers_model_the_default_edge_model_and_the_baselines(capsys):
+    import torch
+
+    from pomona.cli import main
+    from pomona.models import list_models
+
+    assert main(["model", "list"]) == 0
+    sections = _sections(capsys.readouterr().out)
+    paper = next(names for h, names in sections.items() if h.startswith("the paper's model"))
+    default = next(names for h, names in sections.items() if h.startswith("the default edge model"))
+    baselines = next(names for h, names in sections.items() if h.startswith("baselines"))
+    assert paper == ["solov2_effv2s_att"]
+    # The default edge model is the one the built-in weights were trained as.
+    assert default == [torch.load(BUILTIN, weights_only=True)["model_name"]] == ["solov2_lite0_att"]
+    assert {"solov2_r50", "mask_rcnn_r50_fpn", "faster_rcnn_vgg16", "faster_rcnn_zf"} <= set(baselines)
+    listed = [name for names in sections.values() for name in names]
+    assert sorted(listed) == list_models()  # every model once
+    assert main(["model", "list", "--json"]) == 0
+    roles = json.loads(capsys.readouterr().out)
+    assert roles["solov2_effv2s_att"]["role"] == "paper" and roles["solov2_lite0_att"]["role"] == "default"
+    assert roles["solov2_tiny"]["role"] == "test" and "Att-Blocks" in roles["solov2_effv2s_att"]["summary"]

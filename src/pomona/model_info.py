@@ -1,4 +1,4 @@
-"""What a model is and what it costs: parameters, FLOPs, latency (``pomona model info``).
+"""What a model is and what it costs: its role, parameters, FLOPs, latency (``pomona model list/info``).
 
 An application module (nothing in the library imports it): the CLI verb ``pomona model`` prints
 what :func:`model_info` returns, and ``benchmarks/bench_model.py`` uses the same counters.
@@ -22,7 +22,28 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from pomona.errors import ConfigError
 
-__all__ = ["parse_size", "count_params", "count_flops", "measure_latency", "model_info", "resized_size"]
+__all__ = ["parse_size", "count_params", "count_flops", "measure_latency", "model_info", "resized_size",
+           "ROLES", "MODEL_ROLES", "model_catalog"]
+
+#: The groups ``pomona model list`` sorts the registered models into, in its order: role -> heading.
+ROLES: Dict[str, str] = {
+    "paper": "the paper's model (the segmentation paper's improved SOLOv2)",
+    "default": "the default edge model (the built-in weights of pomona demo and pomona predict are this model)",
+    "ablation": "the segmentation paper's ablation rows (Table 3)",
+    "baseline": "baselines: the models the two papers compare against, and detection peers",
+    "variant": "other CPU / edge variants",
+    "test": "for tests and smoke runs only",
+}
+#: The role of each model pomona ships; a model not named here is a "test" model when its name ends
+#: in ``_tiny``, else a "variant".
+MODEL_ROLES: Dict[str, str] = {
+    "solov2_effv2s_att": "paper",
+    "solov2_lite0_att": "default",
+    **dict.fromkeys(("solov2_effv2s", "solov2_effv2s_att_mask", "solov2_effv2s_att_kernel"), "ablation"),
+    **dict.fromkeys(("solov2_r50", "mask_rcnn_r50_fpn", "mask_scoring_rcnn_r50_fpn", "yolact_r50_fpn",
+                     "faster_rcnn_vgg16", "faster_rcnn_zf", "faster_rcnn_r50_fpn", "faster_rcnn_lite0_fpn"),
+                    "baseline"),
+}
 
 
 def parse_size(text: str) -> Tuple[int, int]:
@@ -103,6 +124,29 @@ def measure_latency(model: nn.Module, size: Tuple[int, int], *, repeats: int = 5
             if index >= warmup:
                 times.append(time.perf_counter() - start)
     return times
+
+
+def _summary(doc: Optional[str], limit: int = 110) -> str:
+    """The first sentence of a builder's docstring as plain text (no reST markup)."""
+    import re
+
+    paragraph = " ".join(line.strip() for line in (doc or "").strip().split("\n\n")[0].splitlines())
+    paragraph = re.sub(r":[a-z]+:`~?([^`]+)`", r"\1", paragraph).replace("``", "")
+    sentence = re.split(r"(?<=\.)\s", paragraph, maxsplit=1)[0]
+    return sentence if len(sentence) <= limit else sentence[: limit - 3].rstrip() + "..."
+
+
+def model_catalog() -> List[Dict[str, str]]:
+    """Every registered model with its role (:data:`ROLES`) and one line from its builder, in the order
+    of :data:`ROLES` (then by name)."""
+    from pomona.models import get_builder, list_models
+
+    def role(name: str) -> str:
+        return MODEL_ROLES.get(name) or ("test" if name.endswith("_tiny") else "variant")
+
+    order = list(ROLES)
+    entries = [{"name": n, "role": role(n), "summary": _summary(get_builder(n).__doc__)} for n in list_models()]
+    return sorted(entries, key=lambda e: (order.index(e["role"]), e["name"]))
 
 
 def _is_checkpoint(name: str) -> bool:

@@ -15,10 +15,22 @@ from pomona.errors import ConfigError
 
 ORDER = 65
 
+#: ``pomona bench --help``: the docstring above as plain text (argparse prints it as it is).
+DESCRIPTION = """\
+End-to-end CPU latency of one RGB-D frame -> picking points, stage by stage (pre-processing, model,
+post-processing, localization), for pomona's SOLOv2 models beside torchvision's Mask R-CNN and
+Ultralytics YOLO segmenters, timed in the same run: every model returns the same number of
+detections, fp32 eager and its fast path, with GFLOP/s against the matmul peak measured in the
+run, a profile per model part and peak resident memory per frame size.
+
+The Ultralytics peers need the benchmark-only package ultralytics
+(pip install --no-deps ultralytics, plus polars psutil ultralytics-thop requests); without it those
+rows say they were skipped. Also runnable as: python benchmarks/latency.py"""
+
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser("bench", help="end-to-end CPU latency against Mask R-CNN and YOLO segmenters",
-                                   description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                                   description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     # (defaults resolved in run(): importing the benchmark here would load torch for every `pomona` call)
     parser.add_argument("--models", nargs="*", default=None, metavar="NAME",
                         help="pomona SOLOv2 models, NAME or NAME@WxH for a network input size (default: the paper "

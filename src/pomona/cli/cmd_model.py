@@ -58,10 +58,24 @@ def _text(info: dict) -> str:
     return "\n".join(lines)
 
 
+def _catalog_text(catalog) -> str:
+    from pomona.model_info import ROLES
+
+    lines = []
+    width = max(len(e["name"]) for e in catalog) + 2
+    for role, heading in ROLES.items():
+        members = [e for e in catalog if e["role"] == role]
+        if members:
+            lines += ([""] if lines else []) + [f"{heading}:"]
+            lines += [f"  {e['name']:<{width}}{e['summary']}" for e in members]
+    return "\n".join(lines)
+
+
 def register(subparsers) -> None:
     parser = subparsers.add_parser("model", help="list models or show a model's parameters, FLOPs and latency")
     sub = parser.add_subparsers(dest="model_command", metavar="COMMAND")
-    lister = sub.add_parser("list", help="list the models that can be built by name")
+    lister = sub.add_parser("list", help="list the models that can be built by name: the paper's, the default "
+                                         "edge model, the baselines")
     add_json_flag(lister)
     lister.set_defaults(func=run)
     info = sub.add_parser("info", help="parameters, FLOPs and forward latency of a model or checkpoint")
@@ -81,11 +95,13 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pomona.models import list_models
-
     command = getattr(args, "model_command", None)
     if command == "list":
-        emit(args, list_models(), lambda names: "\n".join(names))
+        from pomona.model_info import model_catalog
+
+        catalog = model_catalog()
+        emit(args, {e["name"]: {"role": e["role"], "summary": e["summary"]} for e in catalog},
+             lambda _: _catalog_text(catalog))
         return 0
     if command != "info":
         print("usage: pomona model {list,info} ...")
