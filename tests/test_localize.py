@@ -103,7 +103,7 @@ def test_deprojection_is_distortion_aware():
 
 def test_circle_model_size_without_sphere_fit():
     depth, masks = ray_trace(INTR, SPHERES)
-    apples = localize(masks, make_frame(depth), config=LocalizeConfig(method="robust", sphere_fit=False))
+    apples = localize(masks, make_frame(depth), config=LocalizeConfig(method="robust", size_estimator="circle"))
     for apple, (centre, radius) in zip(apples, SPHERES):
         assert apple.size_source == "circle"
         assert apple.diameter_m == pytest.approx(2 * radius, abs=3e-3)
@@ -129,8 +129,8 @@ def test_flying_pixel_at_centre_misleads_paper_not_robust():
     u, v = (int(np.floor(c + 0.5)) for c in probe.centre_px)
     spiked = depth.copy()
     spiked[v, u] = 1.5  # one mixed/flying pixel
-    (paper,) = localize(masks, make_frame(spiked), config=LocalizeConfig(method="paper"))
-    (robust,) = localize(masks, make_frame(spiked), config=LocalizeConfig(method="robust"))
+    (paper,) = localize(masks, make_frame(spiked), config=LocalizeConfig(method="paper", max_depth_m=1.2))
+    (robust,) = localize(masks, make_frame(spiked), config=LocalizeConfig(method="robust", max_depth_m=1.2))
     assert paper.reason == "out_of_range"
     assert robust.pickable and robust.depth_m == pytest.approx(probe.depth_m, abs=1.5e-3)
 
@@ -159,8 +159,12 @@ def test_crescent_centre_off_apple_and_half_disc_occluded():
 def test_too_small_out_of_range_and_no_depth():
     far = [((0.0, 0.0, 1.6), 0.04)]
     depth, masks = ray_trace(INTR, far)
-    (a,) = localize(masks, make_frame(depth))
+    (a,) = localize(masks, make_frame(depth), config=LocalizeConfig(max_depth_m=1.2))
     assert a.reason == "out_of_range" and a.picking_point is not None and a.picking_point[2] > 1.5
+    (near,) = localize(masks, make_frame(depth), config=LocalizeConfig(min_depth_m=1.7))
+    assert near.reason == "out_of_range"
+    (unbounded,) = localize(masks, make_frame(depth))  # default: no working range
+    assert unbounded.pickable
     tiny = np.zeros((1, 480, 640), bool)
     tiny[0, 100:105, 100:105] = True
     (b,) = localize(tiny, make_frame(np.full((480, 640), 0.5, np.float32)))
@@ -173,8 +177,8 @@ def test_too_small_out_of_range_and_no_depth():
     assert d.reason == "no_valid_depth" and d.picking_point is None
     with pytest.raises(CameraError, match="no intrinsics"):
         localize(masks, RGBDFrame(np.zeros((480, 640, 3), np.uint8), depth, None, frame_id="f1"))
-    assert REASONS == ("too_small", "occluded", "centre_off_apple", "no_valid_depth", "out_of_range",
-                       "invalid_point", "implausible_size")
+    assert REASONS == ("too_small", "low_score", "cut_by_border", "merged", "occluded", "centre_off_apple",
+                       "no_valid_depth", "out_of_range", "invalid_point", "implausible_size")
 
 
 def test_empty_input():
@@ -282,7 +286,7 @@ def test_apple_cut_by_the_image_border():
     (robust,) = localize(masks, make_frame(depth), config=LocalizeConfig(method="robust"))
     assert masks[0][:, 0].any() and paper.circle_iou >= 0.5
     assert paper.pickable  # the paper has no border rule
-    assert robust.reason == "occluded"
+    assert robust.reason == "cut_by_border"
     (lenient,) = localize(masks, make_frame(depth), config=LocalizeConfig(method="robust", border_px=-1))
     assert lenient.pickable
 

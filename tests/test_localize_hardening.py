@@ -60,8 +60,8 @@ def test_size_range_edges_and_order_of_reasons():
     assert localize(masks, frame, config=LocalizeConfig(min_diameter_m=0.08))[0].reason == "implausible_size"
     assert localize(masks, frame, config=LocalizeConfig(max_diameter_m=0.06))[0].reason == "implausible_size"
     assert localize(masks, frame, config=LocalizeConfig(min_diameter_m=0.06, max_diameter_m=0.08))[0].pickable
-    # 4x too far at the default max_depth_m: out_of_range comes first in REASONS
-    (far,) = localize(masks, make_frame(depth * np.float32(4)))
+    # 4x too far beyond a 1.2 m working range: out_of_range comes first in REASONS
+    (far,) = localize(masks, make_frame(depth * np.float32(4)), config=LocalizeConfig(max_depth_m=1.2))
     assert far.reason == "out_of_range" and REASONS.index("out_of_range") < REASONS.index("implausible_size")
     assert REASONS[-2:] == ("invalid_point", "implausible_size")
 
@@ -87,8 +87,9 @@ def test_depth_unit_warning_names_the_factor_and_the_fix():
     far = localize(masks, make_frame(depth * np.float32(4)), config=cfg)  # 0.25 mm units read as mm
     message = depth_unit_warning(far, cfg)
     assert "~4" in message and "too far" in message and "0.25 mm" in message
-    # out_of_range apples count too (the default max_depth_m stops 4x too far apples first)
-    assert depth_unit_warning(localize(masks, make_frame(depth * np.float32(4)))) is not None
+    # out_of_range apples count too (a 1.2 m working range stops 4x too far apples first)
+    ranged = LocalizeConfig(max_depth_m=1.2)
+    assert depth_unit_warning(localize(masks, make_frame(depth * np.float32(4)), config=ranged), ranged) is not None
     # the JSON form of the apples works the same
     assert depth_unit_warning([a.to_dict() for a in near]) == depth_unit_warning(near)
 
@@ -146,12 +147,12 @@ def test_all_true_mask_is_never_pickable(method):
     for border_px in (0, -1):
         cfg = LocalizeConfig(method=method, border_px=border_px, min_diameter_m=None, max_diameter_m=None)
         (apple,) = localize(np.ones((1, 480, 640), bool), frame, config=cfg)
-        assert apple.reason == "occluded" and not apple.pickable  # the frame cuts it on all sides
+        assert apple.reason == "cut_by_border" and not apple.pickable  # the frame cuts it on all sides
     # a mask spanning the image from top to bottom only
     band = np.zeros((1, 480, 640), bool)
     band[0, :, 300:340] = True
     (apple,) = localize(band, frame, config=LocalizeConfig(method=method, iou_threshold=0.0, border_px=-1))
-    assert apple.reason == "occluded"
+    assert apple.reason == "cut_by_border"
 
 
 @pytest.mark.parametrize("method", ["paper", "robust"])

@@ -81,7 +81,17 @@ def register(subparsers) -> None:
     )
     p.add_argument("--approach", choices=("ray", "normal"), default="ray", help="approach direction")
     p.add_argument("--iou-threshold", type=float, default=0.5, help="mask/circle IoU of a pickable apple")
-    p.add_argument("--max-depth", type=float, default=1.2, help="metres; farther apples are out_of_range")
+    p.add_argument("--working-range", metavar="[MIN,]MAX", default=None,
+                   help="metres: the robot's working range; apples outside are out_of_range (default: none, the "
+                        "camera's own range; not the background-removal threshold of `pomona foreground`)")
+    p.add_argument("--max-depth", type=float, default=None, help="metres; the same as --working-range MAX")
+    p.add_argument("--size-estimator", choices=("silhouette", "circle", "cone", "free", "naive"), default=None,
+                   help="fruit size and centre (default: silhouette; circle with --method paper; see pomona.sizing)")
+    p.add_argument("--fruit-diameter-range", metavar="MIN,MAX", default="30,200",
+                   help="mm: the prior of the fitted size estimators; a fit outside it falls back to the circle "
+                        "model, and the apple's size_note says so (default 30,200: apples and the 120 mm sphere)")
+    p.add_argument("--min-pick-score", type=float, default=None,
+                   help="detections scoring under this stay in the output as low_score, not pickable")
     p.add_argument("--min-area", type=int, default=100, help="pixels; smaller masks are too_small")
     p.add_argument("--score-threshold", type=float, default=None,
                    help="model detections below are dropped (default: the checkpoint's stored threshold, else 0.5)")
@@ -117,14 +127,20 @@ def _mask_source(args: argparse.Namespace, config):
 def run(args: argparse.Namespace) -> int:
     from pomona.localize import LocalizeConfig
 
+    min_depth, max_depth = _working_range(args)
+    lo_mm, hi_mm = _pair(args.fruit_diameter_range, "--fruit-diameter-range")
     config = LocalizeConfig(
         method=args.method,
         sphere_fit=args.sphere_fit,
         sphere_model=args.sphere_model,
+        size_estimator=args.size_estimator,
+        radius_range_m=(lo_mm / 2000.0, hi_mm / 2000.0),
         approach=args.approach,
         iou_threshold=args.iou_threshold,
-        max_depth_m=args.max_depth if args.max_depth > 0 else None,
+        min_depth_m=min_depth,
+        max_depth_m=max_depth,
         min_area_px=args.min_area,
+        min_score=args.min_pick_score,
     )
     if args.score_threshold is not None and not 0.0 <= args.score_threshold <= 1.0:
         raise ConfigError(f"--score-threshold must lie in [0, 1], got {args.score_threshold}")
@@ -192,14 +208,45 @@ def _notes(pipeline: Any) -> List[str]:
 
 
 def _depth_unit_warnings(apples: List[Any], config: Any) -> List[str]:
-    """[the :func:`~pomona.localize.depth_unit_warning` of the run] (also printed to stderr), or []."""
-    from pomona.localize import depth_unit_warning
+    """The run's :func:`~pomona.localize.summary_warnings` (depth unit, working range), also printed to stderr."""
+    from pomona.localize import summary_warnings
 
-    warning = depth_unit_warning(apples, config)
-    if warning is None:
-        return []
-    print(f"warning: {warning}", file=sys.stderr)
-    return [warning]
+    warnings = summary_warnings(apples, config)
+    for warning in warnings:
+        print(f"warning: {warning}", file=sys.stderr)
+    return warnings
+
+
+def _pair(text: str, flag: str) -> "tuple[float, float]":
+    """``"A,B"`` -> ``(A, B)`` with ``0 < A < B``."""
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigError(f"{flag} must be MIN,MAX (two numbers), got {text!r}", flag) from None
+    if not (0 < lo < hi < float("inf")):
+        raise ConfigError(f"{flag} needs 0 < MIN < MAX, got {text!r}", flag)
+    return lo, hi
+
+
+def _working_range(args: argparse.Namespace) -> "tuple[Any, Any]":
+    """``(min_depth_m, max_depth_m)`` from --working-range / --max-depth (None = no bound)."""
+    if args.working_range is not None and args.max_depth is not None:
+        raise ConfigError("give the working range once: --working-range [MIN,]MAX or --max-depth MAX")
+    if args.working_range is not None:
+        text = args.working_range
+        if "," in text:
+            return _pair(text, "--working-range")
+        try:
+            high = float(text)
+        except ValueError:
+            raise ConfigError(f"--working-range must be [MIN,]MAX in metres, got {text!r}", "--working-range") from None
+        if not 0 < high < float("inf"):
+            raise ConfigError(f"--working-range MAX must be a positive number of metres, got {text!r}",
+                              "--working-range")
+        return None, high
+    if args.max_depth is not None and args.max_depth > 0:  # --max-depth 0 (or less): no bound, as before
+        return None, float(args.max_depth)
+    return None, None
 
 
 def _run_stream(args: argparse.Namespace, config: Any, threads: int) -> int:
