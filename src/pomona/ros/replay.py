@@ -81,10 +81,12 @@ class FramePublisher:
         self.camera_info = rospy.Publisher(topics["info_topic"], ros.CameraInfo, queue_size=10)
 
     def wait_for_subscribers(self, timeout: float, stop: Optional[threading.Event] = None) -> bool:
-        """Wait until colour and depth each have a subscriber (so the first frames are not lost)."""
+        """Wait until colour, depth (and CameraInfo, when published) each have a subscriber, so
+        the first frames are not lost."""
         end = time.monotonic() + timeout
+        publishers = [self.color, self.depth] + ([self.camera_info] if self.info else [])
         while time.monotonic() < end and not (stop is not None and stop.is_set()):
-            if self.color.get_num_connections() > 0 and self.depth.get_num_connections() > 0:
+            if all(pub.get_num_connections() > 0 for pub in publishers):
                 return True
             time.sleep(0.05)
         return False
