@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Fuzz every pomona reader in isolated worker processes and print the hardening table of issue 15.
+"""Fuzz every pomona reader in isolated worker processes and print the hardening table (benchmarks/README.md).
 
     python benchmarks/fuzz_hardening.py --cases 20000                 # readers only
     python benchmarks/fuzz_hardening.py --cases 2000 --checkpoints    # + crafted checkpoints
@@ -50,8 +50,7 @@ boxes, a NaN deprojection from intrinsics that loaded), ``refused`` (a ``PomonaE
 input) and ``ok``. Independently, an audit hook records files opened outside the dataset's folder while a COCO /
 Labelme / VOC case runs (under ``/etc``, ``/dev``, ``/proc`` or an ``outside/`` folder two levels above the
 dataset folder: one level up is where a VOC tree keeps ``JPEGImages/`` and a Labelme file may keep its images, so
-only a path that climbs further is unambiguous): a dataset file must not make pomona read elsewhere (issue 15
-part 3). A YOLO data yaml's ``path:`` may legitimately point elsewhere and frame / intrinsics paths are given by
+only a path that climbs further is unambiguous): a dataset file must not make pomona read elsewhere. A YOLO data yaml's ``path:`` may legitimately point elsewhere and frame / intrinsics paths are given by
 the user, so those are not checked.
 
 Crafted checkpoints (``--checkpoints``): a tiny SOLOv2 checkpoint that passes ``weights_only`` is saved with its

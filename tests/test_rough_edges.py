@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -300,3 +301,36 @@ def test_model_list_names_the_papers_model_the_default_edge_model_and_the_baseli
     roles = json.loads(capsys.readouterr().out)
     assert roles["solov2_effv2s_att"]["role"] == "paper" and roles["solov2_lite0_att"]["role"] == "default"
     assert roles["solov2_tiny"]["role"] == "test" and "Att-Blocks" in roles["solov2_effv2s_att"]["summary"]
+
+
+# --- 7. the docs speak to a reader: no "this machine", no issues or scripts the reader cannot see ---------------------
+
+_UNSEEN = re.compile(r"\bthis machine\b|\bthrowaway\b|\bissues? #?\d+|\bthe issue'?s?\b", re.IGNORECASE)
+
+
+def test_docs_and_docstrings_name_the_hardware_and_refer_to_nothing_a_reader_cannot_see():
+    files = [REPO / "README.md", REPO / "SECURITY.md"]
+    for folder in ("src", "benchmarks", "configs", "docs", "scripts"):
+        files += [p for p in (REPO / folder).rglob("*") if p.suffix in (".py", ".md", ".yaml", ".yml", ".txt")]
+    found = []
+    for path in files:
+        if path.name == "MODEL_CARD.md" or "__pycache__" in path.parts:
+            continue
+        for number, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), start=1):
+            if _UNSEEN.search(line):
+                found.append(f"{path.relative_to(REPO)}:{number}: {line.strip()[:100]}")
+    assert not found, "\n".join(found)
+    benchmarks = (REPO / "benchmarks" / "README.md").read_text(encoding="utf-8")
+    assert "Intel Xeon with AMX" in benchmarks and "AMD EPYC" in benchmarks and "24 GiB" in benchmarks
+
+
+def test_the_benchmark_report_states_the_cpu_it_ran_on():
+    from pomona.bench.common import cpu_description
+    from pomona.bench.report import format_report
+
+    cpu = cpu_description()
+    assert re.fullmatch(r".+, \d+ cores, bf16 units: .+", cpu)
+    result = {"frame": {"width": 640, "height": 480, "apples": 3}, "torch": "x", "threads": 1, "repeats": 1,
+              "warmup": 0, "detections": 30, "matmul_peak_gflops": {"fp32": 100.0}, "rows": [], "targets": [],
+              "cpu": cpu}
+    assert f"CPU: {cpu}" in format_report(result).splitlines()

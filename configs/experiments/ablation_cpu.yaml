@@ -1,11 +1,11 @@
 # The Table 3 rows on CPU-sized models and the synthetic orchard (streamed on the fly): cpu_synthetic.yaml's
-# 4 epochs of 48 scenes (256x192) per row; one epoch of the R18-lite row took 25 s here (1 thread), so the five
-# rows take roughly 10-15 minutes on 2 cores. The EfficientNetV2 step is played by EfficientNet-Lite0
-# (same family, CPU-sized; random init like the baseline so the rows stay comparable), the baseline by ResNet-18:
+# 4 epochs of 48 scenes (256x192) per row. The EfficientNetV2 step is played by EfficientNet-Lite0 (same family,
+# CPU-sized; random init like the baseline so the rows stay comparable), the baseline by ResNet-18:
 #   pomona experiment ablation configs/experiments/ablation_cpu.yaml --out runs/experiments/ablation_cpu
-# Measured here (2 busy cores, 1 thread): 10 minutes for the five rows; after 4 epochs from random init every row
-# is still near 0 AP (baseline F1 0.4 %), so this shows that the pipeline works, not which variant is better:
-# for numbers that separate the rows add e.g. solver.epochs=24 "solver.milestones=[18]" (about 1 hour).
+# Measured with this command on the 2-core Intel Xeon development VM (2026-12-14, busy cores, 1 thread): one epoch
+# of the R18-lite row 25 s, 10 minutes for the five rows. After 4 epochs from random init every row is still near
+# 0 AP (baseline F1 0.4 %), so this shows that the pipeline works, not which variant is better: for numbers that
+# separate the rows add e.g. solver.epochs=24 "solver.milestones=[18]" (about 1 hour on that VM).
 experiment: ablation
 base_config: ../cpu_synthetic.yaml
 overrides: [eval.max_overlays=2]

@@ -23,7 +23,7 @@ Used by ``pomona bench`` and ``benchmarks/latency.py``. For every model, in one 
 * **paths**: each model is timed fp32 eager and on its fast path (bf16 + channels_last + fused
   BatchNorm when the CPU has bf16 units), and its best is used for the end-to-end figure;
 * **efficiency**: network FLOPs (``torch.utils.flop_counter``, 2 x multiply-adds) over the
-  forward time, against this machine's matmul peak measured in the same run for the same dtype;
+  forward time, against the matmul peak of the CPU it runs on, measured in the same run for the same dtype;
 * **profile**: for pomona's models, the forward split into backbone / neck / mask branch / head
   with the FLOPs of each, so a missed target shows where the time goes;
 * **memory**: peak resident memory of a fresh process running the model at each size (optional).
@@ -39,7 +39,7 @@ import torch
 from pomona.errors import ConfigError
 from pomona.bench.common import (
     DEFAULT_MODELS, DEFAULT_PEERS, EDGE_MODEL, EDGE_SHIPPED, PAPER_MODEL, TARGETS, BenchConfig, ModelRow,
-    _bench_frame, _bf16_fast, _median_ms, cpu_flags, matmul_peak, parse_spec,
+    _bench_frame, _bf16_fast, _median_ms, cpu_description, cpu_flags, matmul_peak, parse_spec,
 )
 from pomona.bench.memory import measure_memory
 from pomona.bench.ours import bench_pomona, bench_trained_edge, build_pomona_model
@@ -101,6 +101,7 @@ def run_benchmark(cfg: BenchConfig, log: Callable[[str], None] = lambda s: None)
         "threads": threads,
         "torch": torch.__version__,
         "cpu_bf16": cpu_flags(),
+        "cpu": cpu_description(),
         "repeats": cfg.repeats,
         "warmup": cfg.warmup,
         "detections": cfg.detections,

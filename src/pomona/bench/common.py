@@ -153,6 +153,25 @@ def _bf16_fast() -> bool:
     return any(cpu_bf16_support().values())
 
 
+def cpu_description() -> str:
+    """The CPU the benchmark ran on, e.g. ``"AMD EPYC, 2 cores, bf16 units: none"`` (numbers from one
+    machine do not carry over to another)."""
+    import os
+    import platform
+
+    name = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                if line.lower().startswith("model name"):
+                    name = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    units = [unit for unit, present in cpu_flags().items() if present]
+    return f"{name or 'unknown CPU'}, {os.cpu_count()} cores, bf16 units: {', '.join(units) or 'none'}"
+
+
 def cpu_flags() -> Dict[str, bool]:
     from pomona.inference.config import cpu_bf16_support
 

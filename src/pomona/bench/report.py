@@ -1,4 +1,4 @@
-"""The issue's targets against measured rows, and the text report."""
+"""pomona's latency targets (:data:`~pomona.bench.common.TARGETS`) against the measured rows, and the text report."""
 
 from __future__ import annotations
 
@@ -7,7 +7,12 @@ from typing import Any, Dict, List
 from pomona.bench.common import PEAK_FRACTION_TARGET, TARGETS
 
 def evaluate_targets(result: Dict[str, Any]) -> List[Dict[str, Any]]:
-    """The issue's targets against the measured rows: ratios, met or not, and by how much."""
+    """The targets against the measured rows: ratios, met or not, and by how much.
+
+    The targets are the ones pomona sets itself: the paper's model at least 3x faster than Mask R-CNN
+    and no slower than YOLOv8s-seg, the edge model no slower than YOLOv8n-seg (at the frame size and as
+    shipped), and every pomona forward at >= 50 % of the matmul peak of its dtype.
+    """
     rows = {r["name"]: r for r in result["rows"] if not r.get("skipped")}
     out = []
     for ours, peer, required in TARGETS:
@@ -41,6 +46,7 @@ def format_report(result: Dict[str, Any]) -> str:
         f"frame {frame['width']}x{frame['height']} RGB-D (synthetic, {frame['apples']} apples); networks take it at "
         f"that native size unless the name says @WxH; torch {result['torch']}, {result['threads']} threads; medians of {result['repeats']} "
         f"runs after {result['warmup']} warm-up; every model returns its top {result['detections']} instances",
+        *([f"CPU: {result['cpu']}"] if result.get("cpu") else []),
         "matmul peak (2048^3): " + ", ".join(f"{k} {v:.0f} GFLOP/s" for k, v in peaks.items()),
         "",
         f"{'model':<26} {'path':<26} {'pre':>6} {'model':>8} {'post':>7} {'local':>6} {'total':>8} "

@@ -403,7 +403,7 @@ def compare_markdown(results: Sequence[Mapping[str, Any]], title: str = "Model c
                      f"{_paper(r, 'fps')} |")
     hw = results[0]["summary"].get("flops_input_hw")
     lines += ["", f"GFLOPs by torch's counter (2 FLOPs per multiply-add) at input {hw}; FPS = 1 / (model + "
-                  "post-processing time) per image on this machine, batch 1, I/O excluded, the first eval.fps_warmup images not "
+                  "post-processing time) per image on the machine that ran this experiment, batch 1, I/O excluded, the first eval.fps_warmup images not "
                   "timed (- when none was left). (box): a box-only model, its mAP and mIoU are on boxes.", "",
               _PAPER_NOTE]
     return "\n".join(lines) + "\n"

@@ -60,8 +60,8 @@ class StripConv(nn.Module):
     Equal to ``nn.Conv2d(C, O, (K, 1), padding=(K // 2, 0))`` (resp. ``1 x K``) but computed as one
     dense band matrix per axis: an ``[O L, C L]`` matrix times the features, i.e. exactly the
     paper's ``H^2 W`` (resp. ``H W^2``) cost per channel pair. It also avoids oneDNN's
-    convolution, which corrupts memory on this machine for single-channel maps with kernels
-    taller than the map (torch 2.14.1 CPU; reproduced with a bare ``nn.Conv2d``).
+    convolution, which corrupted memory for single-channel maps with kernels taller than the map on
+    the 2-core Intel Xeon (AMX) development VM (torch 2.14.1 CPU; reproduced with a bare ``nn.Conv2d``).
     """
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int, axis: str):
