@@ -58,7 +58,8 @@ def parse_size(text: str) -> Tuple[int, int]:
 
 
 def count_params(model: nn.Module) -> Dict[str, int]:
-    """Total and trainable parameters, plus one entry per top-level part for SOLOv2."""
+    """Total and trainable parameters, plus one entry per top-level part of a ``network`` (SOLOv2,
+    YOLACT) and SOLOv2's kernel and category branches."""
     counts = {"total": sum(p.numel() for p in model.parameters()),
               "trainable": sum(p.numel() for p in model.parameters() if p.requires_grad)}
     network = getattr(model, "network", None)
@@ -66,6 +67,8 @@ def count_params(model: nn.Module) -> Dict[str, int]:
         for name, part in network.named_children():
             counts[name] = sum(p.numel() for p in part.parameters())
         head = network.head
+        if not hasattr(head, "kernel_tower"):  # not SOLOv2's two-branch head
+            return counts
         counts["head.kernel_branch"] = sum(p.numel() for m in (head.kernel_tower, head.kernel_out) for p in m.parameters())
         counts["head.category_branch"] = sum(p.numel() for m in (head.cate_tower, head.cate_out) for p in m.parameters())
     return counts

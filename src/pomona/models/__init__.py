@@ -1,4 +1,4 @@
-"""Models: SOLOv2 (+ the paper's Att-Blocks), backbones, and the R-CNN baselines.
+"""Models: SOLOv2 (+ the paper's Att-Blocks), backbones, the R-CNN baselines, Mask Scoring R-CNN and YOLACT.
 
 Every model follows torchvision's detection contract: ``model(images, targets)`` returns a
 dict of losses in training mode and, in eval mode, one dict per image with ``boxes``

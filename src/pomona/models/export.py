@@ -21,11 +21,11 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 import numpy as np
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 from torch import Tensor
 
 from pomona.errors import CheckpointError, ModelError
 from pomona.models.solov2.postprocess import PostprocessConfig, predict_batch
+from pomona.ops.letterbox import letterbox
 from pomona.utils.io import atomic_write_bytes
 
 __all__ = ["export_onnx", "SOLOv2Runner", "load_onnx_runner", "open_session", "read_metadata", "METADATA_KEY",
@@ -89,8 +89,19 @@ def export_onnx(model: nn.Module, path: PathLike, input_size: Tuple[int, int] = 
 
     Returns:
         The metadata stored in the file.
+
+    A :class:`~pomona.models.yolact.YOLACT` model is exported the same way by
+    :mod:`pomona.models.yolact.export` (its network's four outputs; metadata ``family: yolact``).
     """
     onnx = _require("onnx", path)
+    if _is_yolact(model):
+        from pomona.models.yolact import export as yolact_export
+
+        try:
+            meta = yolact_export.export_metadata(model, tuple(input_size))
+        except ModelError as exc:
+            raise ModelError(exc.problem, path) from None
+        return _write_onnx(onnx, yolact_export.onnx_bytes(model, tuple(meta["input_size"]), opset_version), meta, path)
     height, width = (int(v) for v in input_size)
     divisor = model.network.backbone.size_divisibility
     if height % divisor or width % divisor:
@@ -103,7 +114,18 @@ def export_onnx(model: nn.Module, path: PathLike, input_size: Tuple[int, int] = 
         # The TorchScript-based exporter: a plain trace at a fixed size, no dynamic shapes needed.
         torch.onnx.export(wrapper, (torch.zeros(1, 3, height, width),), buffer, input_names=["images"],
                           output_names=_output_names(num_levels), opset_version=opset_version, dynamo=False)
-    proto = onnx.load_from_string(buffer.getvalue())
+    return _write_onnx(onnx, buffer.getvalue(), meta, path)
+
+
+def _is_yolact(model: nn.Module) -> bool:
+    from pomona.models.yolact import YOLACT
+
+    return isinstance(model, YOLACT)
+
+
+def _write_onnx(onnx, model_bytes: bytes, meta: dict, path: PathLike) -> dict:
+    """Store ``meta`` in the graph's metadata (key :data:`METADATA_KEY`) and write the file atomically."""
+    proto = onnx.load_from_string(model_bytes)
     entry = proto.metadata_props.add()
     entry.key, entry.value = METADATA_KEY, json.dumps(meta)
     atomic_write_bytes(path, proto.SerializeToString())
@@ -150,18 +172,8 @@ class SOLOv2Runner:
         return cls(run, _metadata(model, input_size))
 
     def preprocess(self, image: Tensor) -> Tuple[np.ndarray, Tuple[int, int]]:
-        """Normalise, resize to fit ``input_size`` keeping the aspect ratio, pad with zeros at the
-        bottom/right: ``[3, h, w] -> (float32[1, 3, H, W], (resized h, resized w))``."""
-        height, width = self.input_size
-        mean = torch.tensor(self.meta["image_mean"], dtype=torch.float32)[:, None, None]
-        std = torch.tensor(self.meta["image_std"], dtype=torch.float32)[:, None, None]
-        image = (image.float() - mean) / std
-        scale = min(height / image.shape[-2], width / image.shape[-1])
-        size = (min(height, int(round(image.shape[-2] * scale))), min(width, int(round(image.shape[-1] * scale))))
-        resized = F.interpolate(image[None], size=size, mode="bilinear", align_corners=False)
-        padded = torch.zeros(1, 3, height, width)
-        padded[:, :, : size[0], : size[1]] = resized
-        return padded.numpy(), size
+        """:func:`letterbox` at the export's input size and normalisation."""
+        return letterbox(image, self.input_size, self.meta["image_mean"], self.meta["image_std"])
 
     def __call__(self, images: Sequence[Tensor]) -> List[Dict[str, Tensor]]:
         import time
@@ -274,13 +286,20 @@ def _openvino_session(model: Union[bytes, PathLike], precision: str, threads: in
 
 
 def load_onnx_runner(path: PathLike, providers: Optional[Sequence[str]] = None, backend: str = "onnxruntime",
-                     precision: str = "fp32") -> SOLOv2Runner:
-    """A :class:`SOLOv2Runner` for a file written by :func:`export_onnx`, on onnxruntime (default)
-    or OpenVINO (``backend="openvino"``, ``precision`` ``fp32`` or ``bf16``)."""
+                     precision: str = "fp32"):
+    """A :class:`SOLOv2Runner` (a ``YOLACTRunner`` for a YOLACT file) for a file written by
+    :func:`export_onnx`, on onnxruntime (default) or OpenVINO (``backend="openvino"``, ``precision``
+    ``fp32`` or ``bf16``)."""
     meta = read_metadata(path)
     if backend == "onnxruntime":
         _require("onnxruntime", path)
+    description = {"backend": backend, "precision": precision if backend == "openvino" else "fp32",
+                   "onnx": os.fspath(path)}
+    if meta.get("family") == "yolact":
+        from pomona.models.yolact.export import OUTPUT_NAMES, YOLACTRunner
+
+        run = open_session(path, backend, precision, output_names=OUTPUT_NAMES, providers=providers)
+        return YOLACTRunner(run, meta, description)
     run = open_session(path, backend, precision, output_names=_output_names(len(meta["num_grids"])),
                        providers=providers)
-    return SOLOv2Runner(run, meta, {"backend": backend, "precision": precision if backend == "openvino" else "fp32",
-                                    "onnx": os.fspath(path)})
+    return SOLOv2Runner(run, meta, description)

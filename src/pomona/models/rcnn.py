@@ -178,17 +178,19 @@ def _check_num_classes(num_classes: int) -> None:
         raise ModelError(f"num_classes counts object classes and must be an int >= 1, got {num_classes!r}")
 
 
-def load_detector_weights(model: nn.Module, path: PathLike, name: str) -> None:
+def load_detector_weights(model: nn.Module, path: PathLike, name: str,
+                          class_dependent: Sequence[str] = _CLASS_DEPENDENT_PREFIXES) -> None:
     """Load a whole-detector state dict; class-count dependent predictor weights may be skipped.
 
-    Raises :class:`CheckpointError` naming ``path`` when other keys are missing, unexpected or of
-    the wrong shape.
+    ``class_dependent``: key prefixes whose shapes depend on the class count (default: the R-CNN
+    predictors). Raises :class:`CheckpointError` naming ``path`` when other keys are missing,
+    unexpected or of the wrong shape.
     """
     state = load_state_dict_file(path)
     own = model.state_dict()
     skipped = [
         k for k, v in state.items()
-        if k in own and v.shape != own[k].shape and k.startswith(_CLASS_DEPENDENT_PREFIXES)
+        if k in own and v.shape != own[k].shape and k.startswith(tuple(class_dependent))
     ]
     state = {k: v for k, v in state.items() if k not in skipped}
     missing = [k for k in own if k not in state and k not in skipped]

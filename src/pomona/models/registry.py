@@ -18,7 +18,8 @@ __all__ = ["register_model", "build_model", "list_models", "get_builder"]
 
 _BUILDERS: Dict[str, Callable[..., nn.Module]] = {}
 # Modules whose import registers builders; imported on first use so `import pomona` stays light.
-_MODEL_MODULES = ("pomona.models.solov2", "pomona.models.rcnn", "pomona.models.efficientnet_lite")
+_MODEL_MODULES = ("pomona.models.solov2", "pomona.models.rcnn", "pomona.models.efficientnet_lite",
+                  "pomona.models.mask_scoring_rcnn", "pomona.models.yolact")
 _loaded = False
 
 
