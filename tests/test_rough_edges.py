@@ -39,14 +39,15 @@ def test_val_of_the_builtin_model_writes_to_the_current_folder_not_the_package(t
                                                                                coco_circles):
     from pomona.cli import main
 
-    before = _tree(PACKAGE)
+    before = _tree(BUILTIN.parent)  # the folder val wrote eval/ into (other files of the package may change meanwhile)
     work = tmp_path / "work"
     work.mkdir()
     monkeypatch.chdir(work)
     assert main(["val", str(BUILTIN), "--data", str(coco_circles), "eval.flops=false", "eval.fps_warmup=0",
                  "--json"]) == 0
     metrics = json.loads(capsys.readouterr().out)
-    assert _tree(PACKAGE) == before, "pomona val wrote into the installed package"
+    assert set(_tree(BUILTIN.parent)) <= set(before), "pomona val wrote into the installed package"
+    assert not list(PACKAGE.rglob("metrics.json"))
     assert Path(metrics["files"]["metrics"]).resolve() == (work / "eval" / "metrics.json").resolve()
     assert json.loads((work / "eval" / "metrics.json").read_text())["checkpoint"] == str(BUILTIN)
 
