@@ -34,8 +34,8 @@ class Pipeline:
 
     Use :meth:`process` per frame (a robot node: one frame in, one record out, no files), or
     :meth:`run` over an iterable of frames (each record also goes to every sink). Each record
-    gets a file-name stem unique within this pipeline (the frame id, else the source's stem;
-    repeats get ``_1``, ``_2``...). :attr:`stats` counts what ran; :meth:`notes` says what a user
+    gets a file-name stem (the frame id, else the source's stem), made unique among the records
+    :meth:`write` hands to the sinks (repeats get ``_1``, ``_2``...). :attr:`stats` counts what ran; :meth:`notes` says what a user
     should know about the run (e.g. that no depth was given), once.
     """
 
@@ -57,7 +57,7 @@ class Pipeline:
         item = as_item(frame)
         found = self.masks.masks_of(item)
         record = make_record(item, found, self.localize_config, rle=self.rle)
-        record.stem = self._unique_stem(frame_stem(item))
+        record.stem = _file_stem(frame_stem(item))
         timings = record.data["timings_ms"]
         spent = self.stats["time_s"]
         spent["model"] += (timings["preprocess"] + timings["model"] + timings["postprocess"]) / 1e3
@@ -69,8 +69,12 @@ class Pipeline:
         return record
 
     def write(self, record: PickingRecord) -> None:
-        """Hand ``record`` to every sink, in order."""
+        """Hand ``record`` to every sink, in order (its ``stem`` made unique among those written)."""
         tick = time.perf_counter()
+        count = self._stems.get(record.stem, 0)
+        self._stems[record.stem] = count + 1
+        if count:
+            record.stem = f"{record.stem}_{count}"
         for sink in self.sinks:
             sink.write(record)
         self.stats["time_s"]["io"] += time.perf_counter() - tick
@@ -126,8 +130,6 @@ class Pipeline:
     def __exit__(self, *exc: Any) -> None:
         self.close()
 
-    def _unique_stem(self, name: str) -> str:
-        stem = re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "frame"
-        count = self._stems.get(stem, 0)
-        self._stems[stem] = count + 1
-        return stem if count == 0 else f"{stem}_{count}"
+
+def _file_stem(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "frame"
