@@ -19,7 +19,8 @@ import pytest
 from pomona.data.frame import RGBDFrame
 from pomona.errors import ConfigError, PomonaError
 from pomona.localize import localize
-from pomona.ros.core import LatestSlot, NodeConfig, PickingCore, masks_process, stamp_seconds
+from pomona.pipeline import FrameMasks
+from pomona.ros.core import LatestSlot, NodeConfig, PickingCore, pipeline_process, stamp_seconds
 from pomona.ros.outputs import (REASON_RGBA, apple_markers, marker_array_message, picking_poses,
                                 pose_array_message, quaternion_from_direction)
 from pomona.ros.params import PARAMS, resolve
@@ -72,6 +73,22 @@ def wait_until(condition, timeout=30.0):
             return False
         time.sleep(0.01)
     return True
+
+
+class FixedMasks:
+    """A mask source (pomona.pipeline's protocol) that gives the same masks for every frame."""
+
+    name = "masks:test"
+
+    def __init__(self, masks):
+        self.masks = masks
+
+    def masks_of(self, item):
+        return FrameMasks(self.masks, name=self.name)
+
+
+def masks_process(masks):
+    return pipeline_process(FixedMasks(masks))
 
 
 class ListLog:
@@ -154,7 +171,7 @@ def test_quaternion_of_no_direction_is_refused(bad):
 
 def test_poses_are_the_pickable_apples_in_picking_order():
     frame, masks = scene()
-    result = masks_process(lambda f: masks)(frame)
+    result = masks_process(masks)(frame)
     apples = localize(masks, frame)
     pickable = sorted((a for a in apples if a.pickable), key=lambda a: a.order)
     assert len(pickable) >= 2 and len(pickable) < len(apples) + 1
@@ -209,7 +226,7 @@ def test_markers_have_fruit_size_reason_colour_and_text():
 def test_frames_carry_stamp_and_frame_id_and_equal_offline_localization():
     frame, masks = scene()
     seen, published = [], []
-    core, log, _ = make_core(lambda f: (seen.append(f), masks_process(lambda _: masks)(f))[1], published)
+    core, log, _ = make_core(lambda f: (seen.append(f), masks_process(masks)(f))[1], published)
     color, depth, info = messages(frame, 1234.5)
     core.on_camera_info(info)
     out = core.handle(color, depth)
@@ -226,7 +243,7 @@ def test_frames_carry_stamp_and_frame_id_and_equal_offline_localization():
 def test_missing_camera_info_waits_with_a_clear_log():
     frame, masks = scene()
     published = []
-    core, log, clock = make_core(masks_process(lambda f: masks), published, info_log_period_s=5.0)
+    core, log, clock = make_core(masks_process(masks), published, info_log_period_s=5.0)
     color, depth, info = messages(frame, 1.0)
     for _ in range(3):
         assert core.handle(color, depth) is None
@@ -245,7 +262,7 @@ def test_missing_camera_info_waits_with_a_clear_log():
 def test_depth_of_another_size_is_one_clear_error():
     frame, masks = scene()
     published = []
-    core, log, _ = make_core(masks_process(lambda f: masks), published)
+    core, log, _ = make_core(masks_process(masks), published)
     color, _, info = messages(frame, 1.0)
     core.on_camera_info(info)
     small = depth_message(np.ones((120, 160), np.float32), header(1.0), Msg)
@@ -258,7 +275,7 @@ def test_depth_of_another_size_is_one_clear_error():
 
 def test_camera_info_of_another_size_is_one_clear_error():
     frame, masks = scene()
-    core, log, _ = make_core(masks_process(lambda f: masks), [])
+    core, log, _ = make_core(masks_process(masks), [])
     color, depth, _ = messages(frame, 1.0)
     core.on_camera_info(camera_info_message(INTR.scaled(640, 480), header(1.0), Msg))
     for _ in range(2):
@@ -274,7 +291,7 @@ def test_unreadable_encoding_and_failing_model_are_said_once_and_the_node_goes_o
         calls.append(f)
         if len(calls) <= 2:
             raise PomonaError("the model ran out of memory", "model")
-        return masks_process(lambda _: masks)(f)
+        return masks_process(masks)(f)
 
     published = []
     core, log, _ = make_core(process, published)
@@ -297,7 +314,7 @@ def test_a_busy_worker_takes_only_the_newest_pair():
     def slow(f):  # a model slower than the camera: blocks until the test lets it go
         stamps.append(f.timestamp)
         release.wait(30)
-        return masks_process(lambda _: masks)(f)
+        return masks_process(masks)(f)
 
     published = []
     core = PickingCore(slow, published.append, NodeConfig(), log=ListLog())
@@ -319,7 +336,7 @@ def test_a_busy_worker_takes_only_the_newest_pair():
 
 def test_a_camera_that_stops_and_comes_back_is_said_once_each():
     frame, masks = scene()
-    core, log, clock = make_core(masks_process(lambda f: masks), [], stall_timeout_s=2.0)
+    core, log, clock = make_core(masks_process(masks), [], stall_timeout_s=2.0)
     color, depth, info = messages(frame, 1.0)
     core.check_stall()
     clock.t += 3.0
@@ -383,3 +400,17 @@ def test_cli_refuses_arguments_that_are_not_ros_arguments(capsys):
 
     assert main(["ros-node", "stray"]) == 2
     assert "NAME:=VALUE" in capsys.readouterr().err
+
+
+def test_node_localization_defaults_are_those_of_pomona_predict():
+    from pomona.localize import LocalizeConfig
+    from pomona.ros.params import localize_config
+
+    assert localize_config(resolve({})) == LocalizeConfig()
+
+
+def test_ci_installs_the_debian_packages_the_node_names():
+    from pomona.ros.rospy_node import DEBIAN_PACKAGES
+
+    ci = (Path(__file__).resolve().parents[1] / ".ci" / "run").read_text()
+    assert all(package in ci for package in DEBIAN_PACKAGES)

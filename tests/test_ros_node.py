@@ -23,6 +23,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from pomona.ros.rospy_node import DEBIAN_PACKAGES, RosUnavailableError, import_ros1
@@ -35,8 +36,8 @@ except RosUnavailableError as exc:
 
 from pomona.cli import main  # noqa: E402
 from pomona.localize import LocalizeConfig  # noqa: E402
-from pomona.predict import iter_input_frames  # noqa: E402
-from pomona.ros.core import NodeConfig, masks_process, stamp_seconds  # noqa: E402
+from pomona.pipeline import FrameMasks, iter_input_frames  # noqa: E402
+from pomona.ros.core import NodeConfig, pipeline_process, stamp_seconds  # noqa: E402
 from pomona.ros.outputs import picking_poses  # noqa: E402
 from pomona.ros.replay import FramePublisher  # noqa: E402
 from pomona.ros.rospy_node import DIAGNOSTICS_NAME, RospyPickingNode  # noqa: E402
@@ -125,16 +126,25 @@ def frames(scenes):
     return list(iter_input_frames([scenes / "annotations.json"]))
 
 
-def truth_masks(frames, slow=None):
+class PixelTruth:
     """A mask source that knows each frame's true masks by its pixels (what arrives over ROS is the image)."""
-    by_pixels = {hashlib.sha1(item.frame.rgb.tobytes()).hexdigest(): item.truth.masks for item in frames}
 
-    def masks_of(frame):
-        if slow is not None:
-            slow(frame)
-        return by_pixels[hashlib.sha1(frame.rgb.tobytes()).hexdigest()]
+    name = "masks:gt"
 
-    return masks_process(masks_of, LocalizeConfig(), name="masks:gt")
+    def __init__(self, frames, slow=None):
+        self.by_pixels = {hashlib.sha1(item.frame.rgb.tobytes()).hexdigest(): item.truth for item in frames}
+        self.slow = slow
+
+    def masks_of(self, item):
+        if self.slow is not None:
+            self.slow(item.frame)
+        truth = self.by_pixels[hashlib.sha1(item.frame.rgb.tobytes()).hexdigest()]
+        return FrameMasks(truth.masks, labels=np.asarray(truth.labels, np.int64) + 1, name=self.name,
+                          info={"path": "gt"})
+
+
+def truth_masks(frames, slow=None):
+    return pipeline_process(PixelTruth(frames, slow), LocalizeConfig())
 
 
 def topics(ns):
@@ -146,9 +156,14 @@ def topics(ns):
 class Collector:
     """Messages of one topic, in arrival order."""
 
-    def __init__(self, ros, topic, kind):
+    def __init__(self, ros, topic, kind, hardware_id=None):
         self.messages = []
-        self.sub = ros.rospy.Subscriber(topic, kind, self.messages.append, queue_size=100)
+
+        def keep(message):  # diagnostics: only those of one node
+            if hardware_id is None or any(s.hardware_id == hardware_id for s in message.status):
+                self.messages.append(message)
+
+        self.sub = ros.rospy.Subscriber(topic, kind, keep, queue_size=100)
 
     def by_stamp(self):
         def header(m):  # a MarkerArray has none of its own: its markers carry the input's
@@ -174,14 +189,28 @@ def offline_records(args, out):
     return {p.stem: json.loads(p.read_text()) for p in sorted(out.glob("*.json"))}
 
 
-def assert_same_apples(got, want, tol):
-    assert got["num_apples"] == want["num_apples"] and got["picking_order"] == want["picking_order"]
-    for a, b in zip(got["apples"], want["apples"]):
-        assert (a["index"], a["pickable"], a["reason"], a["order"]) == (b["index"], b["pickable"], b["reason"], b["order"])
-        for key in ("picking_point", "fruit_centre", "approach"):
-            assert (a[key] is None) == (b[key] is None)
-            if a[key] is not None:
-                assert a[key] == pytest.approx(b[key], abs=tol), key
+PER_FRAME_KEYS = ("frame_id", "timestamp", "timings_ms")  # the input's names and stamps, and the clock
+
+
+def assert_same_record(got, want, tol, path="record"):
+    """Every entry of the two records equal, numbers within ``tol`` (depth decoded from 16UC1 over ROS and
+    read from a PNG offline may differ in the last float32 bit)."""
+    if path == "record.intrinsics" and want["model"] == "none" and not any(got["coeffs"]):
+        # the replay sends "no distortion" as the RealSense driver does: plumb_bob with zero coefficients
+        got = {**got, "model": "none"}
+    if isinstance(want, dict):
+        skip = PER_FRAME_KEYS if path == "record" else ()
+        assert set(got) - set(skip) == set(want) - set(skip), path
+        for key in set(want) - set(skip):
+            assert_same_record(got[key], want[key], tol, f"{path}.{key}")
+    elif isinstance(want, list):
+        assert len(got) == len(want), path
+        for i, (a, b) in enumerate(zip(got, want)):
+            assert_same_record(a, b, tol, f"{path}[{i}]")
+    elif isinstance(want, float) and not isinstance(got, bool):
+        assert got == pytest.approx(want, abs=tol), path
+    else:
+        assert got == want, path
 
 
 def assert_poses_equal_record(pose_array, record, tol):
@@ -220,10 +249,12 @@ def test_poses_equal_offline_predict_with_stamps_and_frame_ids(ros, scenes, fram
         assert publisher.wait_for_subscribers(30)
         outputs = [node._pubs[k] for k in ("poses", "picking", "markers", "overlay")]
         assert wait_until(lambda: all(p.get_num_connections() for p in outputs), 30)
+        publisher.publish_info(frames[0].frame.intrinsics)  # CameraInfo travels on its own connection:
+        assert wait_until(lambda: node.core.intrinsics is not None, 30)  # have it before the first frame
         sent = []
         for item in frames:  # one at a time: each frame is processed (drops are the next test)
             sent.append((item.frame.frame_id, publisher.publish(item.frame)))
-            assert wait_until(lambda: len(overlay.messages) == len(sent), 120)
+            assert wait_until(lambda: len(overlay.messages) == len(sent), 120), json.dumps(node.stats())
         assert wait_until(lambda: len(records.messages) == len(poses.messages) == len(markers.messages) == len(sent))
         stats = node.stats()
     finally:
@@ -238,7 +269,7 @@ def test_poses_equal_offline_predict_with_stamps_and_frame_ids(ros, scenes, fram
         key = (header.stamp.secs, header.stamp.nsecs)
         assert record["timestamp"] == pytest.approx(stamp_seconds(header.stamp), abs=1e-6)
         assert record["frame_id"] == "t1_color_optical_frame"
-        assert_same_apples(record, want[stem], tol=1e-6)
+        assert_same_record(record, want[stem], tol=1e-6)
         for message in (got_poses[key], got_markers[key].markers[0], got_overlay[key]):
             assert message.header.frame_id == "t1_color_optical_frame"  # frame id and stamp of the input
         assert_poses_equal_record(got_poses[key], want[stem], tol=1e-6)
@@ -322,11 +353,15 @@ def test_a_model_slower_than_the_camera_drops_old_frames_and_keeps_the_newest(ro
     assert stats["stages"]["wait"]["count"] == 2 and stats["stages"]["delay"]["max"] > 0
 
 
-def _dropped(diagnostic_array):
+def _value(diagnostic_array, key):
     for status in diagnostic_array.status:
         if status.name == DIAGNOSTICS_NAME:
-            return int({kv.key: kv.value for kv in status.values}["dropped"])
+            return int({kv.key: kv.value for kv in status.values}[key])
     return None
+
+
+def _dropped(diagnostic_array):
+    return _value(diagnostic_array, "dropped")
 
 
 def test_a_camera_that_dies_and_restarts_mid_run(ros, scenes, frames):
@@ -367,10 +402,16 @@ def test_cli_node_with_the_builtin_model_equals_pomona_predict_and_stops_on_sigi
     node = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     records = Records(ros, "/t5/pomona/picking")
     poses = Collector(ros, "/t5/pomona/picking_poses", ros.PoseArray)
+    diagnostics = Collector(ros, "/diagnostics", ros.DiagnosticArray, hardware_id="/pomona_t5")
     publisher = FramePublisher(ros, topics("t5"))
     try:
         assert publisher.wait_for_subscribers(300), node.stderr.read() if node.poll() is not None else "no node"
         assert wait_until(lambda: records.sub.get_num_connections() and poses.sub.get_num_connections(), 60)
+        # CameraInfo travels on its own connection: the node has it (says /diagnostics) before the first frame
+        while not any(_value(m, "camera_info") for m in diagnostics.messages):
+            assert node.poll() is None, node.communicate()[1][-3000:]
+            publisher.publish_info(frames[0].frame.intrinsics)
+            time.sleep(0.5)
         sent = []
         for item in frames[:2]:
             sent.append((item.frame.frame_id, publisher.publish(item.frame)))
@@ -383,16 +424,40 @@ def test_cli_node_with_the_builtin_model_equals_pomona_predict_and_stops_on_sigi
         if node.poll() is None:
             node.kill()
         publisher.close()
-        records.close()
-        poses.close()
+        for c in (records, poses, diagnostics):
+            c.close()
     assert node.returncode == 0, err[-3000:]
     summary = json.loads(out[re.search(r"^\{$", out, re.M).start():])  # after rospy's INFO lines (stdout)
     assert summary["processed"] == 2 and summary["signal"] == [signal.SIGINT]
     assert "stopping on signal 2" in out
     got_poses = poses.by_stamp()
     for (stem, header), record in zip(sent, records.records()):
-        assert record["model"] == want[stem]["model"]
-        assert_same_apples(record, want[stem], tol=1e-5)
+        assert_same_record(record, want[stem], tol=1e-5)
         assert_poses_equal_record(got_poses[(header.stamp.secs, header.stamp.nsecs)], want[stem], tol=1e-5)
-        assert [a["score"] for a in record["apples"]] == pytest.approx([a["score"] for a in want[stem]["apples"]],
-                                                                        abs=1e-5)
+
+
+def test_the_launch_example_resolves_to_the_node_with_valid_parameters(tmp_path):
+    from pomona.ros.params import resolve
+
+    roslaunch = shutil.which("roslaunch")
+    if roslaunch is None:
+        pytest.skip("roslaunch is absent (apt-get install python3-roslaunch)")
+    examples = Path(__file__).resolve().parents[1] / "examples" / "ros"
+    env = dict(os.environ, ROS_PACKAGE_PATH=str(examples), ROS_HOME=str(tmp_path))
+    command = subprocess.run([roslaunch, "--args", "/pomona", "pomona_ros", "pomona.launch", "camera:=cam1"],
+                             env=env, capture_output=True, text=True, timeout=120)
+    assert command.returncode == 0, command.stderr
+    script = examples / "pomona_ros" / "scripts" / "pomona_node"
+    assert str(script) in command.stdout and "__name:=pomona" in command.stdout
+    dumped = subprocess.run([roslaunch, "--dump-params", "pomona_ros", "pomona.launch", "camera:=cam1"],
+                            env=env, capture_output=True, text=True, timeout=120)
+    assert dumped.returncode == 0, dumped.stderr
+    import yaml
+
+    params = {k.split("/")[-1]: v for k, v in yaml.safe_load(dumped.stdout).items()}
+    values = resolve({}, lambda name, default: params.get(name, default))  # every value has the right type
+    assert values["color_topic"] == "/cam1/color/image_raw" and values["slop"] == 0.01
+    assert values["model"] == "builtin" and values["input_size"] == ""
+    help_text = subprocess.run([sys.executable, str(script), "--help"], env=dict(os.environ, PYTHONPATH=str(SRC)),
+                               capture_output=True, text=True, timeout=120)
+    assert help_text.returncode == 0 and "--color-topic" in help_text.stdout

@@ -29,8 +29,7 @@ from pomona.ros.core import (
     NodeConfig,
     PickingCore,
     frame_from_messages,
-    masks_process,
-    predictor_process,
+    pipeline_process,
     stamp_seconds,
 )
 
@@ -44,6 +43,5 @@ __all__ = [
     "FrameResult",
     "frame_from_messages",
     "stamp_seconds",
-    "predictor_process",
-    "masks_process",
+    "pipeline_process",
 ]

@@ -14,8 +14,8 @@ busy replaces the waiting one, which is counted as dropped, so the node never qu
 works on the newest frame. A worker thread decodes the pair into an
 :class:`~pomona.data.frame.RGBDFrame` (frame id and stamp from the colour header), runs the
 injected per-frame function (``process(frame) -> result`` with ``.data`` (the
-``pomona.picking/1`` dict), ``.apples`` and ``.masks``: a :class:`pomona.pipeline.Pipeline`'s
-``process`` or :func:`predictor_process`) and gives a :class:`FrameOutput` to the adapter's
+``pomona.picking/1`` dict), ``.apples`` and ``.masks``: :func:`pipeline_process`, i.e. the one
+frame pipeline's :meth:`~pomona.pipeline.Pipeline.process`) and gives a :class:`FrameOutput` to the adapter's
 ``publish``. It keeps per-stage latency and delay statistics (:meth:`PickingCore.snapshot`, the
 node's diagnostics) and says in the log, once, what a user must fix: no CameraInfo yet (frames
 are skipped and the node waits), depth of another size than colour, a camera that stopped (and
@@ -51,8 +51,7 @@ __all__ = [
     "PickingCore",
     "stamp_seconds",
     "frame_from_messages",
-    "predictor_process",
-    "masks_process",
+    "pipeline_process",
 ]
 
 #: the topics of the RealSense ROS driver (``realsense2_camera`` with ``align_depth:=true``).
@@ -267,34 +266,13 @@ def frame_from_messages(color_msg: Any, depth_msg: Any, intrinsics: Any, depth_s
     return RGBDFrame(rgb, depth, intrinsics, frame_id=str(header.frame_id), timestamp=stamp_seconds(header.stamp))
 
 
-def predictor_process(predictor: Any) -> Callable[[RGBDFrame], FrameResult]:
-    """The per-frame function of a :class:`pomona.predict.Predictor` (the path of ``pomona predict``)."""
+def pipeline_process(masks: Any, localize_config: Any = None) -> Callable[[RGBDFrame], Any]:
+    """The per-frame function of the one frame pipeline: :meth:`pomona.pipeline.Pipeline.process`
+    over the mask source ``masks`` (a :class:`~pomona.pipeline.Predictor`, or anything with
+    ``name`` and ``masks_of(item)``), so the node's records are those of ``pomona predict``."""
+    from pomona.pipeline import Pipeline
 
-    def process(frame: RGBDFrame) -> FrameResult:
-        data, apples, masks = predictor.predict_frame(frame)
-        return FrameResult(data, apples, masks)
-
-    return process
-
-
-def masks_process(masks_of: Callable[[RGBDFrame], Any], config: Any = None,
-                  name: str = "masks:external") -> Callable[[RGBDFrame], FrameResult]:
-    """The per-frame function for masks from elsewhere: ``masks_of(frame) -> bool[N, H, W]`` (or
-    ``(masks, scores)``), then :func:`~pomona.localize.localize` and the picking record."""
-    from pomona.localize import LocalizeConfig, localize
-    from pomona.predict import picking_result
-
-    config = config or LocalizeConfig()
-
-    def process(frame: RGBDFrame) -> FrameResult:
-        found = masks_of(frame)
-        masks, scores = found if isinstance(found, tuple) else (found, None)
-        start = time.perf_counter()
-        apples = localize(masks, frame, scores, config)
-        data = picking_result(frame, apples, name, config, {"localize": (time.perf_counter() - start) * 1e3})
-        return FrameResult(data, apples, np.asarray(masks))
-
-    return process
+    return Pipeline(masks, localize_config).process
 
 
 class PickingCore:

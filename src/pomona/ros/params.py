@@ -16,7 +16,7 @@ from typing import Any, Callable, Dict, Optional, Tuple
 from pomona.errors import ConfigError
 from pomona.ros.core import DEFAULT_SLOP_S, REALSENSE_TOPICS, NodeConfig
 
-__all__ = ["Param", "PARAMS", "resolve", "node_config", "build_process"]
+__all__ = ["Param", "PARAMS", "add_flags", "resolve", "node_config", "localize_config", "build_process"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,12 +45,17 @@ PARAMS: Tuple[Param, ...] = (
     Param("precision", "auto", str, "auto (bf16 where the CPU has it), fp32 or bf16", ("auto", "fp32", "bf16")),
     Param("backend", "eager", str, "inference backend", ("eager", "compile", "onnxruntime", "openvino")),
     Param("reference", False, bool, "plain fp32 eager (what the fast paths are checked against)"),
+    # localization: the defaults of pomona.localize.LocalizeConfig, as `pomona predict` uses them
     Param("method", "robust", str, "depth read-out", ("paper", "robust")),
     Param("approach", "ray", str, "approach direction", ("ray", "normal")),
+    Param("size_estimator", "", str, "fruit-size estimator (silhouette, circle, cone, free, naive; default: the method's)"),
     Param("sphere_fit", False, bool, "fit a sphere for fruit centre and diameter"),
+    Param("sphere_model", "cone", str, "sphere fit model", ("cone", "free")),
     Param("iou_threshold", 0.5, float, "mask/circle IoU of a pickable apple"),
-    Param("max_depth", 1.2, float, "metres; farther apples are out_of_range (0: no limit)"),
+    Param("min_depth", 0.0, float, "metres; nearer apples are out_of_range (0: no bound)"),
+    Param("max_depth", 0.0, float, "metres; farther apples are out_of_range (0: no bound)"),
     Param("min_area", 100, int, "pixels; smaller masks are too_small"),
+    Param("min_pick_score", -1.0, float, "detections below are low_score, not pickable (default: none)"),
 )
 _BY_NAME = {p.name: p for p in PARAMS}
 
@@ -112,26 +117,26 @@ def node_config(values: Dict[str, Any]) -> NodeConfig:
 
 
 def localize_config(values: Dict[str, Any]):
+    """The :class:`~pomona.localize.LocalizeConfig` of resolved values (0 / -1 / '' mean "none")."""
     from pomona.localize import LocalizeConfig
 
-    return LocalizeConfig(method=values["method"], sphere_fit=values["sphere_fit"], approach=values["approach"],
-                          iou_threshold=values["iou_threshold"],
+    return LocalizeConfig(method=values["method"], approach=values["approach"],
+                          size_estimator=values["size_estimator"] or None, sphere_fit=values["sphere_fit"],
+                          sphere_model=values["sphere_model"], iou_threshold=values["iou_threshold"],
+                          min_depth_m=values["min_depth"] if values["min_depth"] > 0 else None,
                           max_depth_m=values["max_depth"] if values["max_depth"] > 0 else None,
-                          min_area_px=values["min_area"])
+                          min_area_px=values["min_area"],
+                          min_score=values["min_pick_score"] if values["min_pick_score"] >= 0 else None)
 
 
 def build_process(values: Dict[str, Any]) -> Callable[[Any], Any]:
-    """Load the model the values name and return the per-frame function (``pomona predict``'s path)."""
+    """Load the model the values name and return the per-frame function: the one frame pipeline
+    over it, as ``pomona predict`` runs it (:func:`pomona.ros.core.pipeline_process`)."""
     from pomona.engine.input_size import parse_input_size
     from pomona.inference import REFERENCE, InferenceConfig
-    from pomona.predict import load_predictor
-    from pomona.ros.core import predictor_process
+    from pomona.pipeline import load_predictor
+    from pomona.ros.core import pipeline_process
 
-    model = values["model"]
-    if model == "builtin":
-        from pomona.demo import demo_checkpoint_path
-
-        model = str(demo_checkpoint_path())
     if values["reference"] and (values["precision"] != "auto" or values["backend"] != "eager"):
         raise ConfigError("reference runs plain fp32 eager; drop precision/backend", "~reference")
     inference = REFERENCE if values["reference"] else InferenceConfig(precision=values["precision"],
@@ -140,7 +145,8 @@ def build_process(values: Dict[str, Any]) -> Callable[[Any], Any]:
     if threshold > 1:
         raise ConfigError(f"score_threshold must lie in [0, 1], got {threshold}", "~score_threshold")
     size = parse_input_size(values["input_size"]) if values["input_size"] else None
-    predictor = load_predictor(model, device=values["device"], score_threshold=None if threshold < 0 else threshold,
-                               localize_config=localize_config(values), inference=inference, input_size=size,
-                               input_size_source="input_size" if size else "the checkpoint")
-    return predictor_process(predictor)
+    config = localize_config(values)
+    predictor = load_predictor(values["model"], device=values["device"], input_size=size,
+                               score_threshold=None if threshold < 0 else threshold, localize_config=config,
+                               inference=inference, input_size_source="input_size" if size else None)
+    return pipeline_process(predictor, config)

@@ -2,7 +2,7 @@
 
 ``python -m pomona.ros.replay INPUT... [--rate HZ] [--loop]`` reads colour + depth frames (frame
 folders, annotated datasets such as ``pomona synth`` output, single images with ``--depth``; see
-:func:`pomona.predict.iter_input_frames`) and publishes each as ``rgb8`` colour, ``16UC1``
+:func:`pomona.pipeline.iter_input_frames`) and publishes each as ``rgb8`` colour, ``16UC1``
 millimetre depth aligned to colour and a ``CameraInfo``, all three with one stamp (the ROS time
 of publishing) and one frame id, on the driver's topics. Every published frame is reported as
 one JSON line on stdout (``index``, ``secs``, ``nsecs``, ``source``), so a test or a benchmark
@@ -91,6 +91,14 @@ class FramePublisher:
             time.sleep(0.05)
         return False
 
+    def publish_info(self, intrinsics: Any, stamp: Any = None) -> Any:
+        """A CameraInfo alone (e.g. before the first frame, so that no frame waits for it)."""
+        header = self.ros.Header()
+        header.stamp = stamp if stamp is not None else self.ros.rospy.Time.now()
+        header.frame_id = self.frame_id
+        self.camera_info.publish(camera_info_message(intrinsics, header, self.ros.CameraInfo))
+        return header
+
     def publish(self, frame: RGBDFrame, stamp: Any = None) -> Any:
         from pomona.ros.outputs import image_message
 
@@ -153,7 +161,7 @@ def main(argv: Optional[list] = None) -> int:
 
 
 def _run(args: argparse.Namespace, ros_args: list) -> int:
-    from pomona.predict import iter_input_frames
+    from pomona.pipeline import iter_input_frames
     from pomona.ros.rospy_node import import_ros1, wait_for_master
 
     if args.rate < 0:
