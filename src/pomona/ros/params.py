@@ -42,6 +42,7 @@ PARAMS: Tuple[Param, ...] = (
     Param("input_size", "", str, "network input size N or WxH (default: the model's own)"),
     Param("score_threshold", -1.0, float, "drop detections below (default: the checkpoint's stored threshold)"),
     Param("device", "cpu", str, "torch device"),
+    Param("threads", 0, int, "CPU threads for the model (0: torch's default, one per core)"),
     Param("precision", "auto", str, "auto (bf16 where the CPU has it), fp32 or bf16", ("auto", "fp32", "bf16")),
     Param("backend", "eager", str, "inference backend", ("eager", "compile", "onnxruntime", "openvino")),
     Param("reference", False, bool, "plain fp32 eager (what the fast paths are checked against)"),
@@ -144,6 +145,12 @@ def build_process(values: Dict[str, Any]) -> Callable[[Any], Any]:
     threshold = values["score_threshold"]
     if threshold > 1:
         raise ConfigError(f"score_threshold must lie in [0, 1], got {threshold}", "~score_threshold")
+    if values["threads"] < 0:
+        raise ConfigError(f"threads must be >= 0, got {values['threads']}", "~threads")
+    if values["threads"]:
+        import torch
+
+        torch.set_num_threads(values["threads"])
     size = parse_input_size(values["input_size"]) if values["input_size"] else None
     config = localize_config(values)
     predictor = load_predictor(values["model"], device=values["device"], input_size=size,
