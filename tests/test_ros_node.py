@@ -394,8 +394,9 @@ def test_a_camera_that_dies_and_restarts_mid_run(ros, scenes, frames):
 @pytest.mark.slow
 def test_cli_node_with_the_builtin_model_equals_pomona_predict_and_stops_on_sigint(ros, scenes, frames, tmp_path):
     want = offline_records([str(scenes / "annotations.json")], tmp_path / "offline")
+    remapped = {**topics("t5"), "color_topic": "/t5/remapped/rgb"}  # a ROS remapping reaches the node
     command = [sys.executable, "-m", "pomona.ros", "--output-ns", "/t5/pomona", "--name", "pomona_t5",
-               "--no-overlay", "--json", "_stall_timeout:=30.0"]
+               "--no-overlay", "--json", "_stall_timeout:=30.0", f"{topics('t5')['color_topic']}:=/t5/remapped/rgb"]
     for key, topic in topics("t5").items():
         command += ["--" + key.replace("_", "-"), topic]
     env = dict(os.environ, PYTHONPATH=str(SRC), OMP_NUM_THREADS="1")
@@ -403,7 +404,7 @@ def test_cli_node_with_the_builtin_model_equals_pomona_predict_and_stops_on_sigi
     records = Records(ros, "/t5/pomona/picking")
     poses = Collector(ros, "/t5/pomona/picking_poses", ros.PoseArray)
     diagnostics = Collector(ros, "/diagnostics", ros.DiagnosticArray, hardware_id="/pomona_t5")
-    publisher = FramePublisher(ros, topics("t5"))
+    publisher = FramePublisher(ros, remapped)
     try:
         assert publisher.wait_for_subscribers(300), node.stderr.read() if node.poll() is not None else "no node"
         assert wait_until(lambda: records.sub.get_num_connections() and poses.sub.get_num_connections(), 60)
