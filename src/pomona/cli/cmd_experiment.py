@@ -151,7 +151,7 @@ def _table_run(kind: str):
         log = None if args.json else (lambda line: print(line, file=sys.stderr, flush=True))
         result = runner(spec, out, checkpoints=_parse_checkpoints(args.checkpoints), force=args.force, log=log)
         emit(args, result, lambda r: Path(r["files"]["markdown"]).read_text(encoding="utf-8")
-             + f"\nwritten: {r['files']['markdown']}, {r['files']['json']}, {r['files']['plot']}")
+             + "\nwritten: " + ", ".join(r["files"].values()))
         return 0
 
     return run

@@ -31,7 +31,8 @@ from pomona.errors import DataError, EmptyDatasetError
 from pomona.ops.masks import mask_to_rle
 from pomona.utils.io import atomic_write_bytes, atomic_write_text
 
-__all__ = ["evaluate", "iter_predictions", "predict_samples", "count_parameters", "count_flops", "ground_truth_of", "draw_overlay"]
+__all__ = ["evaluate", "iter_predictions", "predict_samples", "count_parameters", "count_flops", "ground_truth_of",
+           "draw_overlay", "pr_curve_points"]
 
 
 def count_parameters(model: nn.Module) -> int:
@@ -229,8 +230,9 @@ def evaluate(
         data and the model have masks, else ``bbox``), ``segm`` / ``bbox`` (COCO stats, see
         :func:`pomona.engine.metrics.coco_evaluate`; ``segm`` None for box-only), ``paper`` (see
         :func:`pomona.engine.metrics.paper_metrics`), ``params``, ``flops``, ``timing``,
-        ``inference`` (the path of a model from :func:`pomona.inference.prepare_inference`, else None)
-        and, with ``out_dir``, ``files``.
+        ``inference`` (the path of a model from :func:`pomona.inference.prepare_inference`, else None),
+        ``pr_curve`` (:func:`pr_curve_points`: the P-R curve at ``iou_threshold``, for plots that put
+        several models on one figure) and, with ``out_dir``, ``files``.
     """
     if len(samples) == 0:
         raise EmptyDatasetError("nothing to evaluate: the dataset is empty", getattr(samples, "source", None))
@@ -255,6 +257,7 @@ def evaluate(
         "segm": M.coco_evaluate(gt, acc.results_segm, "segm") if segm else None,
         "bbox": M.coco_evaluate(gt, acc.results_bbox, "bbox"),
         "paper": paper,
+        "pr_curve": pr_curve_points(matches),
         "params": count_parameters(model),
         "timing": _timing_summary(timing),
         "flops": _flops_summary(model, acc.first, device) if flops and acc.first is not None else None,
@@ -265,6 +268,16 @@ def evaluate(
         result["files"] = _write_outputs(Path(out_dir), result, acc.results_segm if segm else acc.results_bbox,
                                          matches, acc.kept)
     return result
+
+
+def pr_curve_points(matches: Mapping[str, np.ndarray], max_points: int = 200) -> Dict[str, List[float]]:
+    """The P-R curve of :func:`pomona.engine.metrics.precision_recall_curve` as JSON-ready lists
+    (``recall``, ``precision``, ``thresholds``), thinned to at most ``max_points`` points taken evenly
+    along it (the first and last always kept)."""
+    curve = M.precision_recall_curve(matches)
+    n = len(curve["thresholds"])
+    keep = np.unique(np.linspace(0, n - 1, min(n, max_points)).round().astype(int)) if n else np.zeros(0, int)
+    return {key: [float(v) for v in curve[key][keep]] for key in ("recall", "precision", "thresholds")}
 
 
 class _Accumulator:

@@ -61,6 +61,8 @@ __all__ = [
     "row_summary",
     "run_ablation",
     "run_compare",
+    "compare_bar_chart",
+    "compare_pr_plot",
     "run_learning_curve",
     "run_foreground",
     "ForegroundSamples",
@@ -69,11 +71,15 @@ __all__ = [
 
 EXPERIMENT_KINDS = ("ablation", "compare", "learning-curve", "foreground")
 
-#: The segmentation paper's Table 2 (its own orchard data, RTX 3090), in %, GFLOPs, M params, FPS.
+#: The segmentation paper's Table 2 (its own orchard data, RTX 3090), in %, GFLOPs, M params, FPS, in its
+#: row order. (The differences its text quotes, e.g. +7.9 mIoU over YOLACT, agree with every cell.)
 PAPER_TABLE2: Dict[str, Dict[str, float]] = {
+    "mask_rcnn_r50_fpn": {"f1": 88.3, "map": 87.8, "miou": 82.1, "gflops": 186.0, "params_m": 43.97, "fps": 28.2},
+    "mask_scoring_rcnn_r50_fpn": {"f1": 87.9, "map": 88.0, "miou": 80.5, "gflops": 225.0, "params_m": 60.23,
+                                  "fps": 26.7},
+    "yolact_r50_fpn": {"f1": 86.2, "map": 85.7, "miou": 75.3, "gflops": 61.427, "params_m": 34.73, "fps": 51.4},
     "solov2_r50": {"f1": 86.1, "map": 86.5, "miou": 79.4, "gflops": 178.0, "params_m": 46.23, "fps": 30.2},
     "solov2_effv2s_att": {"f1": 88.5, "map": 90.1, "miou": 83.2, "gflops": 147.0, "params_m": 44.29, "fps": 29.5},
-    "mask_rcnn_r50_fpn": {"params_m": 43.97},
 }
 #: Its Table 3 (F1, mAP in %), keyed by the row names of ``configs/experiments/ablation_*.yaml``.
 PAPER_TABLE3: Dict[str, Dict[str, float]] = {
@@ -405,6 +411,9 @@ def compare_markdown(results: Sequence[Mapping[str, Any]], title: str = "Model c
     lines += ["", f"GFLOPs by torch's counter (2 FLOPs per multiply-add) at input {hw}; FPS = 1 / (model + "
                   "post-processing time) per image on the machine that ran this experiment, batch 1, I/O excluded, the first eval.fps_warmup images not "
                   "timed (- when none was left). (box): a box-only model, its mAP and mIoU are on boxes.", "",
+              "Figures: `compare.png` (the paper's Fig. 8: F1, mAP and mIoU per model, ours beside the paper's) "
+              "and `compare_pr.png` (its Fig. 9: the P-R curves of all models on one plot, each operating "
+              "point marked).", "",
               _PAPER_NOTE]
     return "\n".join(lines) + "\n"
 
@@ -465,6 +474,62 @@ def bar_chart(results: Sequence[Mapping[str, Any]], title: str) -> bytes:
     return _png(fig)
 
 
+_FIG8_METRICS = (("f1", "F1"), ("map", "mAP"), ("miou", "mIoU"))
+
+
+def compare_bar_chart(results: Sequence[Mapping[str, Any]], title: str) -> bytes:
+    """The segmentation paper's Fig. 8: F1, mAP and mIoU per model as bars, each measured bar (solid)
+    beside the paper's (hatched, labelled "paper") where the row has the paper's number; PNG bytes."""
+    plt = _pyplot()
+    x = np.arange(len(results))
+    has_paper = any((r.get("paper") or {}).get(k) is not None for r in results for k, _ in _FIG8_METRICS)
+    sources = ("ours", "paper") if has_paper else ("ours",)
+    bars = [(key, label, source) for key, label in _FIG8_METRICS for source in sources]
+    width = 0.84 / len(bars)
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.7 * len(results) + 2), 4.2), dpi=100)
+    for i, (key, label, source) in enumerate(bars):
+        colour = f"C{[k for k, _ in _FIG8_METRICS].index(key)}"
+        if source == "ours":
+            values = [100 * (r["summary"][key] or 0.0) for r in results]
+            style = dict(color=colour, label=f"{label} (ours)")
+        else:
+            values = [np.nan if (r.get("paper") or {}).get(key) is None else r["paper"][key] for r in results]
+            style = dict(color=colour, alpha=0.45, hatch="//", edgecolor=colour, label=f"{label} (paper, its data)")
+        offset = x + (i - (len(bars) - 1) / 2) * width
+        ax.bar(offset, values, width, **style)
+        for xi, v in zip(offset, values):
+            if not np.isnan(v):
+                ax.text(xi, v + 0.8, f"{v:.1f}", ha="center", va="bottom", fontsize=5.5, rotation=90)
+    ax.set_xticks(x, [r["name"] for r in results], rotation=15, ha="right", fontsize=8)
+    ax.set(ylabel="%", ylim=(0, 110), title=f"{title}: F1, mAP, mIoU (Fig. 8)")
+    ax.legend(fontsize=7, ncol=3, loc="upper center", bbox_to_anchor=(0.5, -0.22))
+    ax.grid(axis="y", alpha=0.3)
+    return _png(fig)
+
+
+def compare_pr_plot(results: Sequence[Mapping[str, Any]], title: str) -> bytes:
+    """The segmentation paper's Fig. 9: the P-R curve of every model on one plot (at the evaluation's
+    IoU threshold), each row's operating point (its score threshold) marked; PNG bytes. Rows whose
+    result has no curve (written before curves were recorded) are listed as such in the legend."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5.5, 4.5), dpi=100)
+    for i, r in enumerate(results):
+        curve = (r.get("metrics") or {}).get("pr_curve")
+        s = r["summary"]
+        if not curve or not curve["recall"]:
+            ax.plot([], [], color=f"C{i}", label=f"{r['name']} (no curve recorded)")
+            continue
+        ap = "" if s.get("ap_iou") is None else f", AP {100 * s['ap_iou']:.1f}"
+        ax.plot(curve["recall"], curve["precision"], color=f"C{i}", lw=1.5, label=f"{r['name']}{ap}")
+        ax.plot([s["recall"]], [s["precision"]], "o", color=f"C{i}", ms=4)
+    iou = results[0]["summary"]["iou_threshold"] if results else 0.5
+    ax.set(xlabel="Recall", ylabel="Precision", xlim=(0, 1.02), ylim=(0, 1.02),
+           title=f"{title}: P-R at IoU {iou} (Fig. 9)")
+    ax.legend(fontsize=7, loc="lower left")
+    ax.grid(alpha=0.3)
+    return _png(fig)
+
+
 def _write_outputs(out_dir: Path, name: str, markdown: str, payload: Mapping[str, Any], png: bytes) -> Dict[str, str]:
     files = {"markdown": str(out_dir / f"{name}.md"), "json": str(out_dir / f"{name}.json"),
              "plot": str(out_dir / f"{name}.png")}
@@ -520,10 +585,16 @@ def _table_experiment(kind: str, spec: Mapping[str, Any], out_dir: Any, markdown
         raise ConfigError("the experiment has no rows", "rows")
     out = Path(out_dir)
     results = run_rows(rows, spec["base"], out, **kwargs)
-    title = "Ablation (segmentation paper, Table 3 rows)" if kind == "ablation" else \
-        "Model comparison (segmentation paper, Table 2 columns)"
+    if kind == "ablation":
+        title = "Ablation (segmentation paper, Table 3 rows)"
+        files = _write_outputs(out, kind, markdown(results, title), _payload(kind, spec, results),
+                               bar_chart(results, title))
+        return {"experiment": kind, "rows": [_slim(r) for r in results], "files": files}
+    title = "Model comparison (segmentation paper, Table 2 columns)"
     files = _write_outputs(out, kind, markdown(results, title), _payload(kind, spec, results),
-                           bar_chart(results, title))
+                           compare_bar_chart(results, "Model comparison"))
+    files["pr_plot"] = str(out / f"{kind}_pr.png")
+    atomic_write_bytes(out / f"{kind}_pr.png", compare_pr_plot(results, "Model comparison"))
     return {"experiment": kind, "rows": [_slim(r) for r in results], "files": files}
 
 
