@@ -3,14 +3,15 @@
 One run: synthetic RGB-D scenes are written, then
 
 1. **in-process**: ``Pipeline(load_predictor(model)).process(frame)`` per frame (what ``pomona
-   predict`` does per frame), ``--repeats`` times each after one warm-up frame;
+   predict`` does per frame), after one warm-up frame;
 2. **the node**: a ``rosmaster`` on a free localhost port, ``python -m pomona.ros`` as its own
    process, and this process publishing the frames as the RealSense driver does (rgb8 colour,
    16UC1 aligned depth, CameraInfo) and subscribing to the node's JSON record:
 
    - *latency*: one frame at a time, publish -> the record arrives here (end to end: encoding,
-     two ROS transports, decoding, the pipeline, publishing), and the node's own stages from
-     ``/diagnostics`` (``delay`` = pair arrival -> outputs published);
+     two ROS transports, decoding, the pipeline, publishing), each followed by the same frame
+     in-process (interleaved, so both see the same load), ``--repeats`` passes over the frames;
+     and the node's own stages from ``/diagnostics`` (``delay`` = pair arrival -> outputs published);
    - *throughput*: frames published at ``--rate`` for ``--seconds``: records per second and the
      frames the node dropped while busy (it keeps only the newest).
 
@@ -57,18 +58,18 @@ def _wait(condition, timeout: float, what: str) -> None:
         time.sleep(0.005)
 
 
-def _in_process(frames, model: str, repeats: int) -> List[float]:
+def _pipeline(model: str, warm_up):
     from pomona.pipeline import Pipeline, load_predictor
 
     pipeline = Pipeline(load_predictor(model))
-    pipeline.process(frames[0])  # warm-up (first-call allocations, lazy imports)
-    times = []
-    for _ in range(repeats):
-        for frame in frames:
-            start = time.perf_counter()
-            pipeline.process(frame)
-            times.append(1e3 * (time.perf_counter() - start))
-    return times
+    pipeline.process(warm_up)  # first-call allocations, lazy imports
+    return pipeline
+
+
+def _time_ms(fn) -> float:
+    start = time.perf_counter()
+    fn()
+    return 1e3 * (time.perf_counter() - start)
 
 
 def _topics() -> Dict[str, str]:
@@ -117,7 +118,7 @@ def main() -> int:
     try:
         write_synthetic(work / "scenes", num=args.frames, seed=0, size=parse_size(args.size))
         frames = [item.frame for item in iter_input_frames([work / "scenes" / "annotations.json"])]
-        in_process = _in_process(frames, args.model, args.repeats)
+        pipeline = _pipeline(args.model, frames[0])
 
         port = _free_port()
         env = dict(os.environ, ROS_MASTER_URI=f"http://127.0.0.1:{port}", ROS_HOSTNAME="127.0.0.1",
@@ -151,8 +152,9 @@ def main() -> int:
             publisher.publish_info(frames[0].intrinsics)
             time.sleep(0.2)
 
-        # latency: one frame at a time (the first is a warm-up)
-        end_to_end = []
+        # latency: one frame at a time (the first is a warm-up), in-process and node interleaved so that
+        # both see the same load on the machine; the overhead is the median of the paired differences
+        in_process, end_to_end = [], []
         for i, frame in enumerate([frames[0]] + frames * args.repeats):
             start = time.perf_counter()
             header = publisher.publish(frame)
@@ -160,6 +162,7 @@ def main() -> int:
             _wait(lambda: key in arrivals, 300, "a record")
             if i:
                 end_to_end.append(1e3 * (arrivals[key] - start))
+                in_process.append(_time_ms(lambda: pipeline.process(frame)))
         time.sleep(1.5)  # one more diagnostics message after the last frame
         stages = _diagnostics(diagnostics)
 
@@ -194,7 +197,7 @@ def main() -> int:
         "frames": len(frames), "size": args.size, "model": args.model, "threads": args.threads,
         "in_process_ms": {"median": median_in, "min": min(in_process), "n": len(in_process)},
         "node_end_to_end_ms": {"median": median_e2e, "min": min(end_to_end), "n": len(end_to_end)},
-        "node_overhead_ms": median_e2e - median_in,
+        "node_overhead_ms": statistics.median(e - i for e, i in zip(end_to_end, in_process)),
         "node_stages_ms_mean": {k[: -len("_ms_mean")]: float(v) for k, v in stages.items() if k.endswith("_ms_mean")},
         "throughput": {"published_hz": sent / window, "records_per_s": received / window,
                        "in_process_fps": 1e3 / median_in,
@@ -208,7 +211,7 @@ def main() -> int:
     print(f"{len(frames)} synthetic {args.size} frame(s), model {args.model}, {args.threads} thread(s)")
     print(f"in-process Pipeline.process      median {median_in:8.1f} ms  (min {min(in_process):.1f}, n {len(in_process)})")
     print(f"node, publish -> record arrives  median {median_e2e:8.1f} ms  (min {min(end_to_end):.1f}, n {len(end_to_end)})")
-    print(f"node overhead on top of inference        {median_e2e - median_in:8.1f} ms")
+    print(f"node overhead on top of inference        {result['node_overhead_ms']:8.1f} ms  (median of paired differences)")
     print("node stages (mean ms): " + ", ".join(f"{k} {s[k]:.1f}" for k in
                                                 ("wait", "decode", "preprocess", "model", "postprocess", "localize",
                                                  "publish", "delay") if k in s))
