@@ -1,7 +1,8 @@
 """Localization time per frame (30 apples, 640x480), separate from any model.
 
-Variants: the paper's method, the robust depth, and the robust depth with the free (RANSAC) and
-the cone-constrained sphere fits. Peers measured in the same run:
+Variants: the paper's method, the robust depth with the circle model's size (with and without the
+check for merged masks), the robust default (silhouette size, :mod:`pomona.sizing`), and the robust
+depth with the free (RANSAC) and the cone-constrained sphere fits. Peers measured in the same run:
 
 - ``findContours(label image)``: one OpenCV contour pass over the frame's label image, the
   least any mask-based localization must spend;
@@ -88,7 +89,9 @@ def main() -> None:
     }
     variants = {
         "paper": LocalizeConfig(method="paper"),
-        "robust": LocalizeConfig(method="robust"),
+        "robust, circle size": LocalizeConfig(method="robust", size_estimator="circle", split_merged=False),
+        "robust, circle size + merged check": LocalizeConfig(method="robust", size_estimator="circle"),
+        "robust (default: silhouette size)": LocalizeConfig(method="robust"),
         "robust + cone sphere fit": LocalizeConfig(method="robust", sphere_fit=True, sphere_model="cone"),
         "robust + free RANSAC sphere fit": LocalizeConfig(method="robust", sphere_fit=True, sphere_model="free"),
     }
@@ -97,14 +100,14 @@ def main() -> None:
     for name, cfg in variants.items():
         times[name] = median_ms(lambda cfg=cfg: localize(masks, frame, config=cfg), args.repeats)
     boxes = masks_to_boxes(masks)  # as a model delivers them: no scan of each full-frame mask
-    for name in ("paper", "robust"):
+    for name in ("paper", "robust (default: silhouette size)"):
         cfg, key = variants[name], f"{name}, with the model's boxes"
         times[key] = median_ms(lambda cfg=cfg: localize(masks, frame, config=cfg, boxes=boxes), args.repeats)
         pickable[key] = pickable[name]
     print(f"{args.apples} masks at {intr.width}x{intr.height}, median of {args.repeats} repeats: "
           "wall ms (thread CPU ms)")
     for name, (ms, cpu) in peers.items():
-        print(f"  peer   {name:38s} {ms:8.3f} ({cpu:7.3f})")
+        print(f"  peer   {name:46s} {ms:8.3f} ({cpu:7.3f})")
     naive = peers["naive per-mask circles"][1]
     contours = peers["findContours(label image)"][1]
     for name, (ms, cpu) in times.items():

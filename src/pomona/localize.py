@@ -272,6 +272,8 @@ class Apple:
             ``None`` for an empty mask.
         split_from: for a part of a ``merged`` mask, the ``index`` of that mask (the part's own
             ``index`` follows the input masks); ``None`` otherwise.
+        part_mask: for such a part, its mask inside ``box_px`` (``bool[y1 - y0, x1 - x0]``); not
+            part of :meth:`to_dict` (the record carries it as RLE).
     """
 
     index: int
@@ -296,13 +298,23 @@ class Apple:
     size_estimator: Optional[str] = None
     size_note: Optional[str] = None
     split_from: Optional[int] = None
+    part_mask: Optional[np.ndarray] = dataclasses.field(default=None, repr=False, compare=False)
 
     def to_dict(self) -> Dict[str, Any]:
-        """JSON-ready dict (tuples become lists, numbers plain floats)."""
-        out = dataclasses.asdict(self)
+        """JSON-ready dict (tuples become lists, numbers plain floats); without ``part_mask``."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "part_mask"}
         for key, value in out.items():
             if isinstance(value, tuple):
                 out[key] = [float(x) for x in value]
+        return out
+
+    def full_part_mask(self, height: int, width: int) -> Optional[np.ndarray]:
+        """``part_mask`` pasted into a ``bool[height, width]`` frame, or ``None`` when not a part."""
+        if self.part_mask is None or self.box_px is None:
+            return None
+        x0, y0 = int(self.box_px[0]), int(self.box_px[1])
+        out = np.zeros((height, width), bool)
+        out[y0 : y0 + self.part_mask.shape[0], x0 : x0 + self.part_mask.shape[1]] = self.part_mask
         return out
 
 
@@ -389,6 +401,9 @@ def localize(
         apple, window, _ = _localize_one(len(apples), part_mask, frame, score, config, np.asarray(part_box),
                                          split=False)
         apple.split_from = parent
+        if apple.box_px is not None:
+            x0, y0, x1, y1 = (int(v) for v in apple.box_px)
+            apple.part_mask = part_mask[y0:y1, x0:x1].copy()
         apples.append(apple)
         windows.append(window)
         mask_of.append(part_mask)

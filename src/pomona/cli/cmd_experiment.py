@@ -82,6 +82,28 @@ def _localization_text(result, out) -> str:
     )
 
 
+@experiment("sizing", "fruit diameters on the real RGB-D frame vs calipers (table, scatter) and on synthetic scenes")
+def _sizing(p: argparse.ArgumentParser):
+    p.add_argument("--num", type=int, default=20, help="synthetic scenes (0 = only the real frame)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--data", default=None, help="shared real-data folder (default: ../shared/data beside the checkout)")
+    p.add_argument("--out", required=True, help="output folder")
+    add_json_flag(p)
+
+    def run(args: argparse.Namespace) -> int:
+        from pomona.errors import ConfigError
+        from pomona.experiments.sizing import markdown_report, run_sizing
+
+        if args.num < 0:
+            raise ConfigError(f"--num must be >= 0, got {args.num}")
+        data = Path(args.data) if args.data else _default_shared_data()
+        result = run_sizing(args.out, data_dir=data, num=args.num, seed=args.seed)
+        emit(args, result, lambda r: markdown_report(r) + "\nwritten: " + ", ".join(r["files"].values()))
+        return 0
+
+    return run
+
+
 # ------------------------------------------------------------------ the papers' tables (pomona.experiments.tables)
 def _add_table_arguments(p: argparse.ArgumentParser, kind: str, example: str) -> None:
     p.add_argument("experiment_file", metavar="EXPERIMENT.yaml",

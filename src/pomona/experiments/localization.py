@@ -42,12 +42,19 @@ __all__ = [
     "write_report",
 ]
 
+#: The benchmark's working range: the synthetic scenes' far "next row" apples lie beyond it
+#: (LocalizeConfig has no working range by default; this keeps the benchmark's apples as before).
+BENCHMARK_RANGE_M = 1.2
 #: The compared variants: the paper's method exactly (fruit size from the circle), the robust
-#: depth with the cone-constrained sphere fit, and the robust depth with the free RANSAC fit.
+#: method with its default silhouette sizing (:mod:`pomona.sizing`), and the robust depth with the
+#: cone-constrained and the free RANSAC sphere fits.
 METHOD_CONFIGS: Dict[str, LocalizeConfig] = {
-    "paper": LocalizeConfig(method="paper"),
-    "robust": LocalizeConfig(method="robust", sphere_fit=True, sphere_model="cone"),
-    "robust_free_sphere": LocalizeConfig(method="robust", sphere_fit=True, sphere_model="free"),
+    "paper": LocalizeConfig(method="paper", max_depth_m=BENCHMARK_RANGE_M),
+    "robust": LocalizeConfig(method="robust", max_depth_m=BENCHMARK_RANGE_M),
+    "robust_cone_sphere": LocalizeConfig(method="robust", sphere_fit=True, sphere_model="cone",
+                                         max_depth_m=BENCHMARK_RANGE_M),
+    "robust_free_sphere": LocalizeConfig(method="robust", sphere_fit=True, sphere_model="free",
+                                         max_depth_m=BENCHMARK_RANGE_M),
 }
 AXES = ("x", "y", "z")
 
@@ -362,8 +369,9 @@ def markdown_report(result: Dict[str, Any]) -> str:
             f"{syn['truth_counts']['physical']} truly pickable (physical truth).",
             "",
             "Methods: paper = single centre-pixel depth, size from the circle; robust = median depth of the "
-            "central disc, border rule, cone-constrained sphere fit; robust_free_sphere = the same with the "
-            "free RANSAC sphere fit. Picking-point truth: first surface point on the ray through the fruit centre.",
+            "central disc, border rule, perspective silhouette sizing; robust_cone_sphere / robust_free_sphere = "
+            "the same with the cone-constrained / free RANSAC sphere fit. Working range "
+            f"{BENCHMARK_RANGE_M} m. Picking-point truth: first surface point on the ray through the fruit centre.",
             "",
             "Errors over apples declared pickable that are truly pickable; mm, median / max.",
             "",

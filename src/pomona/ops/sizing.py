@@ -122,10 +122,15 @@ def _as_u8(mask: np.ndarray) -> np.ndarray:
     return mask.view(np.uint8) if mask.dtype == bool else (mask != 0).astype(np.uint8)
 
 
-def _near_hull_of_contour(contour: np.ndarray, tolerance: float) -> np.ndarray:
+def _near_hull_of_contour(contour: np.ndarray, tolerance: float, max_edge_fraction: float = 0.6) -> np.ndarray:
     """``bool[M]``: the points of one closed contour ``int32[M, 1, 2]`` within ``tolerance`` of its
     convex hull. Each point lies between two consecutive hull vertices along the contour, so it
-    is compared with that hull edge only (O(M), not O(M x hull))."""
+    is compared with that hull edge only (O(M), not O(M x hull)).
+
+    Points on a hull edge longer than ``max(8 px, max_edge_fraction x`` the enclosing radius``)``
+    are not counted: a fruit's own outline bends within that length (the flat runs of a digital
+    circle are about ``2 sqrt(r)`` long), a straight cut -- a leaf edge, the image border, a box
+    -- does not. The edge's two end points, which lie on the fruit's arc, are kept."""
     points = contour[:, 0].astype(np.float64)
     m = len(points)
     if m < 3:
@@ -143,7 +148,9 @@ def _near_hull_of_contour(contour: np.ndarray, tolerance: float) -> np.ndarray:
     cross = np.abs(ab[:, 0] * ap[:, 1] - ab[:, 1] * ap[:, 0]) / np.maximum(length, 1e-12)
     # a degenerate edge (the same vertex twice) measures the distance to that vertex
     distance = np.where(length > 1e-12, cross, np.linalg.norm(ap, axis=1))
-    return distance <= tolerance
+    (_, _), enclosing = cv2.minEnclosingCircle(contour[index])
+    straight = (length > max(8.0, max_edge_fraction * enclosing)) & (np.arange(m) != start) & (np.arange(m) != end)
+    return (distance <= tolerance) & ~straight
 
 
 def _distance_to_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
@@ -320,23 +327,24 @@ def fit_silhouette(
         use[np.flatnonzero(use)[~keep]] = False
         axis = axis + (centre[0] * e1 + centre[1] * e2) / focal
         axis /= np.linalg.norm(axis)
-        if np.hypot(*centre) < 0.05:
+        if np.hypot(*centre) < 0.3:  # pixels: the re-centred axis moves the circle by less than that
             break
     # 2. every outline point near that circle, inside or out (the hull alone leans on the outermost
-    #    edge noise), in a trimmed geometric fit; then re-centre once more
-    for _ in range(2):
+    #    edge noise), in a trimmed geometric fit; the axis follows its centre
+    for _ in range(2):  # twice: the band of the second pass is centred on the better circle
         xy, e1, e2 = rectify(rays, axis)
         scaled = focal * xy
         residual = np.abs(np.linalg.norm(scaled, axis=1) - radius)
         band = residual <= max(1.5, 2.5 * 1.4826 * _median(residual[use]))
         if np.count_nonzero(band) < 8:
             return None
-        fit = fit_circle(scaled[band])
+        fit = fit_circle(scaled[band], rounds=1)
         if fit is None:
             return None
         centre, radius, keep = fit
         inliers = np.zeros(len(scaled), bool)
         inliers[np.flatnonzero(band)[keep]] = True
+        use = inliers
         axis = axis + (centre[0] * e1 + centre[1] * e2) / focal
         axis /= np.linalg.norm(axis)
     xy, e1, e2 = rectify(rays, axis)

@@ -15,7 +15,7 @@ right, y down, z along the optical axis; pixels with the centre of the top-left 
       "num_apples": int, "num_pickable": int,
       "mask_source": {"path": str, ...},  # only with masks from a file or the ground truth
       "picking_order": [int, ...],       # apple indices, first to pick first
-      "apples": [                        # one per mask, in mask order
+      "apples": [                        # one per mask, in mask order, then split parts
         {"index", "score", "pickable", "reason", "centre_px": [u, v], "radius_px", "circle_iou",
          "area_px", "depth_m", "depth_source", "depth_pixels", "picking_point": [x, y, z] | null,
          "fruit_centre": [x, y, z] | null, "diameter_m", "size_source", "approach": [dx, dy, dz] | null,
@@ -28,6 +28,12 @@ right, y down, z along the optical axis; pixels with the centre of the top-left 
 
 ``box``, ``category_id`` and ``mask`` were added within version 1 (readers of the first records
 ignore unknown keys); ``mask`` is left out when the pipeline runs with ``rle=False``.
+Also added within version 1 (issue 16): ``size_estimator`` (the estimator of :mod:`pomona.sizing`
+that produced the size; ``size_source`` keeps its first values ``sphere_fit`` / ``circle`` and
+gains ``silhouette`` / ``naive``), ``size_note`` (why the configured estimator was not the one
+used, else null), ``axes_m`` (``[major, minor]`` silhouette diameters or null) and ``split_from``
+(for an apple split off a ``merged`` mask, the index of that mask; such parts follow the masks in
+``apples``, with their own ``box`` and ``mask``).
 ``reason`` is null or one of :data:`pomona.localize.REASONS`; ``picking_point`` lies on the
 visible fruit surface (see :mod:`pomona.localize`).
 """
@@ -100,7 +106,8 @@ class PickingRecord:
     Attributes:
         data: the JSON-ready dict in schema :data:`SCHEMA` (see the module docstring).
         frame: the frame.
-        apples: one :class:`~pomona.localize.Apple` per mask, in mask order.
+        apples: one :class:`~pomona.localize.Apple` per mask, in mask order, then the parts of
+            merged masks that split (``split_from``; they carry their own ``part_mask``).
         masks: ``bool[N, H, W]`` at the frame size.
         boxes: ``float32[N, 4]`` ``x1 y1 x2 y2``.
         scores: ``float32[N]`` or None.
@@ -149,6 +156,11 @@ def make_record(item: InputFrame, found: FrameMasks, config: LocalizeConfig, rle
         entry["category_id"] = int(label)
         if rle:
             entry["mask"] = mask_to_rle(mask)
+    for entry, apple in zip(data["apples"][len(masks):], apples[len(masks):]):  # parts of merged masks
+        entry["box"] = [round(float(v), 2) for v in apple.box_px]
+        entry["category_id"] = int(labels[apple.split_from])
+        if rle:
+            entry["mask"] = mask_to_rle(apple.full_part_mask(frame.height, frame.width))
     return PickingRecord(data, frame, list(apples), masks, boxes, found.scores, labels, item)
 
 
