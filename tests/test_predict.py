@@ -83,22 +83,24 @@ def test_predictor_without_detections_and_without_masks():
         Predictor(MasksModel(masks, [0.9, 0.9, 0.9], with_masks=False)).predict_frame(frame)
 
 
-def test_overlay_blue_pickable_red_not(tmp_path):
+def test_overlay_blue_pickable_and_a_style_per_reason(tmp_path):
+    from pomona.visualize.overlay import STYLES
+
     frame, masks = scene()
     u1 = INTR.project(np.array(SPHERES[1][0]))[0]
     occluded = masks[1] & (np.arange(640)[None, :] < u1 - 10)  # less than half of sphere 1 -> not pickable
     cut = np.stack([masks[0], occluded])
     apples = localize(cut, frame)
-    assert apples[0].pickable and not apples[1].pickable
+    assert apples[0].pickable and apples[1].reason == "occluded"
     path = tmp_path / "o.png"
     write_overlay(frame, apples, path, cut)
     image = cv2.imread(str(path))
-    assert image.shape == (480, 640, 3)
-    for apple, bgr in ((apples[0], (255, 0, 0)), (apples[1], (0, 0, 255))):
+    assert image.shape[0] == 480 and image.shape[1] > 640  # the frame at its size, the legend panel beside
+    for apple, bgr in ((apples[0], STYLES[None].bgr), (apples[1], STYLES["occluded"].bgr)):
         u, v = (int(round(c)) for c in apple.centre_px)
-        r = int(round(apple.radius_px))
-        ring = [image[v, min(u + r, 639)], image[v, max(u - r, 0)], image[min(v + r, 479), u]]
-        assert any(np.abs(px.astype(int) - bgr).max() < 60 for px in ring)
+        r = int(round(apple.radius_px)) + 4
+        near = image[max(v - r, 0) : v + r, max(u - r, 0) : min(u + r, 640)].reshape(-1, 3).astype(int)
+        assert (np.abs(near - bgr).max(axis=1) < 40).sum() > 20
 
 
 def write_frame_files(tmp_path, frame):

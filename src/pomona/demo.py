@@ -6,7 +6,7 @@ and compares the result with the generator's exact truth. It writes, under ``out
 
 - ``frames/<id>.json``: the per-frame result (schema ``pomona.picking/1``, see :mod:`pomona.pipeline.record`)
   with a ``truth`` section (matches, picking-point errors);
-- ``frames/<id>_overlay.png``: the paper's Fig. 12 style picture (blue = pickable, red = not);
+- ``frames/<id>_overlay.png``: the paper's Fig. 12 style picture (blue = pickable, each reason its own style);
 - ``summary.json`` and ``report.md``: detection precision/recall, pickable decisions and 3D errors;
 - with a model and the real data of ``shared/data`` present (AppleBBCH81 validation crops, real orchard
   photos the built-in model never trained on): ``real/<name>_overlay.png`` and a "real photos" section,
@@ -152,7 +152,8 @@ def _report(summary: Dict[str, Any], settings: Dict[str, Any]) -> str:
     if t:
         lines.append(f"| median ms per frame: model / post-processing / localization | "
                      f"{t['model']:.0f} / {t['postprocess']:.1f} / {t['localize']:.1f} |")
-    lines += ["", "Per-frame results are in `frames/` (JSON + overlay PNG: blue = pickable, red = not).",
+    lines += ["", "Per-frame results are in `frames/` (JSON + overlay PNG: blue = pickable, each reason its own "
+                  "style, legend beside).",
               "Scenes are synthetic with exact truth; numbers on real orchards will differ.", ""]
     real = summary.get("real_photos")
     if real:

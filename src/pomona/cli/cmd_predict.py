@@ -28,8 +28,8 @@ def register(subparsers) -> None:
             "For each frame: segment apples with --model (or take --masks), decide which are pickable "
             "(enclosing-circle IoU, centre on the apple, depth) and compute 3D picking points. Writes "
             "<out>/<frame>.json (schema pomona.picking/1: picking data plus each mask's box, score and COCO RLE) "
-            "and <out>/<frame>_overlay.png (blue = pickable, red = not); --format coco writes "
-            "<out>/coco_results.json instead, which pycocotools scores directly."
+            "and <out>/<frame>_overlay.png (blue = pickable, each reason its own style; legend and table "
+            "beside); --format coco writes <out>/coco_results.json instead, which pycocotools scores directly."
         ),
     )
     src = p.add_mutually_exclusive_group()
@@ -98,6 +98,9 @@ def register(subparsers) -> None:
     p.add_argument("--device", default="cpu", help="torch device for --model")
     add_input_size_flag(p, "run --model at this network input size (default: the size it was trained at)")
     p.add_argument("--no-overlay", action="store_true", help="write only the JSON")
+    p.add_argument("--overlay", choices=("panel", "plain"), default="panel",
+                   help="overlay PNG at the image's native resolution: panel = with a legend and one table row per "
+                        "apple beside the image (default), plain = the image alone, with a compact legend")
     add_threads_flag(p)
     add_inference_flags(p)
     add_json_flag(p)
@@ -159,7 +162,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         files = {"json": JsonFileSink(out)}
         if not args.no_overlay:
-            files["overlay"] = OverlaySink(out)
+            files["overlay"] = OverlaySink(out, panel=args.overlay == "panel")
     summary = _Summary(files)
     pipeline = Pipeline(masks, config, [*files.values(), summary])
     frames = iter_input_frames(
@@ -273,7 +276,7 @@ def _run_stream(args: argparse.Namespace, config: Any, threads: int) -> int:
     with open_source(args.source, **options) as source:
         sinks: List[Any] = [JsonLinesSink(args.jsonl)]
         if args.overlay_dir:
-            sinks.append(OverlaySink(args.overlay_dir, suffix=""))
+            sinks.append(OverlaySink(args.overlay_dir, suffix="", panel=args.overlay == "panel"))
         watch = _Summary({})
         pipeline = Pipeline(masks, config, [*sinks, watch])
         report = pipeline.run(stream_items(source), progress=False if args.no_progress or args.json else None,

@@ -18,6 +18,8 @@ import os
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Protocol, Union, runtime_checkable
 
+import numpy as np
+
 from pomona.pipeline.record import PickingRecord
 from pomona.utils.io import atomic_write_text
 
@@ -108,7 +110,7 @@ class CocoResultsSink:
         self._count += 1
         image_id = record.item.image_id if record.item.image_id is not None else self._count
         scores = record.scores if record.scores is not None else [1.0] * len(record.masks)
-        for i, apple in enumerate(record.data["apples"]):
+        for i, apple in enumerate(record.data["apples"][: len(record.masks)]):  # the source's masks, not split parts
             x1, y1, x2, y2 = (float(v) for v in record.boxes[i])
             rle = apple.get("mask") or mask_to_rle(record.masks[i])
             self.results.append({"image_id": int(image_id), "category_id": int(record.labels[i]),
@@ -127,20 +129,30 @@ class OverlaySink:
     Args:
         out_dir: the folder.
         suffix: after the stem (``"_overlay"`` beside per-frame JSON; ``""`` in an overlay folder).
-        tint: tint the masks under the circles.
+        tint: tint the masks under the outlines.
+        truth: draw the frame's ground-truth masks beside the predictions when it has them (and
+            they are not the predictions themselves, as with ``--masks gt``).
+        panel: append the legend and table panel (:func:`pomona.visualize.overlay.draw_overlay`).
     """
 
-    def __init__(self, out_dir: PathLike, suffix: str = "_overlay", tint: bool = True):
+    def __init__(self, out_dir: PathLike, suffix: str = "_overlay", tint: bool = True, truth: bool = True,
+                 panel: bool = True):
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        self.suffix, self.tint = suffix, tint
+        self.suffix, self.tint, self.truth, self.panel = suffix, tint, truth, panel
         self.paths: List[str] = []
 
     def write(self, record: PickingRecord) -> None:
         from pomona.visualize.overlay import write_overlay
 
         path = self.out_dir / f"{record.stem}{self.suffix}.png"
-        write_overlay(record.frame, record.apples, path, record.masks if self.tint and len(record.masks) else None)
+        truth = None
+        gt = getattr(record.item.truth, "masks", None)
+        if self.truth and gt is not None and (record.data.get("mask_source") or {}).get("path") != "gt":
+            gt = np.asarray(gt, bool)
+            truth = gt if gt.shape[1:] == (record.frame.height, record.frame.width) else None
+        write_overlay(record.frame, record.apples, path, record.masks if self.tint and len(record.masks) else None,
+                      truth=truth, panel=self.panel)
         self.paths.append(os.fspath(path))
 
     def close(self) -> None:
