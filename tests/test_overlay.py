@@ -7,7 +7,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pytest
 
 from pomona.data.frame import RGBDFrame
 from pomona.localize import REASONS, LocalizeConfig, localize

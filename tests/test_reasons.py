@@ -153,3 +153,31 @@ def test_working_range_and_its_warning():
     assert near.reason == "out_of_range" and far.pickable
     assert working_range_warning([near, far], near_range) is None  # one of two is not "most"
     assert working_range_warning(apples, LocalizeConfig()) is None
+
+
+def test_split_parts_in_the_picking_record_and_the_coco_results(tmp_path):
+    from pomona.ops.masks import rle_to_mask
+    from pomona.pipeline.record import FrameMasks, InputFrame, make_record
+    from pomona.pipeline.sinks import CocoResultsSink
+
+    z = 0.8
+    r_px = 600 * 0.035 / np.sqrt(z * z - 0.035**2)
+    depth, masks = cast([(centre_at(320 - r_px, 240, z), BALL, None), (centre_at(320 + r_px + 1, 240, z), BALL, None)])
+    merged = union(masks)
+    record = make_record(InputFrame(frame_of(depth), "cast"), FrameMasks(merged, scores=np.array([0.9])),
+                         LocalizeConfig())
+    entries = record.data["apples"]
+    assert [e["split_from"] for e in entries] == [None, 0, 0] and record.data["num_apples"] == 3
+    for entry in entries[1:]:
+        part = rle_to_mask(entry["mask"])
+        assert part.shape == (480, 640) and part.any() and not (part & ~merged[0]).any()
+        x1, y1, x2, y2 = entry["box"]
+        vs, us = np.nonzero(part)
+        assert (x1, y1, x2, y2) == (us.min(), vs.min(), us.max() + 1, vs.max() + 1)
+        assert entry["category_id"] == 1
+    parts = [rle_to_mask(e["mask"]) for e in entries[1:]]
+    assert not (parts[0] & parts[1]).any() and (parts[0] | parts[1]).sum() == merged.sum()
+    sink = CocoResultsSink(tmp_path / "coco.json")
+    sink.write(record)
+    sink.close()
+    assert len(json.loads((tmp_path / "coco.json").read_text())) == 1  # the model's mask, not its parts

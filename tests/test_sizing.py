@@ -209,9 +209,7 @@ def test_silhouette_reports_the_two_axes_of_an_ellipsoid(scene, noisy):
 def test_rotated_ellipsoid_orientation_follows_its_major_axis():
     rot = rotation(np.deg2rad(30), 0.0)  # local x (the 40 mm semi-axis) turned 30 degrees towards +v
     depth, masks = cast([((0.0, 0.0, 0.8), (0.040, 0.030, 0.034), rot)])
-    from pomona.ops.sizing import fit_silhouette as fit
-
-    cone = fit(masks[0], INTR, image_size=(640, 480))
+    cone = fit_silhouette(masks[0], INTR, image_size=(640, 480))
     assert cone.orientation_deg == pytest.approx(30.0, abs=2.0)
 
 
