@@ -1,4 +1,4 @@
-"""YOLACT (issue 18): parameter count, Fast NMS, anchors, losses, contract, overfitting, empty images, ONNX.
+"""YOLACT: parameter count, Fast NMS, anchors, losses, contract, overfitting, empty images, ONNX.
 
 The learning tests use ``yolact_tiny`` (the same architecture, 0.38M parameters, 128 px) on disc
 scenes; the full ``yolact_r50_fpn`` is only built (about a second) for its parameter count.
@@ -358,3 +358,23 @@ def test_onnx_export_of_the_network_matches_pytorch(tmp_path):
         assert (out["masks"] > 0.5).eq(ref["masks"] > 0.5).float().mean() > 0.999
     with pytest.raises(ModelError, match="multiple of 32"):
         export_onnx(model, tmp_path / "bad.onnx", input_size=(100, 160))
+
+
+# ----------------------------------------------------------------------------- benchmark
+
+
+def test_bench_times_yolact_as_a_peer_beside_yolo():
+    from pomona.bench import DEFAULT_PEERS, BenchConfig
+    from pomona.bench.common import _bench_frame
+    from pomona.bench.peers import bench_peer, is_peer
+
+    assert "yolact_r50_fpn" in DEFAULT_PEERS and "yolov8n-seg" in DEFAULT_PEERS
+    assert is_peer("yolact_r50_fpn") and not is_peer("yolact")
+    cfg = BenchConfig(size=(160, 128), repeats=1, warmup=0, detections=5)
+    frame, _ = _bench_frame(cfg.size, 0)
+    row = bench_peer("yolact_tiny", cfg, frame, localize_ms=1.0)
+    assert row.family == "peer" and row.skipped is None
+    assert set(row.stages_ms) == {"preprocess", "model", "postprocess", "localize"}
+    assert all(v > 0 for v in row.stages_ms.values()) and row.stages_ms["model"] == min(row.forward_ms.values())
+    assert row.detections == 5 and row.gflops > 0  # score threshold 0: the detection cap decides the work
+    assert row.params == sum(p.numel() for p in build_model("yolact_tiny").parameters())

@@ -5,14 +5,14 @@ Used by ``pomona bench`` and ``benchmarks/latency.py``. For every model, in one 
 * **stages**, each the median of ``repeats`` runs after ``warmup`` runs: ``preprocess`` (uint8
   frame -> normalised padded tensor), ``model`` (the network forward; for Mask R-CNN everything
   up to its mask head, RPN and box NMS included), ``postprocess`` (SOLOv2: Matrix NMS, mask
-  paste-back, boxes; Mask R-CNN: pasting masks into the image; YOLO: NMS and prototype masks; all
-  ending in numpy bool masks) and ``localize`` (:func:`pomona.localize.localize`, model-independent,
+  paste-back, boxes; Mask R-CNN: pasting masks into the image; YOLACT: box decoding, Fast NMS,
+  mask assembly and paste-back; YOLO: NMS and prototype masks; all ending in numpy bool masks) and ``localize`` (:func:`pomona.localize.localize`, model-independent,
   timed on the frame's ground-truth apple masks and added to every row);
 * **equal work**: every model is made to return its top ``detections`` instances (score
   thresholds 0), so post-processing does the same amount of work whatever the weights (the
   benchmark needs no trained weights: models are built from their definitions). SOLOv2 sends
   ``4 x detections`` grid cells to Matrix NMS, the upper end of what the trained demo model does per apple; Mask
-  R-CNN and YOLO run their own NMS over all their proposals / anchors. Random weights make
+  R-CNN, YOLACT and YOLO run their own NMS over all their proposals / anchors. Random weights make
   masks far larger than apples (SOLOv2: about a third of the frame, against ~1-2k pixels for a
   trained model's apple), so paste-back time is an upper bound for those rows; the edge model
   rows therefore use the built-in demo weights (the same architecture, trained), and the demo
@@ -43,7 +43,7 @@ from pomona.bench.common import (
 )
 from pomona.bench.memory import measure_memory
 from pomona.bench.ours import bench_pomona, bench_trained_edge, build_pomona_model
-from pomona.bench.peers import bench_peer
+from pomona.bench.peers import PEER_NAMES, bench_peer, is_peer
 from pomona.bench.report import evaluate_targets, format_report
 
 __all__ = ["BenchConfig", "ModelRow", "run_benchmark", "format_report", "evaluate_targets", "matmul_peak",
@@ -56,9 +56,8 @@ def run_benchmark(cfg: BenchConfig, log: Callable[[str], None] = lambda s: None)
     from pomona.localize import localize
 
     for name in (parse_spec(p, cfg.size)[0] for p in cfg.peers):
-        if name != "mask_rcnn_r50_fpn" and not name.startswith("yolo"):
-            raise ConfigError(f"unknown peer {name!r}; peers: mask_rcnn_r50_fpn, yolov8n-seg, yolov8s-seg, "
-                              "yolo11n-seg, ... (any Ultralytics *-seg.yaml)", "--peers")
+        if not is_peer(name):
+            raise ConfigError(f"unknown peer {name!r}; peers: {PEER_NAMES}", "--peers")
     from pomona.models import list_models
 
     for name in (parse_spec(m, cfg.size)[0] for m in cfg.models):

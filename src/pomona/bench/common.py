@@ -17,7 +17,7 @@ EDGE_MODEL = "solov2_lite0_att"
 #: the edge model as shipped (the built-in demo model): trained and run at 320x240 network input
 EDGE_SHIPPED = EDGE_MODEL + "@320x240"
 DEFAULT_MODELS = (PAPER_MODEL, "solov2_r50", EDGE_MODEL, EDGE_SHIPPED)
-DEFAULT_PEERS = ("mask_rcnn_r50_fpn", "yolov8n-seg", "yolov8s-seg", "yolov8n-seg@320x240")
+DEFAULT_PEERS = ("mask_rcnn_r50_fpn", "yolact_r50_fpn", "yolov8n-seg", "yolov8s-seg", "yolov8n-seg@320x240")
 #: (ours, peer, required ratio peer_total / ours_total): "at least this many times faster"
 TARGETS = (
     (PAPER_MODEL, "mask_rcnn_r50_fpn", 3.0),

@@ -45,6 +45,18 @@ def _memory_child(spec: str, width: int, height: int, detections: int, backend: 
         def infer():
             with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 model([image])
+    elif name.startswith("yolact_"):
+        from pomona.models import build_model
+        from pomona.models.yolact.postprocess import PostprocessConfig
+
+        model = build_model(name, min_size=min(in_w, in_h), max_size=max(in_w, in_h),
+                            test_cfg=PostprocessConfig(score_thr=0.0, max_per_img=detections)).eval()
+        model.to(memory_format=torch.channels_last)
+        bf16 = _bf16_fast()
+
+        def infer():
+            with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                model([image])
     elif name.startswith("yolo"):
         modules = _ultralytics()
         if modules is None:

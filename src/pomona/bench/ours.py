@@ -29,7 +29,7 @@ def build_pomona_model(spec: str, size: Tuple[int, int], detections: int):
         kwargs["pretrained"] = False
     model = build_model(name, **kwargs).eval()
     if not isinstance(model, SOLOv2):
-        raise ConfigError(f"{name} is not a SOLOv2 model; pass R-CNN baselines as peers")
+        raise ConfigError(f"{name} is not a SOLOv2 model; pass R-CNN and YOLACT baselines as peers")
     model.pomona_weights = "random"
     if name == EDGE_MODEL:
         # The built-in demo model is this architecture trained: its masks are apple-sized, so

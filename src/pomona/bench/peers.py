@@ -1,4 +1,5 @@
-"""The peers: torchvision's Mask R-CNN R50-FPN and Ultralytics YOLO segmenters (benchmark-only)."""
+"""The peers: torchvision's Mask R-CNN R50-FPN, pomona's YOLACT (the segmentation paper's fastest
+comparison row) and Ultralytics YOLO segmenters (benchmark-only)."""
 
 from __future__ import annotations
 
@@ -217,10 +218,74 @@ class _YoloOutputs(torch.nn.Module):
         return pred, protos
 
 
+def _peer_yolact(spec: str, cfg: BenchConfig, frame, localize_ms: float) -> ModelRow:
+    """A pomona YOLACT model (random weights), timed like Mask R-CNN: its transform, the network
+    forward, then box decoding, Fast NMS and mask assembly / paste-back to numpy masks."""
+    from pomona.models import build_model
+    from pomona.models.yolact.postprocess import PostprocessConfig, predict_batch
+
+    name, (width, height) = parse_spec(spec, cfg.size)
+    model = build_model(name, min_size=min(width, height), max_size=max(width, height),
+                        test_cfg=PostprocessConfig(score_thr=0.0, max_per_img=cfg.detections)).eval()
+    row = ModelRow(spec, "peer", params=sum(p.numel() for p in model.parameters()))
+    image = _to_tensor(frame.rgb)
+    original = [tuple(image.shape[-2:])]
+
+    def pre(channels_last: bool):
+        with torch.inference_mode():
+            images, _ = model.transform([image])
+        if channels_last:
+            images.tensors = images.tensors.contiguous(memory_format=torch.channels_last)
+        return images
+
+    def network(x: torch.Tensor, bf16: bool):
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            out = model.network(x)
+        return [t.float() for t in out[:4]]  # the semantic logits are a training output
+
+    results = {}
+    for label, (bf16, channels_last) in _eager_paths(cfg, "bf16+cl/eager (autocast)").items():
+        model.to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
+        images = pre(channels_last)
+        ms, out = _median_ms(lambda: network(images.tensors, bf16), cfg.repeats, cfg.warmup)
+        row.forward_ms[label] = ms
+        results[label] = (images, out, bf16, channels_last)
+    best = min(results, key=lambda k: row.forward_ms[k])
+    images, out, bf16, channels_last = results[best]
+    row.path, row.dtype = best, "bf16" if bf16 else "fp32"
+    model.to(memory_format=torch.contiguous_format)
+    x_fp32 = images.tensors.float().contiguous()
+    row.gflops = _flops(lambda: model.network(x_fp32)) / 1e9
+    model.to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
+    pre_ms, _ = _median_ms(lambda: pre(channels_last), cfg.repeats, cfg.warmup)
+    anchors = model.anchors_for(tuple(images.tensors.shape[-2:]))
+
+    def post():
+        with torch.inference_mode():
+            result = predict_batch(*out, anchors, box_coder=model.box_coder, proto_stride=model.network.proto_stride,
+                                   image_sizes=images.image_sizes, original_sizes=original, cfg=model.test_cfg)[0]
+        return _masks_to_numpy(result["masks"])
+
+    post_ms, masks = _median_ms(post, cfg.repeats, cfg.warmup)
+    row.detections = len(masks)
+    row.stages_ms = {"preprocess": pre_ms, "model": row.forward_ms[best], "postprocess": post_ms, "localize": localize_ms}
+    return row
+
+
+def is_peer(name: str) -> bool:
+    """Whether ``name`` (without ``@WxH``) is a peer :func:`bench_peer` can time."""
+    return name == "mask_rcnn_r50_fpn" or name.startswith(("yolact_", "yolo"))
+
+
+PEER_NAMES = "mask_rcnn_r50_fpn, yolact_r50_fpn, yolov8n-seg, yolov8s-seg, yolo11n-seg, ... (any Ultralytics *-seg.yaml)"
+
+
 def bench_peer(spec: str, cfg: BenchConfig, frame, localize_ms: float) -> ModelRow:
     name, _ = parse_spec(spec, cfg.size)
     if name == "mask_rcnn_r50_fpn":
         return _peer_mask_rcnn(spec, cfg, frame, localize_ms)
+    if name.startswith("yolact_"):
+        return _peer_yolact(spec, cfg, frame, localize_ms)
     if name.startswith("yolo"):
         return _peer_yolo(spec, cfg, frame, localize_ms)
-    raise ConfigError(f"unknown peer {name!r}; peers: mask_rcnn_r50_fpn, yolov8n-seg, yolov8s-seg, yolo11n-seg, ...")
+    raise ConfigError(f"unknown peer {name!r}; peers: {PEER_NAMES}")

@@ -18,8 +18,8 @@ ORDER = 65
 #: ``pomona bench --help``: the docstring above as plain text (argparse prints it as it is).
 DESCRIPTION = """\
 End-to-end CPU latency of one RGB-D frame -> picking points, stage by stage (pre-processing, model,
-post-processing, localization), for pomona's SOLOv2 models beside torchvision's Mask R-CNN and
-Ultralytics YOLO segmenters, timed in the same run: every model returns the same number of
+post-processing, localization), for pomona's SOLOv2 models beside torchvision's Mask R-CNN, YOLACT
+and Ultralytics YOLO segmenters, timed in the same run: every model returns the same number of
 detections, fp32 eager and its fast path, with GFLOP/s against the matmul peak measured in the
 run, a profile per model part and peak resident memory per frame size.
 
@@ -36,9 +36,9 @@ def register(subparsers) -> None:
                         help="pomona SOLOv2 models, NAME or NAME@WxH for a network input size (default: the paper "
                              "model, SOLOv2-R50, the edge model at the frame size and as shipped at 320x240)")
     parser.add_argument("--peers", nargs="*", default=None, metavar="NAME",
-                        help="peers: mask_rcnn_r50_fpn, yolov8n-seg, yolov8s-seg, ... also @WxH (default: Mask "
-                             "R-CNN, YOLOv8n-seg and YOLOv8s-seg at the frame size, YOLOv8n-seg at 320x240; none: "
-                             "--peers with no names)")
+                        help="peers: mask_rcnn_r50_fpn, yolact_r50_fpn, yolov8n-seg, yolov8s-seg, ... also @WxH "
+                             "(default: Mask R-CNN, YOLACT, YOLOv8n-seg and YOLOv8s-seg at the frame size, YOLOv8n-seg "
+                             "at 320x240; none: --peers with no names)")
     parser.add_argument("--size", default="640x480", help="frame and network input WIDTHxHEIGHT (default 640x480)")
     parser.add_argument("--repeats", type=int, default=10, help="timed runs per stage (median; default 10)")
     parser.add_argument("--warmup", type=int, default=2, help="untimed runs first (default 2)")
