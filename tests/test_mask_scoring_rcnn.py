@@ -1,4 +1,4 @@
-"""Mask Scoring R-CNN (issue 18): parameter count, the MaskIoU target and loss, test-time rescoring,
+"""Mask Scoring R-CNN: parameter count, the MaskIoU target and loss, test-time rescoring,
 contract, overfitting, images without apples, the engine.
 
 Learning tests use ``mask_scoring_rcnn_tiny`` (the same heads on the tiny trunk, 32-channel FPN,

@@ -12,7 +12,7 @@ ground truth, so the detection score can say how good the *mask* is, not only th
   gradient; loss 0.5 x mean squared error over the positive RoIs whose target is above 0
   (mmdetection's choice). The reference implementations divide the ground truth's in-RoI area by
   the fraction of its full area inside the RoI, so a RoI that cuts the object scores lower; here
-  the IoU is the one inside the RoI, as the brief for this model defines it;
+  the IoU is the one inside the RoI, the only part of the object the RoI's 28x28 mask can cover;
 * test time: the IoU of each detection's mask for its predicted class, clamped to [0, 1],
   multiplies its classification score (the ``scores`` returned), and detections are sorted by it.
 

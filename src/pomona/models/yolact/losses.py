@@ -162,7 +162,7 @@ def _semantic_loss(logits: Tensor, masks: Tensor, labels: Tensor, input_size: Tu
     averaged over pixels."""
     down = downsample_masks(masks, input_size, size)
     target = logits.new_zeros((num_classes, *size), dtype=torch.float32)
-    if len(down):
-        target.index_reduce_(0, labels - 1, down, "amax")
+    for label in torch.unique(labels).tolist():
+        target[label - 1] = down[labels == label].amax(0)
     bce = F.binary_cross_entropy_with_logits(logits.float(), target, reduction="none")
     return bce.sum(0).mean()
