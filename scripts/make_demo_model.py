@@ -89,7 +89,10 @@ def main() -> None:
     card["synthetic_hard_occlusion"] = {"near_row": _synthetic(model, False), "all_apples": _synthetic(model, True)}
     shared = args.data or default_shared_data()
     if (shared / "azure-kinect-orchard").is_dir():
-        train_median = 29.6  # AppleBBCH81 train boxes at the 320 px input (`pomona data info ... --input-size 320`)
+        # AppleBBCH81 train boxes: median 29.6 px at the 320 px input (`pomona data info ... --input-size 320`);
+        # the 640 px crops are resized uniformly, so at another training input the median scales with it.
+        trained_at = (data.get("input_size") or {}).get("min_size") or kwargs.get("min_size") or 320
+        train_median = 29.6 * float(trained_at) / 320.0
         card["kinect"] = _kinect(model, shared, train_median, threshold)
     else:
         card["kinect"] = None
