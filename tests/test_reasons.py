@@ -181,3 +181,42 @@ def test_split_parts_in_the_picking_record_and_the_coco_results(tmp_path):
     sink.write(record)
     sink.close()
     assert len(json.loads((tmp_path / "coco.json").read_text())) == 1  # the model's mask, not its parts
+
+
+def test_predict_cli_working_range_prior_and_their_messages(tmp_path, capsys):
+    from pomona.cli import main
+
+    scene = [(centre_at(200, 240, 1.5), BALL, None), (centre_at(440, 240, 1.7), BALL, None)]
+    depth, masks = cast(scene, background=3.0)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    cv2.imwrite(str(folder / "a_color.png"), np.zeros((480, 640, 3), np.uint8))
+    cv2.imwrite(str(folder / "a_depth.png"), np.round(depth * 1000).astype(np.uint16))
+    INTR.save(folder / "intrinsics.json")
+    labels = np.zeros((480, 640), np.uint8)
+    for k, m in enumerate(masks):
+        labels[m] = k + 1
+    cv2.imwrite(str(tmp_path / "labels.png"), labels)
+    base = ["predict", "--masks", str(tmp_path / "labels.png"), str(folder), "--no-overlay", "--json"]
+
+    def run(*extra):
+        assert main([*base, "--out", str(tmp_path / f"out{len(extra)}"), *extra]) == 0
+        summary = json.loads(capsys.readouterr().out)
+        return summary, json.loads(Path(summary["frames"][0]["json"]).read_text())
+
+    summary, record = run()  # default: no working range
+    assert [a["reason"] for a in record["apples"]] == [None, None] and not summary["warnings"]
+    assert record["localization"]["max_depth_m"] is None and record["apples"][0]["size_estimator"] == "silhouette"
+    summary, record = run("--working-range", "1.2")
+    assert [a["reason"] for a in record["apples"]] == ["out_of_range"] * 2
+    assert any("outside the working range" in w for w in summary["warnings"])
+    summary, record = run("--working-range", "1.6,2.0", "--fruit-diameter-range", "10,40")
+    assert [a["reason"] for a in record["apples"]] == ["out_of_range", None]
+    far = record["apples"][1]  # 70 mm against a 10-40 mm prior: the circle model's size, and the apple says so
+    assert far["size_estimator"] == "circle" and "prior" in far["size_note"]
+    assert far["diameter_m"] == pytest.approx(0.070, abs=6e-3)
+    for bad, message in ((["--working-range", "near"], "--working-range"),
+                         (["--fruit-diameter-range", "200,30"], "MIN < MAX"),
+                         (["--working-range", "1", "--max-depth", "2"], "once")):
+        assert main([*base, "--out", str(tmp_path / "bad"), *bad]) == 2
+        assert message in capsys.readouterr().err
