@@ -207,6 +207,9 @@ def test_markers_have_fruit_size_reason_colour_and_text():
     assert spheres[0].scale == (0.08,) * 3 and spheres[0].position == (0.0, 0.0, 0.6)
     assert spheres[0].rgba == REASON_RGBA[None] and spheres[1].rgba == REASON_RGBA["occluded"]
     assert spheres[0].rgba != spheres[1].rgba
+    from pomona.localize import REASONS
+
+    assert set(REASON_RGBA) == {None, *REASONS}  # every reason has the colour of its overlay legend entry
     assert [t.text for t in texts] == ["#0", "occluded"]
     assert texts[0].position[1] < spheres[0].position[1]  # above: the optical frame's y points down
 

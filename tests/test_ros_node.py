@@ -278,7 +278,8 @@ def test_poses_equal_offline_predict_with_stamps_and_frame_ids(ros, scenes, fram
         with_3d = [a for a in want[stem]["apples"] if a["fruit_centre"] is not None]
         assert [m.id for m in spheres] == [a["index"] for a in with_3d]
         assert [m.scale.x for m in spheres] == pytest.approx([a["diameter_m"] or 0.075 for a in with_3d])
-        assert (got_overlay[key].width, got_overlay[key].height, got_overlay[key].encoding) == (*SIZE, "rgb8")
+        image = got_overlay[key]  # the frame, then the side panel (legend and one row per apple) to its right
+        assert image.width > SIZE[0] and (image.height, image.encoding, image.step) == (SIZE[1], "rgb8", 3 * image.width)
     assert pickable > 0  # the scenes hold pickable apples, so poses were really compared
 
 

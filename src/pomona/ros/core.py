@@ -47,7 +47,6 @@ __all__ = [
     "LatestSlot",
     "StageStats",
     "FrameOutput",
-    "FrameResult",
     "PickingCore",
     "stamp_seconds",
     "frame_from_messages",
@@ -80,6 +79,7 @@ class NodeConfig:
         stall_timeout_s: no synchronised pair for this long after frames flowed: "camera stopped".
         info_log_period_s: how often "waiting for CameraInfo" is repeated while it is missing.
         overlay: publish the overlay image (drawn only while someone subscribes).
+        overlay_panel: the overlay with its side panel (legend and one row per apple), else plain.
         output_ns: namespace of the output topics (``"~"``: the node's private namespace).
         diagnostics_period_s: how often diagnostics are published.
         latency_window: frames over which latency statistics are taken.
@@ -94,6 +94,7 @@ class NodeConfig:
     stall_timeout_s: float = 2.0
     info_log_period_s: float = 5.0
     overlay: bool = True
+    overlay_panel: bool = True
     output_ns: str = "~"
     diagnostics_period_s: float = 1.0
     latency_window: int = 100
@@ -190,17 +191,6 @@ class StageStats:
             items = {k: np.asarray(v, float) for k, v in self._values.items() if v}
         return {k: {"mean": float(v.mean()), "p50": float(np.median(v)), "max": float(v.max()),
                     "last": float(v[-1]), "count": int(v.size)} for k, v in items.items()}
-
-
-class FrameResult:
-    """What the per-frame function returns: the attributes of :class:`pomona.pipeline.PickingRecord`.
-
-    ``data``: the ``pomona.picking/1`` dict; ``apples``: one :class:`~pomona.localize.Apple` per
-    mask; ``masks``: ``bool[N, h, w]`` (frame size or a rescale of it; for the overlay).
-    """
-
-    def __init__(self, data: Dict[str, Any], apples: List[Any], masks: np.ndarray):
-        self.data, self.apples, self.masks = data, apples, masks
 
 
 @dataclasses.dataclass

@@ -16,8 +16,8 @@ Conventions (REP 103/105, the camera's optical frame: x right, y down, z forward
 * the :class:`~geometry_msgs.msg.PoseArray` holds the pickable apples only, first to pick first
   (the record's ``picking_order``);
 * markers: per apple with a 3D position a sphere at its ``fruit_centre`` (the picking point when
-  there is no centre) with the fruit's diameter, coloured by reason (:data:`REASON_RGBA`), and a
-  text above it (``#<order>`` for a pickable apple, else the reason). Each array starts with a
+  there is no centre) with the fruit's diameter, coloured by reason as in the overlay's legend
+  (:data:`REASON_RGBA`), and a text above it (``#<order>`` for a pickable apple, else the reason). Each array starts with a
   DELETEALL marker, so apples of the previous frame disappear.
 """
 
@@ -28,6 +28,8 @@ import json
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
+
+from pomona.visualize.overlay import STYLES
 
 __all__ = [
     "REASON_RGBA",
@@ -42,20 +44,11 @@ __all__ = [
     "json_text",
 ]
 
-#: RGBA (0..1) of an apple's marker by its reason (None = pickable): pickable blue as in the
-#: overlay, red for the occluded ones, warm or grey colours for the rest.
+#: RGBA (0..1) of an apple's marker by its reason (None = pickable): the colours of the overlay's
+#: legend (:data:`pomona.visualize.overlay.STYLES`, Okabe-Ito); the text marker names the reason
+#: where two reasons share a colour.
 REASON_RGBA: Dict[Optional[str], Tuple[float, float, float, float]] = {
-    None: (0.0, 0.35, 1.0, 0.8),
-    "occluded": (1.0, 0.0, 0.0, 0.8),
-    "centre_off_apple": (1.0, 0.55, 0.0, 0.8),
-    "too_small": (0.75, 0.3, 0.9, 0.8),
-    "low_score": (0.6, 0.6, 0.9, 0.6),
-    "cut_by_border": (0.0, 0.8, 0.8, 0.8),
-    "merged": (1.0, 0.85, 0.0, 0.8),
-    "no_valid_depth": (0.5, 0.5, 0.5, 0.8),
-    "out_of_range": (0.3, 0.3, 0.3, 0.6),
-    "implausible_size": (1.0, 0.0, 1.0, 0.8),
-    "invalid_point": (0.1, 0.1, 0.1, 0.8),
+    reason: (style.rgb[0] / 255.0, style.rgb[1] / 255.0, style.rgb[2] / 255.0, 0.8) for reason, style in STYLES.items()
 }
 UNKNOWN_REASON_RGBA = (1.0, 1.0, 0.0, 0.8)
 MARKER_NAMESPACES = ("pomona_apples", "pomona_labels")

@@ -37,6 +37,7 @@ PARAMS: Tuple[Param, ...] = (
     Param("depth_scale", 0.001, float, "metres per unit of 16-bit depth (RealSense driver: 0.001)"),
     Param("stall_timeout", 2.0, float, "seconds without a frame before the log says the camera stopped"),
     Param("overlay", True, bool, "publish the overlay image (drawn only while subscribed)"),
+    Param("overlay_panel", True, bool, "the overlay with its side panel (legend, one row per apple)"),
     Param("output_ns", "~", str, "namespace of the output topics ('~': the node's own)"),
     Param("model", "builtin", str, "checkpoint written by `pomona train`, or 'builtin' (the shipped model)"),
     Param("input_size", "", str, "network input size N or WxH (default: the model's own)"),
@@ -114,7 +115,8 @@ def node_config(values: Dict[str, Any]) -> NodeConfig:
     return NodeConfig(color_topic=values["color_topic"], depth_topic=values["depth_topic"],
                       info_topic=values["info_topic"], slop_s=values["slop"], sync_queue_size=values["queue_size"],
                       depth_scale=values["depth_scale"], stall_timeout_s=values["stall_timeout"],
-                      overlay=values["overlay"], output_ns=values["output_ns"])
+                      overlay=values["overlay"], overlay_panel=values["overlay_panel"],
+                      output_ns=values["output_ns"])
 
 
 def localize_config(values: Dict[str, Any]):

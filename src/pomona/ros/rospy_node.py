@@ -12,8 +12,8 @@ frame id and stamp:
                                                          orientation: +x along the approach
 ``~markers``            ``visualization_msgs/MarkerArray`` a sphere per apple (fruit size, colour by
                                                          reason) and a text (order or reason)
-``~overlay``            ``sensor_msgs/Image`` (rgb8)     the Fig. 12 overlay (drawn only while
-                                                         someone subscribes)
+``~overlay``            ``sensor_msgs/Image`` (rgb8)     the overlay with its side panel (drawn
+                                                         only while someone subscribes)
 ``~picking``            ``std_msgs/String``              the full ``pomona.picking/1`` record, JSON
 ``/diagnostics``        ``diagnostic_msgs/DiagnosticArray`` counters, drops, per-stage latency, delay
 ======================  ===============================  ==========================================
@@ -234,7 +234,7 @@ class RospyPickingNode:
 
             frame = out.frame
             masks = resize_masks(out.masks, frame.height, frame.width) if len(out.masks) else None
-            picture = draw_overlay(frame, out.apples, masks)
+            picture = draw_overlay(frame, out.apples, masks, panel=self.config.overlay_panel)
             self._pubs["overlay"].publish(image_message(picture, self._header(out.header), r.Image))
             overlay_ms = 1e3 * (time.perf_counter() - tick)
         out.timings_ms["overlay"] = overlay_ms
