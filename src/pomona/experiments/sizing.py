@@ -8,7 +8,7 @@ focal length -- none fits anything per apple:
 
 - ``factory``: the intrinsics file (917 px, the device's factory value for 1080p colour);
 - ``spheres``: the focal length at which the estimator sizes the two reference spheres best
-  (the smallest largest error of the two, in mm) -- the self-calibration the issue asks for;
+  (the smallest largest error of the two, in mm): a self-calibration on objects of known size;
 - ``calipers``: the focal length of the smallest mean absolute error over all ten calipered objects
   (one constant for the frame); its apple errors are also given leave-one-out (each object sized
   at the focal length fitted to the nine others);
@@ -24,7 +24,8 @@ setting: the scenes' far "next row" apples lie beyond it), plus the default esti
 working range. Errors over the apples declared pickable that are truly pickable.
 
 ``run_sizing`` writes ``sizing.json``, ``sizing.md`` and ``sizing_scatter.png`` (estimate vs
-caliper) and checks the issue's targets (:data:`TARGETS`).
+caliper) and checks the sizing targets (:data:`TARGETS`: diameter MAE <= 3 mm unoccluded and <= 5 mm over
+all calipered apples, both spheres within 2 mm).
 """
 
 from __future__ import annotations
@@ -58,7 +59,7 @@ ORCHARD_FOLDER = "azure-kinect-orchard"
 SPHERE_TAGS = ("BALL_060", "BALL_120")
 FOCAL_GRID = np.arange(850.0, 1150.0 + 1e-9, 2.0)
 SYNTHETIC_RANGE_M = 1.2
-#: The issue's targets: name -> (description, limit in mm).
+#: The sizing targets: name -> (description, limit in mm).
 TARGETS = {
     "unoccluded_apples_mae": ("diameter MAE, unoccluded calipered apples", 3.0),
     "all_apples_mae": ("diameter MAE, all calipered apples", 5.0),
@@ -341,7 +342,7 @@ def _pct(values: np.ndarray, q: float) -> Optional[float]:
 
 # ---------------------------------------------------------------------------- targets, report, plot
 def check_targets(result: Dict[str, Any]) -> List[Dict[str, Any]]:
-    """The issue's targets for the default estimator: one row per target and focal-length rule."""
+    """The sizing targets for the default estimator: one row per target and focal-length rule."""
     rows = []
     real = result.get("real")
     if real:

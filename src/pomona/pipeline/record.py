@@ -28,7 +28,7 @@ right, y down, z along the optical axis; pixels with the centre of the top-left 
 
 ``box``, ``category_id`` and ``mask`` were added within version 1 (readers of the first records
 ignore unknown keys); ``mask`` is left out when the pipeline runs with ``rle=False``.
-Also added within version 1 (issue 16): ``size_estimator`` (the estimator of :mod:`pomona.sizing`
+Also added within version 1 (fruit sizing): ``size_estimator`` (the estimator of :mod:`pomona.sizing`
 that produced the size; ``size_source`` keeps its first values ``sphere_fit`` / ``circle`` and
 gains ``silhouette`` / ``naive``), ``size_note`` (why the configured estimator was not the one
 used, else null), ``axes_m`` (``[major, minor]`` silhouette diameters or null) and ``split_from``
