@@ -23,7 +23,6 @@ background + ``num_classes`` classes, 60.235M parameters with one class; Table 2
 
 from __future__ import annotations
 
-import logging
 import os
 from typing import Dict, List, Optional, Sequence, Tuple, Union
 
@@ -42,13 +41,13 @@ from torchvision.models.detection.rpn import RPNHead
 
 from pomona.errors import ModelError
 from pomona.models.backbones import build_backbone
-from pomona.models.rcnn import _check_num_classes, _resnet50_fpn, load_detector_weights
+from pomona.models.rcnn import _check_num_classes, _resnet50_fpn
+from pomona.models.rcnn import _finish as _finish_detector
 from pomona.models.registry import register_model
 
 __all__ = ["MaskIoUHead", "MaskScoringRoIHeads", "mask_iou_targets", "add_mask_scoring",
            "mask_scoring_rcnn_r50_fpn", "mask_scoring_rcnn_tiny"]
 
-logger = logging.getLogger("pomona.models")
 PathLike = Union[str, "os.PathLike[str]"]
 
 _CLASS_DEPENDENT_PREFIXES = ("roi_heads.box_predictor.", "roi_heads.mask_predictor.mask_fcn_logits.",
@@ -220,13 +219,8 @@ def add_mask_scoring(model: MaskRCNN, *, mask_iou_weight: float = 0.5, **head_op
 
 def _finish(model: MaskRCNN, name: str, weights_path: Optional[PathLike], backbone_weights_path: Optional[PathLike]
             ) -> MaskRCNN:
-    if weights_path is not None:
-        load_detector_weights(model, weights_path, name, class_dependent=_CLASS_DEPENDENT_PREFIXES)
-    elif backbone_weights_path is not None:
-        logger.info("%s: backbone weights from %s, heads randomly initialised", name, os.fspath(backbone_weights_path))
-    else:
-        logger.warning("%s: no weights_path or backbone_weights_path given, using random initialisation", name)
-    return model
+    return _finish_detector(model, name, weights_path, backbone_weights_path,
+                            class_dependent=_CLASS_DEPENDENT_PREFIXES)
 
 
 @register_model("mask_scoring_rcnn_r50_fpn")

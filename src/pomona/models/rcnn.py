@@ -260,11 +260,13 @@ def _single_map_faster_rcnn(
 
 
 def _finish(
-    model: nn.Module, name: str, weights_path: Optional[PathLike], backbone_weights_path: Optional[PathLike]
+    model: nn.Module, name: str, weights_path: Optional[PathLike], backbone_weights_path: Optional[PathLike],
+    **load_kwargs,
 ) -> nn.Module:
-    """Load whole-detector weights if given; say in one log line what was initialised how."""
+    """Load whole-detector weights if given (``load_kwargs`` go to :func:`load_detector_weights`); say in one
+    log line what was initialised how."""
     if weights_path is not None:
-        load_detector_weights(model, weights_path, name)
+        load_detector_weights(model, weights_path, name, **load_kwargs)
     elif backbone_weights_path is not None:
         logger.info("%s: backbone weights from %s, heads randomly initialised", name, os.fspath(backbone_weights_path))
     else:
