@@ -3,7 +3,7 @@
     python benchmarks/bench_model.py --models solov2_r50 solov2_effv2s_att --sizes 640x480 1333x800
     python benchmarks/bench_model.py --models solov2_r18_lite solov2_mbv3_att --sizes 640x480 --peer mask_rcnn_r50_fpn
 
-FLOPs: torch.utils.flop_counter (2 x multiply-adds of convs/matmuls). Latency: median of
+FLOPs: pomona.engine.flops (torch's FlopCounterMode, 2 x multiply-adds of convs/matmuls). Latency: median of
 ``--repeats`` network forwards after 2 warm-up runs, ``--threads`` torch threads (SOLOv2:
 backbone+neck+heads on the padded input, no post-processing; the peer's figure is its full eval
 forward). Ratios are against the peer (``--peer``, default the first model) at the same size.
@@ -16,9 +16,9 @@ import argparse
 import statistics
 
 import torch
-from torch.utils.flop_counter import FlopCounterMode
 
-from pomona.model_info import count_flops, measure_latency, parse_size
+from pomona.engine.flops import count_flops
+from pomona.model_info import count_flops as model_flops, measure_latency, parse_size
 from pomona.models import build_model
 from pomona.models.attention import StripSpatialAttention
 
@@ -36,9 +36,7 @@ def _attention_cost(model, size):
         hooks = []
 
         def hook(module, inputs, output, flops=flops):
-            with FlopCounterMode(display=False) as counter:
-                module.attention_map(inputs[0])
-            flops[0] += counter.get_total_flops()
+            flops[0] += count_flops(lambda: module.attention_map(inputs[0]))
 
         for m in modules:
             hooks.append(m.register_forward_hook(hook))
@@ -72,7 +70,7 @@ def main() -> None:
             torch.manual_seed(0)
             model = build_model(name).eval()
             params = sum(p.numel() for p in model.parameters()) / 1e6
-            flops = count_flops(model, size)
+            flops = model_flops(model, size)
             median = float("nan")
             if not args.no_latency:
                 median = statistics.median(measure_latency(model, size, repeats=args.repeats))

@@ -3,10 +3,10 @@
 An application module (nothing in the library imports it): the CLI verb ``pomona model`` prints
 what :func:`model_info` returns, and ``benchmarks/bench_model.py`` uses the same counters.
 
-FLOPs are counted with ``torch.utils.flop_counter.FlopCounterMode`` for every model alike. It
-counts convolutions and matrix products as 2 x multiply-adds (FLOPs, not MACs) and ignores
-element-wise ops, norms and resampling; MACs = FLOPs / 2 are printed beside it (mmcv-style
-counters, which many papers use, report MACs under the name "FLOPs").
+FLOPs are counted by :func:`pomona.engine.flops.count_flops` (torch's ``FlopCounterMode``: 2 x
+multiply-adds of convolutions and matrix products), the counter evaluation and the benchmark use;
+MACs = FLOPs / 2 are printed beside it (mmcv-style counters, which many papers use, report MACs
+under the name "FLOPs").
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ from typing import Dict, List, Optional, Tuple
 
 import torch
 import torch.nn as nn
-from torch.utils.flop_counter import FlopCounterMode
 
+from pomona.engine.flops import FLOP_COUNTER, count_flops as count_call_flops
 from pomona.errors import ConfigError
 
 __all__ = ["parse_size", "count_params", "count_flops", "measure_latency", "model_info", "resized_size",
@@ -108,10 +108,7 @@ def count_flops(model: nn.Module, size: Tuple[int, int], resize: bool = False) -
     """FLOPs (2 x MACs of convs/matmuls) of one forward at ``size`` (H, W) (``resize``: of a ``size``
     frame resized by the model's transform)."""
     model.eval()
-    fn = _forward_fn(model, size, resize)
-    with torch.no_grad(), FlopCounterMode(display=False) as counter:
-        fn()
-    return int(counter.get_total_flops())
+    return count_call_flops(_forward_fn(model, size, resize))
 
 
 def measure_latency(model: nn.Module, size: Tuple[int, int], *, repeats: int = 5, warmup: int = 2,
@@ -193,7 +190,7 @@ def model_info(name: str, size: Tuple[int, int], *, num_classes: int = 1, latenc
         "flops": flops,
         "gflops": round(flops / 1e9, 2),
         "gmacs": round(flops / 2e9, 2),
-        "flop_counter": "torch.utils.flop_counter.FlopCounterMode: FLOPs = 2 x multiply-adds of convs/matmuls",
+        "flop_counter": FLOP_COUNTER,
     }
     network = getattr(model, "network", None)
     if network is not None:

@@ -107,14 +107,6 @@ def matmul_peak(dtype: torch.dtype, n: int = 2048, repeats: int = 5) -> float:
     return 2 * n**3 / (ms * 1e-3) / 1e9
 
 
-def _flops(fn: Callable[[], Any]) -> int:
-    from torch.utils.flop_counter import FlopCounterMode
-
-    with FlopCounterMode(display=False) as counter, torch.inference_mode():
-        fn()
-    return int(counter.get_total_flops())
-
-
 def _bench_frame(size: Tuple[int, int], seed: int):
     """A synthetic RGB-D frame and its ground-truth visible apple masks."""
     from pomona.data.frame import RGBDFrame

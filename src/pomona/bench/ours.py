@@ -9,9 +9,10 @@ from typing import Any, Dict, List, Optional, Tuple
 import numpy as np
 import torch
 
+from pomona.engine.flops import count_flops, count_flops_by_module
 from pomona.errors import ConfigError, ModelError
 from pomona.bench.common import (
-    CANDIDATES_PER_DETECTION, EDGE_MODEL, BenchConfig, _fast_config, _flops, _has_openvino, _masks_to_numpy,
+    CANDIDATES_PER_DETECTION, EDGE_MODEL, BenchConfig, _fast_config, _has_openvino, _masks_to_numpy,
     _median_ms, ModelRow, parse_spec, _to_tensor
 )
 
@@ -53,8 +54,6 @@ def _profile_solov2(runner, x: torch.Tensor, repeats: int, reference: torch.nn.M
                     x_reference: torch.Tensor) -> List[Dict[str, Any]]:
     """Forward time per part of a prepared SOLOv2 network, FLOPs per part counted on the unprepared
     ``reference`` network (the flop counter does not see oneDNN's fused kernels)."""
-    from torch.utils.flop_counter import FlopCounterMode
-
     net = runner.network
     parts = {"backbone": net.backbone, "neck": net.neck, "mask_branch": net.mask_branch, "head": net.head}
     times: Dict[str, List[float]] = {k: [] for k in parts}
@@ -71,13 +70,11 @@ def _profile_solov2(runner, x: torch.Tensor, repeats: int, reference: torch.nn.M
     finally:
         for h in hooks:
             h.remove()
-    with FlopCounterMode(display=False, depth=2) as counter, torch.inference_mode():
-        reference(x_reference)
-    per_module = counter.get_flop_counts()
+    per_module = count_flops_by_module(lambda: reference(x_reference), depth=2)
     flops = {}
     for key in parts:
         names = [n for n in per_module if n.split(".")[-1] == key and n.count(".") == 1]
-        flops[key] = int(sum(per_module[names[0]].values())) if names else 0
+        flops[key] = per_module[names[0]] if names else 0
     return [{"part": k, "ms": statistics.median(times[k]) * 1e3, "gflops": flops[k] / 1e9} for k in parts]
 
 
@@ -117,7 +114,7 @@ def bench_pomona(name: str, cfg: BenchConfig, frame, gt_masks: np.ndarray, local
     row.path, row.dtype = best, runner.precision
     reference_net = model.network.eval()
     x_reference = x_fp32 if x_fp32 is not None else x.float().contiguous()
-    row.gflops = _flops(lambda: reference_net(x_reference)) / 1e9
+    row.gflops = count_flops(lambda: reference_net(x_reference)) / 1e9
 
     pre_ms, (x, image_sizes, original_sizes) = _median_ms(lambda: runner.preprocess([image]), cfg.repeats, cfg.warmup)
     outputs = runner.run_network(x)

@@ -11,9 +11,10 @@ from typing import Any, Callable, Dict, Tuple
 import numpy as np
 import torch
 
+from pomona.engine.flops import count_flops
 from pomona.errors import ConfigError
 from pomona.bench.common import (
-    BenchConfig, _bf16_fast, _flops, _has_openvino, _masks_to_numpy, _median_ms, ModelRow, parse_spec, _to_tensor
+    BenchConfig, _bf16_fast, _has_openvino, _masks_to_numpy, _median_ms, ModelRow, parse_spec, _to_tensor
 )
 
 
@@ -52,7 +53,7 @@ def _peer_mask_rcnn(spec: str, cfg: BenchConfig, frame, localize_ms: float) -> M
     model.to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
     row.path, row.dtype = best, "bf16" if bf16 else "fp32"
     model.to(memory_format=torch.contiguous_format)
-    row.gflops = _flops(lambda: model([image])) / 1e9
+    row.gflops = count_flops(lambda: model([image])) / 1e9
     model.to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
 
     def pre():
@@ -158,7 +159,7 @@ def _peer_yolo(spec: str, cfg: BenchConfig, frame, localize_ms: float) -> ModelR
     if best in pre_for:  # the exported graph takes fp32 NCHW input
         bf16, channels_last = pre_for[best]
     model.to(dtype=torch.float32, memory_format=torch.contiguous_format)
-    row.gflops = _flops(lambda: model(pre(False, False))) / 1e9
+    row.gflops = count_flops(lambda: model(pre(False, False))) / 1e9
     pre_ms, _ = _median_ms(lambda: pre(channels_last, bf16), cfg.repeats, cfg.warmup)
 
     def post():
@@ -255,7 +256,7 @@ def _peer_yolact(spec: str, cfg: BenchConfig, frame, localize_ms: float) -> Mode
     row.path, row.dtype = best, "bf16" if bf16 else "fp32"
     model.to(memory_format=torch.contiguous_format)
     x_fp32 = images.tensors.float().contiguous()
-    row.gflops = _flops(lambda: model.network(x_fp32)) / 1e9
+    row.gflops = count_flops(lambda: model.network(x_fp32)) / 1e9
     model.to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
     pre_ms, _ = _median_ms(lambda: pre(channels_last), cfg.repeats, cfg.warmup)
     anchors = model.anchors_for(tuple(images.tensors.shape[-2:]))

@@ -26,12 +26,13 @@ import torch.nn as nn
 from pomona.data.sample import Sample
 from pomona.engine import metrics as M
 from pomona.engine.data import dataset_categories, sample_to_tensors
+from pomona.engine.flops import count_flops
 from pomona.engine.input_size import check_images_fit, find_transform
 from pomona.errors import DataError, EmptyDatasetError
 from pomona.ops.masks import mask_to_rle
 from pomona.utils.io import atomic_write_bytes, atomic_write_text
 
-__all__ = ["evaluate", "iter_predictions", "predict_samples", "count_parameters", "count_flops", "ground_truth_of",
+__all__ = ["evaluate", "iter_predictions", "predict_samples", "count_parameters", "ground_truth_of",
            "draw_overlay", "pr_curve_points"]
 
 
@@ -40,22 +41,13 @@ def count_parameters(model: nn.Module) -> int:
     return int(sum(p.numel() for p in model.parameters()))
 
 
-def count_flops(model: nn.Module, image: torch.Tensor) -> Optional[int]:
-    """FLOPs of one eval-mode forward pass on ``image`` (``float[3, H, W]``) by torch's flop counter.
-
-    torch counts a multiply-add as 2 FLOPs; many papers (and mmdetection's ``get_flops``) report
-    multiply-adds as "FLOPs", so callers should also report ``flops / 2`` as MACs.
-    Returns None when the counter fails on the model.
-    """
-    from torch.utils.flop_counter import FlopCounterMode
-
+def _forward_flops(model: nn.Module, image: torch.Tensor) -> Optional[int]:
+    """FLOPs of one eval-mode forward pass on ``image`` (``float[3, H, W]``) by
+    :func:`pomona.engine.flops.count_flops`; None when the counter fails on the model."""
     was_training = model.training
     model.eval()
     try:
-        counter = FlopCounterMode(display=False)
-        with torch.no_grad(), counter:
-            model([image])
-        return int(counter.get_total_flops())
+        return count_flops(lambda: model([image]))
     except Exception:  # noqa: BLE001 - FLOPs are informative; a model the counter cannot trace still evaluates
         return None
     finally:
@@ -333,7 +325,7 @@ def _timing_summary(timing: Mapping[str, float]) -> Dict[str, Any]:
 
 def _flops_summary(model: nn.Module, sample: Sample, device: Any) -> Dict[str, Any]:
     image = sample_to_tensors(sample)[0].to(device)
-    flops = count_flops(model, image)
+    flops = _forward_flops(model, image)
     return {"input_hw": [sample.height, sample.width], "gflops": None if flops is None else flops / 1e9,
             "gmacs": None if flops is None else flops / 2e9}
 
