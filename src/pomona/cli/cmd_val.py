@@ -109,7 +109,7 @@ def _resolve(args: argparse.Namespace):
     the command line's overrides on top; a YAML target's is the user's file, trusted as it is.
     """
     from pomona.engine.checkpoint import load_checkpoint, stored_config
-    from pomona.engine.config import load_config
+    from pomona.engine.config import EvalSettings, load_config
     from pomona.engine.train import LAST_CHECKPOINT
 
     target = Path(args.target)
@@ -119,7 +119,7 @@ def _resolve(args: argparse.Namespace):
         config = load_config(None, args.overrides, base=base)
         return config, target, data, left_out
     config = load_config(target, args.overrides)
-    ckpt = config["eval"]["checkpoint"] or str(Path(config["output_dir"]) / LAST_CHECKPOINT)
+    ckpt = EvalSettings.from_config(config).checkpoint or str(Path(config["output_dir"]) / LAST_CHECKPOINT)
     if not Path(ckpt).is_file():
         raise CheckpointError("no checkpoint to evaluate (set eval.checkpoint=PATH or train first)", ckpt)
     return config, Path(ckpt), load_checkpoint(ckpt), {}
@@ -140,6 +140,7 @@ def _out_dir(args: argparse.Namespace, config: Dict[str, Any]) -> Path:
 
 def run(args: argparse.Namespace) -> int:
     from pomona.engine.checkpoint import check_stored_imports, model_from_checkpoint, refuse_code
+    from pomona.engine.config import EvalSettings
     from pomona.engine.data import build_dataset, take_first
     from pomona.engine.evaluate import evaluate
     from pomona.engine.input_size import input_size_of, input_size_overrides, set_input_size
@@ -162,7 +163,8 @@ def run(args: argparse.Namespace) -> int:
             raise refuse_code(stored_val, ckpt_path, "pass --data PATH or data.val.* overrides, or evaluate with "
                                                      "the run's config file (pomona val CONFIG.yaml)")
         raise ConfigError("no evaluation data: pass --data PATH or set data.val.source", "data.val")
-    dataset = take_first(dataset, config["eval"]["limit"])
+    ev = EvalSettings.from_config(config)
+    dataset = take_first(dataset, ev.limit)
     device = args.device or config["train"]["device"]
     if device == "auto":
         import torch
@@ -175,12 +177,9 @@ def run(args: argparse.Namespace) -> int:
     model = prepare_inference(model, inference_config(args), device)
     input_size = input_size_of(model)  # read off the model that runs, not off the request
     categories = ckpt_data.get("categories")
-    ev = config["eval"]
     out_dir = _out_dir(args, config)
-    metrics = evaluate(model, dataset, device=device, categories=categories, iou_threshold=ev["iou_threshold"],
-                       score_threshold=ev["score_threshold"], mask_threshold=ev["mask_threshold"],
-                       batch_size=ev["batch_size"], out_dir=out_dir, max_overlays=ev["max_overlays"],
-                       flops=ev["flops"], fps_warmup=ev["fps_warmup"])
+    metrics = evaluate(model, dataset, device=device, categories=categories, out_dir=out_dir,
+                       **ev.evaluate_kwargs())
     metrics["checkpoint"] = str(ckpt_path)
     metrics["threads"] = threads
     if input_size is not None:

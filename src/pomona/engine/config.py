@@ -42,6 +42,7 @@ together with the new source are kept. A key the source does not read (``path`` 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import os
 import re
@@ -56,6 +57,7 @@ PathLike = Union[str, "os.PathLike[str]"]
 
 __all__ = [
     "DEFAULTS",
+    "EvalSettings",
     "DATA_SOURCES",
     "SPLIT_SOURCES",
     "DATA_PART",
@@ -98,6 +100,68 @@ DATA_PART: Dict[str, Any] = {
 #: Keys of a dataset spec that belong to its source: a spec whose ``source`` changes does not inherit
 #: them (``limit`` and ``subset_seed`` apply to every source and are kept).
 SOURCE_SPECIFIC_KEYS = ("path", "factory", "kwargs", "datasets", "epoch_size")
+
+@dataclasses.dataclass(frozen=True)
+class EvalSettings:
+    """The ``eval`` section, typed: what ``pomona val``, a training run's final evaluation and the
+    experiments hand to :func:`pomona.engine.evaluate.evaluate`. The defaults here are the
+    section's defaults in :data:`DEFAULTS`.
+
+    Read it with :meth:`from_config`, which reports an unknown key or a wrong type by name.
+    """
+
+    checkpoint: Optional[str] = None  # pomona val CONFIG.yaml: the checkpoint (default: the run's last one)
+    iou_threshold: float = 0.5  # the IoU at which the paper's P/R/F1 count a match
+    score_threshold: Optional[float] = None  # None: the threshold maximising F1 on this data
+    mask_threshold: float = 0.5
+    batch_size: int = 1
+    max_overlays: int = 4  # overlay images written beside metrics.json
+    flops: bool = True  # count the FLOPs of one forward (pomona.engine.flops)
+    fps_warmup: int = 1  # images run before timing starts
+    limit: Optional[int] = None  # evaluate only the first `limit` images
+
+    @classmethod
+    def from_config(cls, config: Mapping[str, Any], source: Any = None) -> "EvalSettings":
+        """The ``eval`` section of ``config`` (a whole config; a missing section or key takes its default).
+
+        Raises:
+            ConfigError: an unknown key, a wrong type or a value out of range, named as ``eval.<key>``.
+        """
+        section = config.get("eval") if isinstance(config, Mapping) else None
+        if section is None:
+            section = {}
+        if not isinstance(section, Mapping):
+            raise ConfigError(f"eval must be a section (mapping), got {section!r}", source)
+        defaults = {f.name: f.default for f in dataclasses.fields(cls)}
+        for key, value in section.items():
+            if key not in defaults:
+                raise ConfigError(f"unknown key 'eval.{key}'{_suggest(defaults, key)}", source)
+            _check_type(f"eval.{key}", value, defaults[key], source)
+        settings = cls(**{**defaults, **section})
+        settings._check_values(source)
+        return settings
+
+    def _check_values(self, source: Any) -> None:
+        checks = (
+            (0 < self.iou_threshold < 1, "iou_threshold", "must be in (0, 1)"),
+            (self.score_threshold is None or 0 <= self.score_threshold <= 1, "score_threshold",
+             "must be in [0, 1] or null"),
+            (0 < self.mask_threshold < 1, "mask_threshold", "must be in (0, 1)"),
+            (self.batch_size >= 1, "batch_size", "must be >= 1"),
+            (self.max_overlays >= 0, "max_overlays", "must be >= 0"),
+            (self.fps_warmup >= 0, "fps_warmup", "must be >= 0"),
+            (self.limit is None or self.limit >= 1, "limit", "must be >= 1 or null"),
+        )
+        for ok, key, what in checks:
+            if not ok:
+                raise ConfigError(f"eval.{key} {what}, got {getattr(self, key)!r}", source)
+
+    def evaluate_kwargs(self) -> Dict[str, Any]:
+        """The keyword arguments of :func:`~pomona.engine.evaluate.evaluate` these settings set."""
+        return {"iou_threshold": self.iou_threshold, "score_threshold": self.score_threshold,
+                "mask_threshold": self.mask_threshold, "batch_size": self.batch_size,
+                "max_overlays": self.max_overlays, "flops": self.flops, "fps_warmup": self.fps_warmup}
+
 
 DEFAULTS: Dict[str, Any] = {
     # modules imported before anything is built (register custom models / datasets); like a factory's
@@ -174,18 +238,10 @@ DEFAULTS: Dict[str, Any] = {
         "device": "auto",
         "find_unused_parameters": True,  # DDP: images without objects leave some heads unused
     },
-    "eval": {
-        "checkpoint": None,
-        "iou_threshold": 0.5,
-        "score_threshold": None,  # None: the threshold maximising F1 on this data
-        "mask_threshold": 0.5,
-        "batch_size": 1,
-        "max_overlays": 4,
-        "flops": True,
-        "fps_warmup": 1,
-        "limit": None,
-    },
+    "eval": {},  # the fields of EvalSettings with their defaults (filled in below)
 }
+
+DEFAULTS["eval"] = dataclasses.asdict(EvalSettings())
 
 # Keys whose value may be any mapping (free-form keyword arguments).
 _FREE_FORM = {"kwargs"}
@@ -532,9 +588,7 @@ def _validate_values(cfg: Mapping[str, Any], source: Any) -> None:
                           and all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in size)),
          "augment.mosaic_size", "must be null or [width, height] in pixels")
     need(cfg["model"]["num_classes"] >= 1, "model.num_classes", "must be >= 1")
-    need(0 < cfg["eval"]["iou_threshold"] < 1, "eval.iou_threshold", "must be in (0, 1)")
-    need(0 < cfg["eval"]["mask_threshold"] < 1, "eval.mask_threshold", "must be in (0, 1)")
-    need(cfg["eval"]["batch_size"] >= 1, "eval.batch_size", "must be >= 1")
+    EvalSettings.from_config(cfg, source)
     need(cfg["train"]["log_every"] >= 1, "train.log_every", "must be >= 1")
     need(cfg["data"]["num_workers"] >= 0, "data.num_workers", "must be >= 0")
     for split in ("train", "val"):

@@ -36,7 +36,7 @@ from pomona.data.sample import Sample
 from pomona.data.transforms import TrainAugmentation
 from pomona.engine import checkpoint as ckpt
 from pomona.engine import distributed as D
-from pomona.engine.config import dump_config
+from pomona.engine.config import EvalSettings, dump_config
 from pomona.engine.data import (AugmentedDataset, MixedDataset, ShardedBatchSampler, build_dataset,
                                 check_dataset_fits, collate, dataset_categories, derived_scale_ranges,
                                 format_mixture_summary, take_first)
@@ -441,16 +441,14 @@ def _final_evaluation(config: Dict[str, Any], trainer: _Trainer, val_dataset, ou
     val = val_dataset if val_dataset is not None else build_dataset(config["data"]["val"], "data.val")
     if val is None or not trainer.info.is_main:
         return None
-    val = take_first(val, config["eval"]["limit"])
+    ev = EvalSettings.from_config(config)
+    val = take_first(val, ev.limit)
     from pomona.engine.evaluate import evaluate
 
-    ev = config["eval"]
     model = trainer.model
     if trainer.ema is not None:  # evaluate what prediction will use: the averaged weights
         model = copy.deepcopy(trainer.model)
         model.load_state_dict(trainer.ema.state_dict())
-    metrics = evaluate(model, val, device=trainer.device, categories=trainer.categories,
-                       iou_threshold=ev["iou_threshold"], score_threshold=ev["score_threshold"],
-                       mask_threshold=ev["mask_threshold"], batch_size=ev["batch_size"], out_dir=out / "eval",
-                       max_overlays=ev["max_overlays"], flops=ev["flops"], fps_warmup=ev["fps_warmup"])
+    metrics = evaluate(model, val, device=trainer.device, categories=trainer.categories, out_dir=out / "eval",
+                       **ev.evaluate_kwargs())
     return metrics

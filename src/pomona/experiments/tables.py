@@ -45,7 +45,7 @@ import numpy as np
 import yaml
 
 from pomona.data.sample import Sample
-from pomona.engine.config import apply_overrides, load_config, merge_config, validate_config
+from pomona.engine.config import EvalSettings, apply_overrides, load_config, merge_config, validate_config
 from pomona.errors import ConfigError
 from pomona.utils.io import atomic_write_bytes, atomic_write_text
 
@@ -218,10 +218,7 @@ def _device(config: Mapping[str, Any]) -> str:
 
 
 def _eval_kwargs(config: Mapping[str, Any]) -> Dict[str, Any]:
-    ev = config["eval"]
-    return dict(iou_threshold=ev["iou_threshold"], score_threshold=ev["score_threshold"],
-                mask_threshold=ev["mask_threshold"], batch_size=ev["batch_size"], max_overlays=ev["max_overlays"],
-                flops=ev["flops"], fps_warmup=ev["fps_warmup"])
+    return EvalSettings.from_config(config).evaluate_kwargs()
 
 
 def _val_dataset(config: Mapping[str, Any], given: Optional[Sequence[Sample]]) -> Sequence[Sample]:
@@ -230,7 +227,7 @@ def _val_dataset(config: Mapping[str, Any], given: Optional[Sequence[Sample]]) -
     val = given if given is not None else build_dataset(config["data"]["val"], "data.val")
     if val is None:
         raise ConfigError("an experiment needs validation data: set data.val.source", "data.val")
-    return take_first(val, config["eval"]["limit"])
+    return take_first(val, EvalSettings.from_config(config).limit)
 
 
 def row_summary(metrics: Mapping[str, Any]) -> Dict[str, Any]:
@@ -257,10 +254,11 @@ def row_summary(metrics: Mapping[str, Any]) -> Dict[str, Any]:
 
 
 def _threshold_note(config: Mapping[str, Any]) -> str:
-    if config["eval"]["score_threshold"] is None:
+    threshold = EvalSettings.from_config(config).score_threshold
+    if threshold is None:
         return ("score threshold chosen per row to maximise F1 on the validation data itself (optimistic; set "
                 "eval.score_threshold to use a fixed one)")
-    return f"score threshold fixed by eval.score_threshold = {config['eval']['score_threshold']}"
+    return f"score threshold fixed by eval.score_threshold = {threshold}"
 
 
 #: Settings that do not change a row's numbers: a rerun may differ in them and still reuse the result.
