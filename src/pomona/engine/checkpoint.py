@@ -234,8 +234,10 @@ def model_from_checkpoint(data: Mapping[str, Any], source: Any = None, device: A
     kwargs = dict(data.get("model_kwargs") or {})
     check_stored_imports(data, source)
     from pomona.models import build_model
+    from pomona.models.builder_kwargs import check_model_kwargs
 
     try:
+        check_model_kwargs(name, kwargs, "model_kwargs")  # a ConfigError naming the key, wrapped below
         model = build_model(name, **kwargs)
     except PomonaError as exc:
         raise CheckpointError(f"cannot rebuild model {name!r}: {exc}", source) from None

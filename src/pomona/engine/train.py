@@ -70,11 +70,13 @@ def build_model_from_config(config: Mapping[str, Any], train_dataset: Optional[S
     identity stored in checkpoints holds the derived numbers, so the model rebuilds without the data.
     """
     from pomona.models import build_model
+    from pomona.models.builder_kwargs import check_model_kwargs
 
     spec = config["model"]
     if not spec.get("name"):
         raise ConfigError("model.name is not set", "model.name")
     kwargs = {"num_classes": int(spec["num_classes"]), **dict(spec.get("kwargs") or {})}
+    check_model_kwargs(spec["name"], kwargs, "model.kwargs")
     auto_ranges = kwargs.get("scale_ranges") == "auto"
     if auto_ranges:
         if train_dataset is None:
