@@ -63,3 +63,35 @@ def watched_fifo(tmp_path):
     yield make
     for timer in timers:
         timer.cancel()
+
+
+# ----------------------------------------------------------------------------- tiny detectors
+
+
+@pytest.fixture
+def tiny_detector_run(tmp_path):
+    """``make(model_name, *overrides) -> config``: one training iteration of a tiny detector at a
+    64/96 px input on two synthetic scenes, one scene to evaluate, writing into ``tmp_path``."""
+    pytest.importorskip("pomona.data.synthetic")
+    from pomona.engine.config import load_config
+
+    def make(model_name: str, *overrides: str):
+        return load_config(None, [
+            f"model.name={model_name}", "model.kwargs={min_size: 64, max_size: 96}", f"output_dir={tmp_path}",
+            "data.train.source=synthetic", "data.train.kwargs={num: 2, seed: 0, size: [96, 72]}",
+            "data.val.source=synthetic", "data.val.kwargs={num: 1, seed: 50, size: [96, 72]}",
+            "solver.batch_size=2", "solver.epochs=1", "solver.warmup_iters=1", "solver.base_lr=0.001",
+            "train.progress=false", "eval.max_overlays=0", *overrides,
+        ])
+
+    return make
+
+
+@pytest.fixture
+def blank_scene():
+    """``(image, target)``: a 96 x 120 noise image with no apples and its empty target (masks included)."""
+    torch.manual_seed(0)
+    image = torch.rand(3, 96, 120)
+    target = {"boxes": torch.zeros(0, 4), "labels": torch.zeros(0, dtype=torch.int64),
+              "masks": torch.zeros(0, 96, 120, dtype=torch.uint8)}
+    return image, target

@@ -267,12 +267,9 @@ def test_overfitting_two_scenes_reaches_mask_iou_above_0_7():
         assert (iou.max(0).values > 0.7).all(), iou  # every disc found by a confident mask
 
 
-def test_images_without_apples_train_and_predict():
-    torch.manual_seed(0)
+def test_images_without_apples_train_and_predict(blank_scene):
+    blank, empty = blank_scene
     model = build_model("yolact_tiny")
-    blank = torch.rand(3, 96, 120)
-    empty = {"boxes": torch.zeros(0, 4), "labels": torch.zeros(0, dtype=torch.int64),
-             "masks": torch.zeros(0, 96, 120, dtype=torch.uint8)}
     model.train()
     losses = model([blank], [empty])
     assert float(losses["loss_cls"]) == float(losses["loss_box_reg"]) == float(losses["loss_mask"]) == 0.0
@@ -293,19 +290,11 @@ def test_images_without_apples_train_and_predict():
     assert none["boxes"].shape == (0, 4) and none["masks"].shape == (0, 1, 96, 120)
 
 
-def test_trains_and_evaluates_through_the_engine(tmp_path):
-    pytest.importorskip("pomona.data.synthetic")
+def test_trains_and_evaluates_through_the_engine(tmp_path, tiny_detector_run):
     from pomona.engine.checkpoint import load_model
-    from pomona.engine.config import load_config
     from pomona.engine.train import train
 
-    cfg = load_config(None, [
-        "model.name=yolact_tiny", "model.kwargs={min_size: 64, max_size: 96}", f"output_dir={tmp_path}",
-        "data.train.source=synthetic", "data.train.kwargs={num: 2, seed: 0, size: [96, 72]}",
-        "data.val.source=synthetic", "data.val.kwargs={num: 1, seed: 50, size: [96, 72]}",
-        "solver.batch_size=2", "solver.epochs=1", "solver.warmup_iters=1", "solver.base_lr=0.001",
-        "train.progress=false", "eval.max_overlays=0", "eval.flops=true",
-    ])
+    cfg = tiny_detector_run("yolact_tiny", "eval.flops=true")
     result = train(cfg)
     assert result["iteration"] == 1 and np.isfinite(result["last_losses"]["loss"])
     assert set(result["last_losses"]) >= {"loss_cls", "loss_box_reg", "loss_mask", "loss_semantic"}
