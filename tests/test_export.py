@@ -53,17 +53,69 @@ def test_onnxruntime_matches_pytorch_raw_outputs_and_detections(exported):
     assert from_onnx["masks"].shape[-2:] == (90, 130)
 
 
-def test_runner_matches_the_model_when_no_resize_is_needed(exported):
-    # 128 x 160 fits the export size exactly, so the runner's and the model's transforms agree.
-    model, path, _ = exported
-    model.transform.min_size, model.transform.max_size = (128,), 160
-    image = torch.rand(3, 128, 160, generator=torch.Generator().manual_seed(2))
+# Frames whose padded eager input is the export size 128 x 160 (min_size 128, max_size 160):
+# unscaled, upscaled (90 x 130 -> 110 x 160), downscaled (200 x 250, 240 x 320 -> 120 x 160).
+_SAME_INPUT_FRAMES = [(128, 160), (90, 130), (200, 250), (240, 320)]
+
+
+@pytest.fixture(scope="module")
+def exported_at_transform_size(tmp_path_factory):
+    torch.manual_seed(3)
+    model = build_model("solov2_tiny", num_classes=2, min_size=128, max_size=160).eval()
+    torch.nn.init.normal_(model.network.head.kernel_out.weight, std=0.2)
+    torch.nn.init.constant_(model.network.head.cate_out.bias, 1.0)
+    path = tmp_path_factory.mktemp("onnx") / "solov2_tiny_128x160.onnx"
+    export_onnx(model, path, input_size=(128, 160))
+    return model, path
+
+
+@pytest.mark.parametrize("frame", _SAME_INPUT_FRAMES)
+def test_exported_preprocessing_is_the_eager_transform(exported_at_transform_size, frame):
+    from pomona.ops.letterbox import letterbox
+
+    model, path = exported_at_transform_size
+    image = torch.rand(3, *frame, generator=torch.Generator().manual_seed(frame[0]))
     with torch.no_grad():
-        (expected,) = model([image])
-    (got,) = load_onnx_runner(path)([image])
-    assert len(got["scores"]) == len(expected["scores"])
-    torch.testing.assert_close(got["scores"], expected["scores"], atol=1e-4, rtol=1e-4)
-    torch.testing.assert_close(got["boxes"], expected["boxes"], atol=1.0, rtol=0)
+        image_list, _ = model.transform([image])
+    assert tuple(image_list.tensors.shape[-2:]) == (128, 160)
+    runner = load_onnx_runner(path)
+    x, resized = runner.preprocess(image)
+    assert resized == tuple(image_list.image_sizes[0])
+    assert torch.equal(torch.from_numpy(x), image_list.tensors)  # bit for bit the eager model's input
+    # Without the stored rule (files written before it was stored) the frame is scaled to fit.
+    _, fitted = letterbox(image, (128, 160), runner.meta["image_mean"], runner.meta["image_std"])
+    assert fitted[0] == 128 or fitted[1] == 160
+
+
+@pytest.mark.parametrize("frame", _SAME_INPUT_FRAMES[1:])
+def test_exported_onnx_gives_the_eager_models_masks(exported_at_transform_size, frame):
+    # Tolerance: scores and soft masks within 1e-4 / 1e-3 (onnxruntime's float arithmetic differs
+    # from PyTorch's in the last bits); binary masks at 0.5 disagree on at most 0.1 % of pixels.
+    model, path = exported_at_transform_size
+    image = torch.rand(3, *frame, generator=torch.Generator().manual_seed(frame[1]))
+    with torch.no_grad():
+        (eager,) = model([image])
+    (exported,) = load_onnx_runner(path)([image])
+    assert len(eager["scores"]) > 0  # the comparison is about something
+    assert len(exported["scores"]) == len(eager["scores"])
+    torch.testing.assert_close(exported["scores"], eager["scores"], atol=1e-4, rtol=1e-4)
+    assert torch.equal(exported["labels"], eager["labels"])
+    assert exported["masks"].shape == eager["masks"].shape and eager["masks"].shape[-2:] == frame
+    torch.testing.assert_close(exported["masks"].float(), eager["masks"].float(), atol=1e-3, rtol=1e-3)
+    disagree = ((exported["masks"].float() > 0.5) != (eager["masks"].float() > 0.5)).float().mean().item()
+    assert disagree <= 1e-3
+
+
+def test_a_frame_larger_than_the_export_is_scaled_to_fit(exported_at_transform_size):
+    model, path = exported_at_transform_size
+    image = torch.rand(3, 160, 128, generator=torch.Generator().manual_seed(4))  # portrait: transform -> 160 x 128
+    runner = load_onnx_runner(path)
+    x, resized = runner.preprocess(image)
+    assert x.shape == (1, 3, 128, 160) and resized == (128, 102)
+    (out,) = runner([image])
+    assert out["masks"].shape[-2:] == (160, 128)
+    with pytest.raises(ModelError, match="aspect ratio"):  # too thin to resize: named, not an interpolate error
+        runner([torch.rand(3, 10, 2000)])
 
 
 def test_export_rejects_sizes_off_the_stride_grid(exported, tmp_path):

@@ -4,7 +4,10 @@ The graph holds only the network: a normalised, padded image ``[1, 3, H, W]`` in
 category logits ``cate_logits_i [1, C, S_i, S_i]`` and kernels ``kernels_i [1, E, S_i, S_i]``
 plus ``mask_feats [1, E, H/4, W/4]`` out. Resize, normalisation and padding before the graph and
 score filtering, maskness, Matrix NMS and pasting back after it run in :class:`SOLOv2Runner`,
-identically for onnxruntime and for PyTorch (so parity can be checked end to end).
+identically for onnxruntime and for PyTorch (so parity can be checked end to end). The resize is
+the model transform's own (``min_size`` / ``max_size`` travel in the metadata,
+:func:`pomona.ops.letterbox.letterbox`): a frame whose padded eager input equals the export size
+reaches the graph as the very tensor the eager model sees.
 
 The export settings the runner needs (input size, mean/std, grids, strides, thresholds) travel
 inside the ONNX file as metadata (key ``pomona``).
@@ -25,7 +28,7 @@ from torch import Tensor
 
 from pomona.errors import CheckpointError, ModelError
 from pomona.models.solov2.postprocess import PostprocessConfig, predict_batch
-from pomona.ops.letterbox import letterbox
+from pomona.models.runner import ExportedRunner, transform_metadata
 from pomona.utils.io import atomic_write_bytes
 
 __all__ = ["export_onnx", "SOLOv2Runner", "load_onnx_runner", "open_session", "read_metadata", "METADATA_KEY",
@@ -63,11 +66,9 @@ def _require(module: str, path: Optional[PathLike] = None):
 
 
 def _metadata(model: nn.Module, input_size: Tuple[int, int]) -> dict:
-    transform = model.transform
     return {
         "input_size": list(input_size),
-        "image_mean": [float(v) for v in transform.image_mean],
-        "image_std": [float(v) for v in transform.image_std],
+        **transform_metadata(model),
         "num_grids": list(model.network.head.num_grids),
         "strides": list(model.strides),
         "num_classes": int(model.num_classes),
@@ -84,7 +85,11 @@ def export_onnx(model: nn.Module, path: PathLike, input_size: Tuple[int, int] = 
         model: a SOLOv2 model.
         path: the ``.onnx`` file to write (atomically).
         input_size: (H, W) of the network input; both must be multiples of the backbone's
-            size divisibility (32). Images are resized to fit inside it and padded.
+            size divisibility (32). Images are resized by the model's transform (its
+            ``min_size`` / ``max_size``, stored in the file) and padded to it; one whose resize
+            does not fit is scaled to fit instead. At the padded size the model's transform gives
+            the camera's frames (e.g. 480 x 640 for 640 x 480 frames and min/max 480/640) the
+            graph sees the very input of the eager model.
         opset_version: ONNX opset.
 
     Returns:
@@ -132,72 +137,36 @@ def _write_onnx(onnx, model_bytes: bytes, meta: dict, path: PathLike) -> dict:
     return meta
 
 
-class SOLOv2Runner:
-    """Pre-process, run a network function, post-process: the deployable SOLOv2 pipeline.
+class SOLOv2Runner(ExportedRunner):
+    """The deployable SOLOv2 pipeline (:class:`~pomona.models.runner.ExportedRunner`): the model
+    transform's resize padded to the export size, the network function, then score filtering,
+    maskness, Matrix NMS and pasting back, the eager model's post-processing code.
 
     Args:
         network_fn: ``float32[1, 3, H, W]`` normalised padded image -> list of output arrays/tensors
             in :func:`export_onnx`'s order.
-        meta: the export metadata (input size, mean/std, grids, strides, thresholds).
-
-    ``runner(images: list of Tensor[3, h, w] in 0..1) -> list of dicts`` (the model contract).
-    ``runner.last_network_outputs`` keeps the raw outputs of the last image for inspection.
+        meta: the export metadata (input size, normalisation and resize rule, grids, strides, thresholds).
     """
 
+    family = "solov2"
+
     def __init__(self, network_fn: Callable[[np.ndarray], Sequence], meta: dict, description: Optional[dict] = None):
-        self.network_fn = network_fn
-        self.meta = meta
-        self.input_size = tuple(meta["input_size"])
+        super().__init__(network_fn, meta, description)
         self.test_cfg = PostprocessConfig(**meta["test_cfg"])
         self.num_levels = len(meta["num_grids"])
-        self.pomona_name = meta.get("model_name") or "solov2"
-        self.last_network_outputs: List[Tensor] = []
-        #: ``{"preprocess_s", "model_s", "postprocess_s"}`` of the last call (what the predictor reads)
-        self.last_timing: Dict[str, float] = {}
-        self._description = dict(description or {"backend": "pytorch", "precision": "fp32"})
 
-    def describe(self) -> dict:
-        """The path this runner takes (backend, precision, the ONNX file), for result files."""
-        return {**self._description, "input_size": list(self.input_size)}
+    export_wrapper = staticmethod(_NetworkOutputs)
 
-    @classmethod
-    def from_model(cls, model: nn.Module, input_size: Tuple[int, int]) -> "SOLOv2Runner":
-        """The same pipeline with the PyTorch network (the reference for parity)."""
-        network = _NetworkOutputs(model.network).eval()
+    @staticmethod
+    def export_metadata(model: nn.Module, input_size: Tuple[int, int]) -> dict:
+        return _metadata(model, input_size)
 
-        def run(x: np.ndarray):
-            with torch.no_grad():
-                return [t.numpy() for t in network(torch.from_numpy(x))]
-
-        return cls(run, _metadata(model, input_size))
-
-    def preprocess(self, image: Tensor) -> Tuple[np.ndarray, Tuple[int, int]]:
-        """:func:`letterbox` at the export's input size and normalisation."""
-        return letterbox(image, self.input_size, self.meta["image_mean"], self.meta["image_std"])
-
-    def __call__(self, images: Sequence[Tensor]) -> List[Dict[str, Tensor]]:
-        import time
-
-        results = []
-        timing = {"preprocess_s": 0.0, "model_s": 0.0, "postprocess_s": 0.0}
-        for image in images:
-            if not isinstance(image, Tensor) or image.dim() != 3 or image.shape[0] != 3:
-                raise ModelError(f"expected image tensors [3, H, W], got {getattr(image, 'shape', type(image))}")
-            t0 = time.perf_counter()
-            x, resized = self.preprocess(image)
-            t1 = time.perf_counter()
-            outs = [torch.as_tensor(np.asarray(o)) for o in self.network_fn(x)]
-            t2 = time.perf_counter()
-            self.last_network_outputs = outs
-            n = self.num_levels
-            results += predict_batch(
-                outs[:n], outs[n : 2 * n], outs[2 * n], strides=self.meta["strides"], input_size=self.input_size,
-                image_sizes=[resized], original_sizes=[tuple(image.shape[-2:])], cfg=self.test_cfg,
-            )
-            for key, value in zip(timing, (t1 - t0, t2 - t1, time.perf_counter() - t2)):
-                timing[key] += value
-        self.last_timing = timing
-        return results
+    def postprocess(self, outputs: List[Tensor], resized: Tuple[int, int],
+                    original_size: Tuple[int, int]) -> List[Dict[str, Tensor]]:
+        n = self.num_levels
+        return predict_batch(outputs[:n], outputs[n : 2 * n], outputs[2 * n], strides=self.meta["strides"],
+                             input_size=self.input_size, image_sizes=[resized], original_sizes=[original_size],
+                             cfg=self.test_cfg)
 
 
 def read_metadata(path: PathLike) -> dict:

@@ -14,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 import io
 import os
-import time
 import warnings
 from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 
@@ -28,7 +27,7 @@ from pomona.errors import ModelError
 from pomona.models.yolact.anchors import YOLACTAnchors
 from pomona.models.yolact.model import BOX_CODER_WEIGHTS
 from pomona.models.yolact.postprocess import PostprocessConfig, predict_batch
-from pomona.ops.letterbox import letterbox
+from pomona.models.runner import ExportedRunner, transform_metadata
 
 __all__ = ["OUTPUT_NAMES", "NetworkForExport", "export_metadata", "onnx_bytes", "YOLACTRunner"]
 
@@ -54,12 +53,10 @@ def export_metadata(model: nn.Module, input_size: Tuple[int, int]) -> dict:
     divisor = model.network.size_divisibility
     if height % divisor or width % divisor:
         raise ModelError(f"export input size {height}x{width} must be a multiple of {divisor}")
-    transform = model.transform
     return {
         "family": "yolact",
         "input_size": [height, width],
-        "image_mean": [float(v) for v in transform.image_mean],
-        "image_std": [float(v) for v in transform.image_std],
+        **transform_metadata(model),
         "strides": list(model.anchors.strides),
         "anchor_sizes": list(model.anchors.sizes),
         "aspect_ratios": list(model.anchors.aspect_ratios),
@@ -82,66 +79,35 @@ def onnx_bytes(model: nn.Module, input_size: Tuple[int, int], opset_version: int
     return buffer.getvalue()
 
 
-class YOLACTRunner:
-    """Pre-process, run a network function, post-process: the deployable YOLACT pipeline
-    (the interface of :class:`pomona.models.export.SOLOv2Runner`).
+class YOLACTRunner(ExportedRunner):
+    """The deployable YOLACT pipeline (:class:`~pomona.models.runner.ExportedRunner`, as
+    :class:`pomona.models.export.SOLOv2Runner`): box decoding, Fast NMS, mask assembly and pasting
+    back after the graph.
 
     Args:
         network_fn: ``float32[1, 3, H, W]`` normalised padded image -> the four outputs in
             :data:`OUTPUT_NAMES` order (arrays or tensors).
         meta: :func:`export_metadata`.
         description: the path, for :meth:`describe` (default: PyTorch fp32).
-
-    ``runner(images: list of Tensor[3, h, w] in 0..1) -> list of dicts`` (the model contract).
-    ``runner.last_network_outputs`` keeps the raw outputs of the last image, ``last_timing`` the
-    stage times of the last call.
     """
+
+    family = "yolact"
 
     def __init__(self, network_fn: Callable[[np.ndarray], Sequence], meta: dict,
                  description: Optional[dict] = None):
-        self.network_fn = network_fn
-        self.meta = meta
-        self.input_size = tuple(meta["input_size"])
+        super().__init__(network_fn, meta, description)
         self.test_cfg = PostprocessConfig(**meta["test_cfg"])
         anchors = YOLACTAnchors(meta["strides"], meta["anchor_sizes"], meta["aspect_ratios"])
         self.anchors = anchors([tuple(g) for g in meta["grid_sizes"]])
         self.box_coder = BoxCoder(BOX_CODER_WEIGHTS)
-        self.pomona_name = meta.get("model_name") or "yolact"
-        self.last_network_outputs: List[Tensor] = []
-        self.last_timing: Dict[str, float] = {}
-        self._description = dict(description or {"backend": "pytorch", "precision": "fp32"})
 
-    def describe(self) -> dict:
-        """The path this runner takes (backend, precision, the ONNX file), for result files."""
-        return {**self._description, "input_size": list(self.input_size)}
+    export_wrapper = staticmethod(NetworkForExport)
 
-    @classmethod
-    def from_model(cls, model: nn.Module, input_size: Tuple[int, int]) -> "YOLACTRunner":
-        """The same pipeline with the PyTorch network (the reference for parity)."""
-        network = NetworkForExport(model.network).eval()
+    @staticmethod
+    def export_metadata(model: nn.Module, input_size: Tuple[int, int]) -> dict:
+        return export_metadata(model, input_size)
 
-        def run(x: np.ndarray):
-            with torch.no_grad():
-                return [t.numpy() for t in network(torch.from_numpy(x))]
-
-        return cls(run, export_metadata(model, input_size))
-
-    def __call__(self, images: Sequence[Tensor]) -> List[Dict[str, Tensor]]:
-        results = []
-        timing = {"preprocess_s": 0.0, "model_s": 0.0, "postprocess_s": 0.0}
-        for image in images:
-            if not isinstance(image, Tensor) or image.dim() != 3 or image.shape[0] != 3:
-                raise ModelError(f"expected image tensors [3, H, W], got {getattr(image, 'shape', type(image))}")
-            t0 = time.perf_counter()
-            x, resized = letterbox(image, self.input_size, self.meta["image_mean"], self.meta["image_std"])
-            t1 = time.perf_counter()
-            outs = [torch.as_tensor(np.asarray(o)) for o in self.network_fn(x)]
-            t2 = time.perf_counter()
-            self.last_network_outputs = outs
-            results += predict_batch(*outs, self.anchors, box_coder=self.box_coder,
-                                     proto_stride=self.meta["proto_stride"], image_sizes=[resized],
-                                     original_sizes=[tuple(image.shape[-2:])], cfg=self.test_cfg)
-            for key, value in zip(timing, (t1 - t0, t2 - t1, time.perf_counter() - t2)):
-                timing[key] += value
-        self.last_timing = timing
-        return results
+    def postprocess(self, outputs: List[Tensor], resized: Tuple[int, int],
+                    original_size: Tuple[int, int]) -> List[Dict[str, Tensor]]:
+        return predict_batch(*outputs, self.anchors, box_coder=self.box_coder, proto_stride=self.meta["proto_stride"],
+                             image_sizes=[resized], original_sizes=[original_size], cfg=self.test_cfg)
