@@ -5,6 +5,7 @@ from pathlib import Path
 
 import pytest
 import torch
+import yaml
 
 from pomona.engine.config import _read_yaml, load_config
 from pomona.errors import CheckpointError, ConfigError
@@ -27,8 +28,7 @@ def _shipped_model_sections():
 
     for path in sorted(CONFIGS.rglob("*.yaml")):
         if path.parent.name == "experiments":
-            spec_yaml = __import__("yaml").safe_load(path.read_text())
-            base = (path.parent / spec_yaml["base_config"]).resolve()
+            base = (path.parent / yaml.safe_load(path.read_text())["base_config"]).resolve()
             spec = load_experiment(path, _placeholder_paths(base))
             for row in spec["rows"]:
                 yield f"{path.name}: {row.name}", row_config(spec["base"], row)["model"]
