@@ -29,6 +29,7 @@ __all__ = ["parse_size", "count_params", "count_flops", "measure_latency", "mode
 ROLES: Dict[str, str] = {
     "paper": "the paper's model (the segmentation paper's improved SOLOv2)",
     "default": "the default edge model (the built-in weights of pomona demo and pomona predict are this model)",
+    "edge": "the default edge design: pomona's SOLOv2 built for CPUs (no built-in weights yet: train it with a recipe)",
     "ablation": "the segmentation paper's ablation rows (Table 3)",
     "baseline": "baselines: the models the two papers compare against, and detection peers",
     "variant": "other CPU / edge variants",
@@ -39,6 +40,8 @@ ROLES: Dict[str, str] = {
 MODEL_ROLES: Dict[str, str] = {
     "solov2_effv2s_att": "paper",
     "solov2_lite0_att": "default",
+    "solov2_edge_p34": "edge",
+    **dict.fromkeys(("solov2_edge_p34_att", "solov2_edge_p345"), "variant"),
     **dict.fromkeys(("solov2_effv2s", "solov2_effv2s_att_mask", "solov2_effv2s_att_kernel"), "ablation"),
     **dict.fromkeys(("solov2_r50", "mask_rcnn_r50_fpn", "mask_scoring_rcnn_r50_fpn", "yolact_r50_fpn",
                      "faster_rcnn_vgg16", "faster_rcnn_zf", "faster_rcnn_r50_fpn", "faster_rcnn_lite0_fpn"),

@@ -26,7 +26,7 @@ def build_pomona_model(spec: str, size: Tuple[int, int], detections: int):
 
     name, (width, height) = parse_spec(spec, size)
     kwargs: Dict[str, Any] = {"min_size": min(width, height), "max_size": max(width, height)}
-    if "lite" in name:
+    if "lite" in name or "edge" in name:  # (EfficientNet-Lite trunks: no ImageNet weights needed for timing)
         kwargs["pretrained"] = False
     model = build_model(name, **kwargs).eval()
     if not isinstance(model, SOLOv2):

@@ -35,6 +35,7 @@ def _forwards() -> Tuple[Dict[Any, Tuple[Target, ...]], Dict[str, Target]]:
 
     from pomona.models import efficientnet_lite, mask_scoring_rcnn, rcnn
     from pomona.models.solov2 import builders as solov2_builders
+    from pomona.models.solov2.edge import build_solov2_edge
     from pomona.models.solov2.model import SOLOv2, build_solov2
     from pomona.models.yolact import builders as yolact_builders
     from pomona.models.yolact.losses import LossConfig
@@ -43,6 +44,10 @@ def _forwards() -> Tuple[Dict[Any, Tuple[Target, ...]], Dict[str, Target]]:
     by_callable: Dict[Any, Tuple[Target, ...]] = {
         solov2_builders._build: (build_solov2,),
         build_solov2: (SOLOv2,),
+        **dict.fromkeys((solov2_builders.solov2_edge_p34, solov2_builders.solov2_edge_p34_att,
+                         solov2_builders.solov2_edge_p345), (solov2_builders._build_edge,)),
+        solov2_builders._build_edge: (build_solov2_edge,),
+        build_solov2_edge: (SOLOv2,),
         yolact_builders._build: (build_yolact,),
         build_yolact: (YOLACT,),
         YOLACT: (LossConfig,),

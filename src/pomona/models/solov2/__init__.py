@@ -24,6 +24,11 @@ mask-feature branch (depthwise separable) and of the kernel tower (regular); see
 Named builders (registered on import): ``solov2_r50``, ``solov2_effv2s``, ``solov2_effv2s_att`` (the
 paper's model), ``solov2_effv2s_att_mask``, ``solov2_effv2s_att_kernel``, CPU variants
 ``solov2_r18_lite`` and ``solov2_mbv3_att``, and ``solov2_tiny`` for tests.
+
+pomona's edge SOLOv2 for CPUs (:mod:`.edge`: a narrow BatchNorm FPN on C3..C5, one head shared by
+P3 + P4 on their native grids, mask features by pixel shuffle, nothing resampled or group-normed):
+``solov2_edge_p34`` (the default edge design), ``solov2_edge_p34_att`` (Att-Blocks) and
+``solov2_edge_p345`` (a third level, P5).
 """
 
 from pomona.models.solov2 import builders  # noqa: F401  (registers the named builders)

@@ -133,7 +133,10 @@ class SOLOv2(nn.Module):
             self.boxinst_warmup_iters = int(boxinst_warmup_iters)
             # Only this loss has the buffer: state dicts of Dice models stay as they were.
             self.register_buffer("boxinst_iter", torch.zeros((), dtype=torch.int64))
-        self.strides = head_strides([spec.stride for spec in network.neck.output_shape().values()])
+        # A head that runs on its levels unresized (the edge head) says its strides itself.
+        head_own = getattr(network.head, "strides", None)
+        self.strides = (list(head_own) if head_own is not None
+                        else head_strides([spec.stride for spec in network.neck.output_shape().values()]))
 
     @property
     def num_classes(self) -> int:
