@@ -58,6 +58,14 @@ def test_real_frame_estimators_and_targets(shared_data, tmp_path):
     for tag, obj in sil["rules"]["spheres"]["objects"].items():
         assert obj["estimator"] == "silhouette" and obj["reason"] != "merged"
     assert set(sil["rules"]["calipers"]["leave_one_out"]["objects"]) == set(scene.tags)
+    # the lens rules: f and k1 from the spheres only; from their sizes alone the fit is exact on them
+    # (two numbers, two parameters) and pays with spheres that are no longer round
+    lens, sizes_only = sil["rules"]["spheres_lens"], sil["rules"]["spheres_lens_sizes"]
+    assert (lens["parameters"], lens["constraints"]) == (2, 4) and sizes_only["constraints"] == 2
+    assert sizes_only["spheres"]["max_mm"] < 1.0 and lens["k1"] < sizes_only["k1"]
+    assert max(map(abs, sizes_only["sphere_elongation"].values())) > max(map(abs, lens["sphere_elongation"].values()))
+    assert "spheres_lens" not in circle["rules"] and set(sil["implied_focal_px_lens"]["objects"]) == set(scene.tags)
+    assert set(sil["rules"]["spheres"]["leave_one_out"]["objects"]) == set(scene.spheres)
     rows = {(t["target"], t["where"].split()[0]) for t in result["targets"]}
     assert ("spheres_max_error", "spheres") in rows and ("unoccluded_apples_mae", "factory") in rows
     for t in result["targets"]:
@@ -67,6 +75,7 @@ def test_real_frame_estimators_and_targets(shared_data, tmp_path):
     assert saved["real"]["objects"]["BALL_120"]["caliper_m"] == 0.12
     markdown = (tmp_path / "sizing.md").read_text()
     assert "| silhouette | spheres |" in markdown and "implied f" in markdown and "Targets" in markdown
+    assert "| silhouette | spheres_lens |" in markdown and "implied f at k1=" in markdown
     assert (tmp_path / "sizing_scatter.png").stat().st_size > 10_000
     assert real["tagged_objects"]["range_1.2m"].get("out_of_range", 0) > real["tagged_objects"]["defaults"].get(
         "out_of_range", 0)

@@ -28,20 +28,28 @@ The estimators (compared on real and synthetic frames by ``pomona experiment siz
     grazing-angle points lie too deep.
 ``naive``
     Mask width in pixels x surface depth / f (a reference line for the comparison).
+
+Lens distortion is part of the camera model (:class:`~pomona.camera.Intrinsics` ``model`` /
+``coeffs``): the silhouette and sphere fits deproject through it, so the outline is undistorted
+before the fit; coefficients 0 give exactly the pinhole result. :func:`calibrate_from_spheres`
+self-calibrates the focal length, and optionally the radial coefficient ``k1``, from reference
+spheres of known diameter in the frame (see there for how many constraints they give).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Dict, Optional, Tuple
+from typing import Any, Callable, Dict, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
 
+from pomona.errors import CameraError, DataError
 from pomona.ops.geometry import fit_sphere_in_cone, fit_sphere_ransac
-from pomona.ops.sizing import centre_distance, fit_silhouette
+from pomona.ops.sizing import Silhouette, centre_distance, fit_silhouette
 
-__all__ = ["SizeContext", "SizeEstimate", "SIZE_ESTIMATORS", "register_size_estimator", "estimate_size"]
+__all__ = ["SizeContext", "SizeEstimate", "SIZE_ESTIMATORS", "register_size_estimator", "estimate_size",
+           "SphereCalibration", "radial_elongation", "calibrate_from_spheres"]
 
 
 @dataclasses.dataclass
@@ -204,3 +212,162 @@ def _enclosing_cone(intr, centre_px, radius_px) -> Tuple[np.ndarray, float]:
     rims = rims / np.linalg.norm(rims, axis=1, keepdims=True)
     half_angle = float(np.mean(np.arccos(np.clip(rims @ ray, -1.0, 1.0))))
     return ray, half_angle
+
+
+# ---------------------------------------------------------------------------- self-calibration
+@dataclasses.dataclass(frozen=True)
+class SphereCalibration:
+    """Intrinsics fitted to reference spheres by :func:`calibrate_from_spheres`.
+
+    Attributes:
+        intrinsics: the start intrinsics with the fitted ``fx`` (``fy`` keeps its ratio to ``fx``)
+            and, when fitted, ``k1`` (``model="brown_conrady"``; the other coefficients kept).
+        diameter_m: each sphere's silhouette diameter at those intrinsics.
+        elongation: each sphere's signed radial elongation there (:func:`radial_elongation`;
+            ``nan`` where its outline shows too little for an ellipse).
+        cost: the minimised sum of squares (see :func:`calibrate_from_spheres`).
+        constraints, parameters: how many numbers the fit used and fitted.
+    """
+
+    intrinsics: Any
+    diameter_m: Tuple[float, ...]
+    elongation: Tuple[float, ...]
+    cost: float
+    constraints: int
+    parameters: int
+
+    @property
+    def k1(self) -> float:
+        return float(self.intrinsics.coeffs[0]) if self.intrinsics.model != "none" else 0.0
+
+
+def radial_elongation(cone: Silhouette) -> float:
+    """Signed elongation of a silhouette along the direction away from the optical axis:
+    ``(a - b) / mean(a, b) x cos(2 (orientation - radial direction))`` of its ellipse axes, in the
+    plane perpendicular to the viewing cone. A sphere seen through the right camera model is round
+    there (0) wherever it lies in the image; a wrong radial distortion stretches off-axis spheres
+    along (``> 0``) or across (``< 0``) the radius. ``nan`` without ellipse axes."""
+    if cone.tan_axes is None or cone.orientation_deg is None:
+        return float("nan")
+    major, minor = cone.tan_axes
+    radial = np.arctan2(cone.axis[1], cone.axis[0])  # in the camera's x-y plane, like orientation_deg
+    return float((major - minor) / (0.5 * (major + minor)) * np.cos(2.0 * (np.deg2rad(cone.orientation_deg) - radial)))
+
+
+def _with_lens(intrinsics: Any, focal: float, k1: Optional[float]) -> Any:
+    changes: Dict[str, Any] = {"fx": float(focal), "fy": float(focal) * intrinsics.fy / intrinsics.fx}
+    if k1 is not None:
+        coeffs = (float(k1),) + tuple(intrinsics.coeffs[1:])
+        changes["coeffs"] = coeffs
+        changes["model"] = "brown_conrady" if intrinsics.model == "none" else intrinsics.model
+        if not any(coeffs):
+            changes["model"] = "none"
+    return dataclasses.replace(intrinsics, **changes)
+
+
+def _sphere_fits(masks: Sequence[np.ndarray], depth: np.ndarray, intrinsics: Any, edge_px: float,
+                 erode_px: int) -> Tuple[np.ndarray, np.ndarray]:
+    """Silhouette diameters (m) and radial elongations of full-frame ``masks`` (NaN where no fit)."""
+    size = (int(intrinsics.width), int(intrinsics.height))
+    diameters, elongations = np.full(len(masks), np.nan), np.full(len(masks), np.nan)
+    for i, mask in enumerate(masks):
+        cone = fit_silhouette(mask, intrinsics, (0, 0), size, edge_px=edge_px)
+        if cone is None:
+            continue
+        distance, _, _ = centre_distance(mask, depth, (0, 0), intrinsics, cone.axis, cone.sin_half_angle,
+                                         erode_px=erode_px)
+        if distance is None:
+            continue
+        diameters[i] = 2.0 * distance * cone.sin_half_angle
+        elongations[i] = radial_elongation(cone)
+    return diameters, elongations
+
+
+def calibrate_from_spheres(
+    masks: Sequence[np.ndarray],
+    depth: np.ndarray,
+    intrinsics: Any,
+    diameters_m: Sequence[float],
+    fit_k1: bool = False,
+    shape_weight: float = 1.0,
+    k1_grid: Sequence[float] = tuple(np.round(np.arange(-0.1, 0.601, 0.02), 4)),
+    edge_px: float = 0.5,
+    erode_px: int = 2,
+) -> SphereCalibration:
+    """Focal length (and optionally ``k1``) at which the silhouette estimator sizes reference spheres right.
+
+    Each sphere of known diameter ``D`` gives two numbers: its size (residual ``log(D_est / D)``,
+    which scales as ``1 / f``) and its shape (:func:`radial_elongation`, 0 for the right lens
+    model). Both are relative errors of the outline (one pixel on a radius of ``r`` pixels moves
+    each by about ``1 / r``), so they are summed with one weight (``shape_weight`` x the shape
+    terms; 0 = sizes only). ``f`` alone is one parameter; ``f`` and ``k1`` are two -- with two
+    spheres their two sizes alone determine both exactly, so the shapes are what keep ``k1`` from
+    absorbing outline errors (sizes only: ``shape_weight=0``; shown for comparison, not advised).
+
+    ``k1`` is searched on ``k1_grid`` (values the camera model refuses as non-invertible over the
+    image are skipped, a finer grid refines the best); for each ``k1`` the best ``f`` follows in
+    closed form from the mean log size ratio, iterated. ``cx, cy`` and the other coefficients stay.
+
+    Args:
+        masks: full-frame ``bool[H, W]`` masks of the spheres (fully visible); ``depth`` ``float[H, W]``
+            metres (0 = none); ``intrinsics`` the start (:class:`~pomona.camera.Intrinsics`).
+        diameters_m: the spheres' true diameters.
+    Raises:
+        DataError: no spheres, a mask whose silhouette or depth gives no size, or lengths that differ.
+    """
+    masks = [np.asarray(m, bool) for m in masks]
+    truth = np.asarray(diameters_m, np.float64)
+    if not masks or len(masks) != truth.size:
+        raise DataError(f"calibrate_from_spheres needs one diameter per mask, got {len(masks)} masks and "
+                        f"{truth.size} diameters")
+    if not np.all(np.isfinite(truth) & (truth > 0)):
+        raise DataError(f"sphere diameters must be positive, got {truth.tolist()}")
+
+    def evaluate(focal: float, k1: Optional[float]):
+        intr = _with_lens(intrinsics, focal, k1)
+        for _ in range(4):  # f from the mean log ratio (exact for the pinhole, converges with distortion)
+            diameters, elongations = _sphere_fits(masks, depth, intr, edge_px, erode_px)
+            bad = np.flatnonzero(~np.isfinite(diameters))
+            if bad.size:
+                raise DataError(f"sphere {int(bad[0])}: no silhouette size (too little outline or depth) at "
+                                f"fx={intr.fx:.1f}, k1={0.0 if k1 is None else k1:g}")
+            step = float(np.exp(np.mean(np.log(diameters / truth))))
+            intr = _with_lens(intrinsics, intr.fx * step, k1)
+            if abs(step - 1.0) < 1e-5:
+                break
+        diameters, elongations = _sphere_fits(masks, depth, intr, edge_px, erode_px)
+        shape = elongations[np.isfinite(elongations)]
+        cost = float(np.sum(np.log(diameters / truth) ** 2) + shape_weight * np.sum(shape**2))
+        return cost, intr, diameters, elongations
+
+    focal0 = float(intrinsics.fx)
+    if not fit_k1:
+        best = evaluate(focal0, None)
+    else:
+        def search(grid):
+            found = None
+            for k1 in grid:
+                try:
+                    trial = evaluate(focal0, float(k1))
+                except CameraError:  # this k1 folds the image: not a lens
+                    continue
+                if found is None or trial[0] < found[0]:
+                    found = trial
+            return found
+
+        grid = np.asarray(k1_grid, np.float64)
+        best = search(grid)
+        if best is None:
+            raise DataError(f"no k1 on the grid {grid.tolist()} gives an invertible lens model")
+        step = float(np.min(np.diff(np.unique(grid)))) if grid.size > 1 else 0.0
+        if step > 0:
+            k = best[1].coeffs[0] if best[1].model != "none" else 0.0
+            finer = search(k + np.linspace(-step, step, 9))
+            if finer is not None and finer[0] < best[0]:
+                best = finer
+    cost, intr, diameters, elongations = best
+    return SphereCalibration(intrinsics=intr, diameter_m=tuple(float(d) for d in diameters),
+                             elongation=tuple(float(e) for e in elongations), cost=cost,
+                             constraints=int(truth.size + (np.count_nonzero(np.isfinite(elongations))
+                                                           if shape_weight > 0 else 0)),
+                             parameters=2 if fit_k1 else 1)

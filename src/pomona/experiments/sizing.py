@@ -12,11 +12,18 @@ focal length -- none fits anything per apple:
 - ``calipers``: the focal length of the smallest mean absolute error over all ten calipered objects
   (one constant for the frame); its apple errors are also given leave-one-out (each object sized
   at the focal length fitted to the nine others);
-- ``authors``: the 1040 px of the data's authors.
+- ``authors``: the 1040 px of the data's authors;
+- ``spheres_lens`` (silhouette estimators): focal length *and* the radial distortion ``k1`` of the
+  camera model, self-calibrated on the two spheres by :func:`pomona.sizing.calibrate_from_spheres`
+  from their sizes and their shapes (a sphere is round in the viewing cone's plane through the
+  right lens model): four numbers for two parameters; ``spheres_lens_sizes`` the same from the two
+  sizes alone (two numbers, two parameters: exact on the spheres by construction, so only the
+  apples judge it).
 
 Diameters are compared with ``caliber_mm`` (the largest equatorial diameter). A size scales as
 1 / f, so each object also has an *implied* focal length -- the one at which the estimator sizes
-it exactly: where they disagree, no focal length serves them all.
+it exactly: where they disagree, no focal length serves them all. It is given without distortion
+and at the ``spheres_lens`` k1; each sphere is also sized at the focal length implied by the other.
 
 Synthetic part: :func:`pomona.experiments.localization.synthetic_localization` with ground-truth
 masks, one configuration per estimator, working range 1.2 m (the localization benchmark's
@@ -53,6 +60,10 @@ __all__ = ["ESTIMATORS", "FOCAL_RULES", "TARGETS", "CaliperScene", "load_caliper
 ESTIMATORS = ("silhouette", "silhouette_major", "circle", "cone", "free", "naive")
 DEFAULT_ESTIMATOR = "silhouette"
 FOCAL_RULES = ("spheres", "calipers", "factory", "authors")
+#: Rules that also fit the lens's radial distortion ``k1`` on the two spheres (silhouette estimators only):
+#: ``spheres_lens`` from their sizes and shapes, ``spheres_lens_sizes`` from their sizes alone.
+LENS_RULES = ("spheres_lens", "spheres_lens_sizes")
+LENS_ESTIMATORS = ("silhouette", "silhouette_major")
 AUTHORS_FOCAL_PX = 1040.0
 CALIPER_FILE = "calipers_trees_1_3.csv"
 ORCHARD_FOLDER = "azure-kinect-orchard"
@@ -159,9 +170,12 @@ def _caliper_rows(path: Path) -> List[Dict[str, Any]]:
 
 
 # ---------------------------------------------------------------------------- real part
-def _with_focal(frame: RGBDFrame, focal: float) -> RGBDFrame:
+def _with_focal(frame: RGBDFrame, focal: float, k1: float = 0.0) -> RGBDFrame:
     intr = frame.intrinsics
-    return dataclasses.replace(frame, intrinsics=dataclasses.replace(intr, fx=focal, fy=focal * intr.fy / intr.fx))
+    intr = dataclasses.replace(intr, fx=focal, fy=focal * intr.fy / intr.fx)
+    if k1:
+        intr = dataclasses.replace(intr, model="brown_conrady", coeffs=(k1, 0.0, 0.0, 0.0, 0.0))
+    return dataclasses.replace(frame, intrinsics=intr)
 
 
 class _Sizer:
@@ -172,18 +186,18 @@ class _Sizer:
         self.scene = scene
         self._runs: Dict[tuple, list] = {}
 
-    def apples(self, base: str, focal: float) -> list:
-        key = (base, round(float(focal), 6))
+    def apples(self, base: str, focal: float, k1: float = 0.0) -> list:
+        key = (base, round(float(focal), 6), round(float(k1), 6))
         if key not in self._runs:
-            frame = _with_focal(self.scene.frame, focal)
+            frame = _with_focal(self.scene.frame, focal, k1)
             cfg = LocalizeConfig(size_estimator=base)
             self._runs[key] = localize(self.scene.masks, frame, config=cfg, boxes=self.scene.boxes)
         return self._runs[key]
 
-    def diameters(self, estimator: str, focal: float) -> Dict[str, Dict[str, Any]]:
+    def diameters(self, estimator: str, focal: float, k1: float = 0.0) -> Dict[str, Dict[str, Any]]:
         base = DEFAULT_ESTIMATOR if estimator == "silhouette_major" else estimator
         out = {}
-        for tag, apple in zip(self.scene.tags, self.apples(base, focal)):
+        for tag, apple in zip(self.scene.tags, self.apples(base, focal, k1)):
             value = apple.diameter_m
             if estimator == "silhouette_major" and apple.axes_m is not None:
                 value = apple.axes_m[0]
@@ -191,11 +205,11 @@ class _Sizer:
                         "note": apple.size_note, "reason": apple.reason, "depth_m": apple.depth_m}
         return out
 
-    def curve(self, estimator: str, grid: np.ndarray) -> np.ndarray:
+    def curve(self, estimator: str, grid: np.ndarray, k1: float = 0.0) -> np.ndarray:
         """``float[len(grid), N]`` diameters (NaN where the estimator gave none) at each focal length."""
         rows = []
         for focal in grid:
-            d = self.diameters(estimator, focal)
+            d = self.diameters(estimator, focal, k1)
             rows.append([d[t]["diameter_m"] if d[t]["diameter_m"] is not None else np.nan for t in self.scene.tags])
         return np.asarray(rows, np.float64)
 
@@ -232,6 +246,7 @@ def real_sizing(data_dir: "os.PathLike[str] | str", grid: np.ndarray = FOCAL_GRI
     spheres = [index[t] for t in scene.spheres]
     factory = float(scene.frame.intrinsics.fx)
     results: Dict[str, Any] = {}
+    lenses = _lens_calibrations(scene) if any(e in LENS_ESTIMATORS for e in estimators) else {}
     for name in estimators:
         curve = sizer.curve(name, grid)
         focals = {
@@ -252,11 +267,36 @@ def real_sizing(data_dir: "os.PathLike[str] | str", grid: np.ndarray = FOCAL_GRI
             row = int(np.argmin(np.abs(grid - focal)))
             loo[tag] = {"focal_px": focal, "diameter_m": float(curve[row, index[tag]])}
         rules["calipers"]["leave_one_out"] = {"objects": loo, **_scores(scene, loo)}
+        for rule in FOCAL_RULES:
+            rules[rule]["k1"] = 0.0
+        # each sphere at the focal length at which the estimator sizes the other one exactly
+        other = {}
+        for tag in scene.spheres:
+            rest = [t for t in scene.spheres if t != tag]
+            focal = _implied_focal(curve[:, index[rest[0]]], scene.caliper_m[rest[0]], grid) if rest else None
+            row = None if focal is None else int(np.argmin(np.abs(grid - focal)))
+            other[tag] = {"focal_px": focal, "diameter_m": None if row is None else float(curve[row, index[tag]])}
+        rules["spheres"]["leave_one_out"] = {"objects": other,
+                                             "error_mm": _scores(scene, {**{t: {"diameter_m": None}
+                                                                           for t in scene.tags}, **other})["error_mm"]}
+        implied = {t: _implied_focal(curve[:, index[t]], scene.caliper_m[t], grid) for t in scene.tags}
+        if name in LENS_ESTIMATORS:
+            for rule, cal in lenses.items():
+                focal, k1 = float(cal.intrinsics.fx), cal.k1
+                d = sizer.diameters(name, focal, k1)
+                rules[rule] = {"focal_px": focal, "k1": k1, "objects": d, **_scores(scene, d),
+                               "sphere_elongation": dict(zip(scene.spheres, cal.elongation)),
+                               "constraints": cal.constraints, "parameters": cal.parameters}
+            k1 = lenses["spheres_lens"].k1
+            lens_curve = sizer.curve(name, grid, k1)
+            implied_lens = {t: _implied_focal(lens_curve[:, index[t]], scene.caliper_m[t], grid) for t in scene.tags}
         results[name] = {
             "focal_px": focals,
             "rules": rules,
-            "implied_focal_px": {t: _implied_focal(curve[:, index[t]], scene.caliper_m[t], grid) for t in scene.tags},
+            "implied_focal_px": implied,
         }
+        if name in LENS_ESTIMATORS:
+            results[name]["implied_focal_px_lens"] = {"k1": k1, "objects": implied_lens}
     return {
         "frame": scene.frame.frame_id,
         "objects": {t: {"caliper_m": scene.caliper_m[t], "height_m": scene.height_m[t],
@@ -265,6 +305,21 @@ def real_sizing(data_dir: "os.PathLike[str] | str", grid: np.ndarray = FOCAL_GRI
         "estimators": results,
         "tagged_objects": _tagged_reasons(data_dir),
     }
+
+
+def _lens_calibrations(scene: CaliperScene) -> Dict[str, Any]:
+    """Focal length and ``k1`` self-calibrated on the reference spheres alone
+    (:func:`pomona.sizing.calibrate_from_spheres`): from their sizes and shapes, and from their
+    sizes only (two numbers for two parameters: exact, and the reason not to trust it)."""
+    from pomona.sizing import calibrate_from_spheres
+
+    masks = [scene.masks[scene.tags.index(t)] for t in scene.spheres]
+    truth = [scene.caliper_m[t] for t in scene.spheres]
+    cfg = LocalizeConfig()
+    common = dict(fit_k1=True, edge_px=cfg.edge_px, erode_px=cfg.sphere_erode_px)
+    return {rule: calibrate_from_spheres(masks, scene.frame.depth, scene.frame.intrinsics, truth,
+                                         shape_weight=weight, **common)
+            for rule, weight in (("spheres_lens", 1.0), ("spheres_lens_sizes", 0.0))}
 
 
 def _scores(scene: CaliperScene, objects: Dict[str, Dict[str, Any]]) -> Dict[str, Any]:
@@ -347,7 +402,7 @@ def check_targets(result: Dict[str, Any]) -> List[Dict[str, Any]]:
     real = result.get("real")
     if real:
         est = real["estimators"][DEFAULT_ESTIMATOR]["rules"]
-        for rule in FOCAL_RULES:
+        for rule in _rules_of(est):
             r = est[rule]
             spheres = [abs(v) for t, v in r["error_mm"].items() if t in real["groups"]["spheres"] and v is not None]
             values = {"unoccluded_apples_mae": r["unoccluded"]["mae_mm"], "all_apples_mae": r["apples"]["mae_mm"],
@@ -358,7 +413,7 @@ def check_targets(result: Dict[str, Any]) -> List[Dict[str, Any]]:
                 values["all_apples_mae"] = loo["apples"]["mae_mm"]
             for key, value in values.items():
                 loo = rule == "calipers" and key != "spheres_max_error"
-                rows.append(_target_row(key, value, f"{rule} f={r['focal_px']:.0f}"
+                rows.append(_target_row(key, value, f"{rule} f={r['focal_px']:.0f}" + _k1_text(r)
                                         + (" (apples leave-one-out)" if loo else "")))
     syn = result.get("synthetic")
     if syn:
@@ -369,6 +424,14 @@ def check_targets(result: Dict[str, Any]) -> List[Dict[str, Any]]:
         rows.append(_target_row("synthetic_pick_xy_median", None if pick[0] is None else max(pick[0], pick[1]), where))
         rows.append(_target_row("synthetic_pick_z_median", pick[2], where))
     return rows
+
+
+def _rules_of(rules: Dict[str, Any]) -> List[str]:
+    return [r for r in FOCAL_RULES + LENS_RULES if r in rules]
+
+
+def _k1_text(rule: Dict[str, Any]) -> str:
+    return f" k1={rule['k1']:.3f}" if rule.get("k1") else ""
 
 
 def _target_row(key: str, value: Optional[float], where: str) -> Dict[str, Any]:
@@ -392,15 +455,17 @@ def markdown_report(result: Dict[str, Any]) -> str:
             f"{', '.join(groups['spheres'])}; unoccluded apples {', '.join(groups['unoccluded'])}; occluded "
             f"{', '.join(groups['occluded'])}. Estimate minus caliper (largest equatorial diameter), mm. Focal "
             "length: `spheres` = fitted to the two spheres, `calipers` = fitted to all ten objects (apples "
-            "also leave-one-out), `factory` = intrinsics.json, `authors` = 1040 px. One focal length per "
-            "estimator and rule; nothing per apple.",
+            "also leave-one-out), `factory` = intrinsics.json, `authors` = 1040 px; `spheres_lens` = focal "
+            "length and radial distortion k1 self-calibrated on the two spheres' sizes and shapes, "
+            "`spheres_lens_sizes` = the same on their sizes alone. One camera per estimator and rule; "
+            "nothing per apple.",
             "",
-            "| estimator | f rule | f px | sphere 60 | sphere 120 | MAE unoccluded (n) | MAE all apples | bias all | "
-            "max all |",
-            "|---|---|---|---|---|---|---|---|---|",
+            "| estimator | f rule | f px | k1 | sphere 60 | sphere 120 | MAE unoccluded (n) | MAE all apples | "
+            "bias all | max all |",
+            "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for name, est in real["estimators"].items():
-            for rule in FOCAL_RULES:
+            for rule in _rules_of(est["rules"]):
                 r = est["rules"][rule]
                 e = r["error_mm"]
                 s60, s120 = (e.get(t) for t in ("BALL_060", "BALL_120"))
@@ -410,27 +475,46 @@ def markdown_report(result: Dict[str, Any]) -> str:
                     loo = r["leave_one_out"]
                     extra = f" (LOO {_f(loo['unoccluded']['mae_mm'])})"
                 lines.append(
-                    f"| {name} | {rule} | {r['focal_px']:.0f} | {_f(s60, 1)} | {_f(s120, 1)} | "
+                    f"| {name} | {rule} | {r['focal_px']:.0f} | {r.get('k1', 0.0):.3f} | {_f(s60, 1)} | {_f(s120, 1)} | "
                     f"{_f(unocc['mae_mm'])}{extra} ({unocc['n']}) | {_f(apples['mae_mm'])}"
                     + (f" (LOO {_f(r['leave_one_out']['apples']['mae_mm'])})" if rule == "calipers" else "")
                     + f" | {_f(apples['bias_mm'])} | {_f(apples['max_mm'])} |"
                 )
         default = real["estimators"][DEFAULT_ESTIMATOR]
-        rule_heads = " | ".join(f"{r} f={default['rules'][r]['focal_px']:.0f}" for r in FOCAL_RULES)
+        shown = _rules_of(default["rules"])
+        rule_heads = " | ".join(f"{r} f={default['rules'][r]['focal_px']:.0f}{_k1_text(default['rules'][r])}"
+                                for r in shown)
+        lens = default.get("implied_focal_px_lens")
+        lens_head = f" | implied f at k1={lens['k1']:.3f}" if lens else ""
         lines += ["", f"Per object, {DEFAULT_ESTIMATOR} estimator (mm; implied f = the focal length at which it "
-                      "sizes the object exactly):", "",
-                  f"| object | caliper | height | occluded | {rule_heads} | axes at spheres f | implied f |",
-                  "|---|---|---|---|" + "---|" * len(FOCAL_RULES) + "---|---|"]
+                      "sizes the object exactly, without distortion and with the spheres' k1):", "",
+                  f"| object | caliper | height | occluded | {rule_heads} | axes at spheres f | implied f{lens_head} |",
+                  "|---|---|---|---|" + "---|" * len(shown) + "---|---|" + ("---|" if lens else "")]
         for tag, obj in real["objects"].items():
             cells = []
-            for rule in FOCAL_RULES:
+            for rule in shown:
                 d = default["rules"][rule]["objects"][tag]["diameter_m"]
                 cells.append("-" if d is None else f"{1000 * d:.1f} ({default['rules'][rule]['error_mm'][tag]:+.1f})")
             axes = default["rules"]["spheres"]["objects"][tag]["axes_m"]
             axes_text = "-" if axes is None else f"{1000 * axes[0]:.1f} x {1000 * axes[1]:.1f}"
             lines.append(f"| {tag} | {1000 * obj['caliper_m']:.1f} | {1000 * obj['height_m']:.1f} | "
                          f"{'yes' if obj['occluded'] else 'no'} | " + " | ".join(cells)
-                         + f" | {axes_text} | {_f(default['implied_focal_px'][tag], 0)} |")
+                         + f" | {axes_text} | {_f(default['implied_focal_px'][tag], 0)} |"
+                         + (f" {_f(lens['objects'][tag], 0)} |" if lens else ""))
+        notes = []
+        sphere_loo = default["rules"]["spheres"].get("leave_one_out")
+        if sphere_loo:
+            notes.append("each sphere at the f that sizes the other exactly: " + ", ".join(
+                f"{t} {_f(sphere_loo['error_mm'].get(t), 1)} mm (f={_f(v['focal_px'], 0)})"
+                for t, v in sphere_loo["objects"].items()))
+        for rule in LENS_RULES:
+            r = default["rules"].get(rule)
+            if r:
+                notes.append(f"`{rule}`: {r['parameters']} parameters from {r['constraints']} numbers, "
+                             f"sphere radial elongation " + ", ".join(
+                                 f"{t} {v:+.3f}" for t, v in r["sphere_elongation"].items()))
+        if notes:
+            lines += [""] + [f"- {n}" for n in notes]
         tagged = real["tagged_objects"]
         lines += ["", f"All {tagged['objects']} tagged objects (ground-truth masks), reasons: defaults "
                       f"{_counts(tagged['defaults'])}; with the former 1.2 m working range "
@@ -508,8 +592,8 @@ def scatter_plot(real: Dict[str, Any], path: "os.PathLike[str] | str") -> None:
     series_a = [(f"{name} (f={e['rules']['spheres']['focal_px']:.0f})",
                  {t: e["rules"]["spheres"]["objects"][t]["diameter_m"] for t in objects}) for name, e in est.items()]
     default = est[DEFAULT_ESTIMATOR]["rules"]
-    series_b = [(f"{rule} f={default[rule]['focal_px']:.0f}", {t: default[rule]["objects"][t]["diameter_m"]
-                                                                 for t in objects}) for rule in FOCAL_RULES]
+    series_b = [(f"{rule} f={default[rule]['focal_px']:.0f}{_k1_text(default[rule])}", {t: default[rule]["objects"][t]["diameter_m"]
+                                                                 for t in objects}) for rule in _rules_of(default)]
     apples_only = lambda s: [(label, {t: v for t, v in vals.items() if not objects[t]["sphere"]})  # noqa: E731
                              for label, vals in s]
     draw(panels[0], series_a, "all objects, each estimator at its sphere-fitted f", 50, 145)
