@@ -505,7 +505,8 @@ def markdown_report(result: Dict[str, Any]) -> str:
         sphere_loo = default["rules"]["spheres"].get("leave_one_out")
         if sphere_loo:
             notes.append("each sphere at the f that sizes the other exactly: " + ", ".join(
-                f"{t} {_f(sphere_loo['error_mm'].get(t), 1)} mm (f={_f(v['focal_px'], 0)})"
+                f"{t} " + ("-" if sphere_loo["error_mm"].get(t) is None else f"{sphere_loo['error_mm'][t]:+.1f}")
+                + f" mm (f={_f(v['focal_px'], 0)})"
                 for t, v in sphere_loo["objects"].items()))
         for rule in LENS_RULES:
             r = default["rules"].get(rule)
