@@ -145,15 +145,34 @@ def _mask_iou(pred: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
     return inter / union.clamp(min=1)
 
 
+def _recalibrate_batchnorm(model, images) -> None:
+    """Re-estimate the BatchNorm statistics on ``images`` with the final weights (precise BN).
+
+    After a short run at a high learning rate the running averages (momentum 0.1) still mix in the
+    statistics of earlier weights; a real run is long enough for them to settle.
+    """
+    for module in model.modules():
+        if isinstance(module, nn.BatchNorm2d):
+            module.reset_running_stats()
+            module.momentum = None  # a cumulative average
+    model.train()
+    with torch.no_grad():
+        batch = model.transform(list(images))[0].tensors
+        for _ in range(3):
+            model.network(batch)
+
+
 def test_overfitting_two_scenes_reaches_mask_iou_above_0_8():
     torch.set_num_threads(2)
-    # apples of 22-40 px: both head levels get positives under the 128 x 160 scale ranges below
-    model = _edge("solov2_edge_p34", min_size=128, max_size=160, scale_ranges=((1, 32), (24, 2048)))
+    # apples of 22-40 px: both head levels get positives under the 128 x 160 scale ranges below; the
+    # position prior (as the AppleBBCH81 recipe trains) makes masks local from the first step
+    model = _edge("solov2_edge_p34", min_size=128, max_size=160, scale_ranges=((1, 32), (24, 2048)),
+                  position_prior=True)
     images, targets = zip(_scene([(40, 45, 11), (84, 110, 20)], seed=1), _scene([(70, 60, 16), (35, 120, 13)], seed=2))
-    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+    optimizer = torch.optim.Adam(model.parameters(), lr=5e-3)
     model.train()
     history = []
-    for _ in range(60):
+    for _ in range(120):
         losses = model(list(images), list(targets))
         total = sum(losses.values())
         assert torch.isfinite(total)
@@ -162,6 +181,7 @@ def test_overfitting_two_scenes_reaches_mask_iou_above_0_8():
         optimizer.step()
         history.append({k: v.item() for k, v in losses.items()})
     assert history[-1]["loss_ins"] < 0.3 * history[0]["loss_ins"]
+    _recalibrate_batchnorm(model, images)
     model.eval()
     with torch.no_grad():
         outputs = model(list(images))
