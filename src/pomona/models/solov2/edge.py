@@ -51,7 +51,7 @@ from torchvision.ops import Conv2dNormActivation, FeaturePyramidNetwork
 from pomona.errors import ModelError
 from pomona.models.attention import StripSpatialAttention
 from pomona.models.backbones import Backbone, FeatureSpec
-from pomona.models.solov2.head import PRIOR_INIT, grid_shapes
+from pomona.models.solov2.head import grid_shapes, init_head_weights
 from pomona.models.solov2.losses import PRIOR_TERMS
 from pomona.models.solov2.model import ATTENTION_PLACES, SOLOv2
 from pomona.models.solov2.neck import coordinate_channels
@@ -191,14 +191,8 @@ class EdgeSOLOv2Head(nn.Module):
         self.kernel_out = nn.Conv2d(feat_channels, kernel_channels + (PRIOR_TERMS if position_prior else 0), 3,
                                     padding=1)
         self.cate_out = nn.Conv2d(feat_channels, num_classes, 3, padding=1)
-        for conv in convs + [self.kernel_out, self.cate_out]:
-            nn.init.normal_(conv.weight, std=0.01)
-            if conv.bias is not None:
-                nn.init.zeros_(conv.bias)
-        nn.init.constant_(self.cate_out.bias, -math.log((1 - prior_prob) / prior_prob))
-        if self.position_prior:
-            with torch.no_grad():
-                self.kernel_out.bias[-PRIOR_TERMS:] = torch.tensor(PRIOR_INIT)
+        init_head_weights(convs + [self.kernel_out, self.cate_out], self.cate_out, self.kernel_out,
+                          prior_prob=prior_prob, position_prior=self.position_prior)
 
     def grid_shapes(self, input_size: Optional[Tuple[int, int]] = None) -> List[Tuple[int, int]]:
         """(rows, cols) of every level's grid for a padded input of ``input_size`` (H, W)."""

@@ -18,7 +18,23 @@ from pomona.models.solov2.neck import coordinate_channels
 #: Initial (1, dx, dy, dx^2, dy^2, dx dy) weights of the position prior.
 PRIOR_INIT = (2.0, 0.0, 0.0, -1.0, -1.0, 0.0)
 
-__all__ = ["SOLOv2Head", "resize_level_features", "grid_shapes", "head_strides"]
+
+__all__ = ["SOLOv2Head", "resize_level_features", "grid_shapes", "head_strides", "init_head_weights"]
+
+
+def init_head_weights(convs: Sequence[nn.Conv2d], cate_out: nn.Conv2d, kernel_out: nn.Conv2d, *,
+                      prior_prob: float, position_prior: bool) -> None:
+    """SOLOv2's head initialisation: every conv N(0, 0.01) with zero bias, the category bias at the focal-loss
+    prior ``prior_prob``, and, with the position prior, its kernel terms at :data:`PRIOR_INIT`
+    (logit 2 - dx^2 - dy^2: on within sqrt(2) strides of the centre)."""
+    for conv in convs:
+        nn.init.normal_(conv.weight, std=0.01)
+        if conv.bias is not None:
+            nn.init.zeros_(conv.bias)
+    nn.init.constant_(cate_out.bias, -math.log((1 - prior_prob) / prior_prob))
+    if position_prior:
+        with torch.no_grad():
+            kernel_out.bias[-PRIOR_TERMS:] = torch.tensor(PRIOR_INIT)
 
 
 def resize_level_features(feats: Sequence[Tensor]) -> List[Tensor]:
@@ -124,15 +140,8 @@ class SOLOv2Head(nn.Module):
         self._init_weights(prior_prob)
 
     def _init_weights(self, prior_prob: float) -> None:
-        for module in self.modules():
-            if isinstance(module, nn.Conv2d):
-                nn.init.normal_(module.weight, std=0.01)
-                if module.bias is not None:
-                    nn.init.zeros_(module.bias)
-        nn.init.constant_(self.cate_out.bias, -math.log((1 - prior_prob) / prior_prob))
-        if self.position_prior:  # logit 2 - dx^2 - dy^2: on within sqrt(2) strides of the centre
-            with torch.no_grad():
-                self.kernel_out.bias[-PRIOR_TERMS:] = torch.tensor(PRIOR_INIT)
+        init_head_weights([m for m in self.modules() if isinstance(m, nn.Conv2d)], self.cate_out, self.kernel_out,
+                          prior_prob=prior_prob, position_prior=self.position_prior)
 
     def grid_shapes(self, input_size: Optional[Tuple[int, int]] = None) -> List[Tuple[int, int]]:
         """(rows, cols) of every level's grid for a padded input of ``input_size`` (H, W)."""
