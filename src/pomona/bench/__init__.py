@@ -9,19 +9,23 @@ Used by ``pomona bench`` and ``benchmarks/latency.py``. For every model, in one 
   mask assembly and paste-back; YOLO: NMS and prototype masks; all ending in numpy bool masks) and ``localize`` (:func:`pomona.localize.localize`, model-independent,
   timed on the frame's ground-truth apple masks and added to every row);
 * **equal work**: every model is made to return its top ``detections`` instances (score
-  thresholds 0), so post-processing does the same amount of work whatever the weights (the
-  benchmark needs no trained weights: models are built from their definitions). SOLOv2 sends
+  thresholds 0), so post-processing does the same amount of work whatever the weights. SOLOv2 sends
   ``4 x detections`` grid cells to Matrix NMS, the upper end of what the trained demo model does per apple; Mask
-  R-CNN, YOLACT and YOLO run their own NMS over all their proposals / anchors. Random weights make
-  masks far larger than apples (SOLOv2: about a third of the frame, against ~1-2k pixels for a
-  trained model's apple), so paste-back time is an upper bound for those rows; the edge model
-  rows therefore use the built-in demo weights (the same architecture, trained), and the demo
-  model is also timed as deployed, with its own thresholds (``trained_edge``). The peers' random
-  weights give degenerate boxes too (YOLO's are nearly all full-frame), so their NMS time
-  depends on the initialisation; weights are seeded (``seed``) so a run is reproducible, and
-  every target is also given as a forward-only ratio, which no weights affect;
+  R-CNN, YOLACT and YOLO run their own NMS over all their proposals / anchors;
+* **weights** (``weights``, ``pomona bench --weights``; every row says which it used): random
+  weights make masks far larger than apples (SOLOv2: about a third of the frame, against ~1-2k
+  pixels for a trained model's apple) and YOLO boxes nearly all full-frame, so post-processing
+  time then depends on the initialisation. With ``trained`` (the default) rows of the built-in
+  model's architecture use the built-in weights, and the YOLO peers weights that Ultralytics
+  trained briefly on synthetic scenes (:mod:`pomona.bench.peer_weights`: cached outside the
+  repository, trained when absent), so both sides post-process realistic detections; the other
+  rows (Mask R-CNN, YOLACT, other SOLOv2 models) stay random, seeded (``seed``) so a run is
+  reproducible. The demo model is also timed as deployed, with its own thresholds
+  (``trained_edge``), and every target is also given as a forward-only ratio, which no weights affect;
 * **paths**: each model is timed fp32 eager and on its fast path (bf16 + channels_last + fused
-  BatchNorm when the CPU has bf16 units), and its best is used for the end-to-end figure;
+  BatchNorm when the CPU has bf16 units), exported to OpenVINO where it is installed (Mask R-CNN
+  also to onnxruntime: :mod:`pomona.bench.mask_rcnn` says what its graph holds), and its best is
+  used for the end-to-end figure; a path that cannot run says why in the row (``path_errors``);
 * **efficiency**: network FLOPs (``torch.utils.flop_counter``, 2 x multiply-adds) over the
   forward time, against the matmul peak of the CPU it runs on, measured in the same run for the same dtype;
 * **profile**: for pomona's models, the forward split into backbone / neck / mask branch / head
@@ -63,9 +67,15 @@ def run_benchmark(cfg: BenchConfig, log: Callable[[str], None] = lambda s: None)
     for name in (parse_spec(m, cfg.size)[0] for m in cfg.models):
         if name not in list_models():
             raise ConfigError(f"unknown model {name!r}; see `pomona model list`", "--models")
+    if cfg.weights not in ("trained", "random"):
+        raise ConfigError(f"weights must be 'trained' or 'random', got {cfg.weights!r}", "--weights")
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     threads = torch.get_num_threads()
+    if cfg.weights == "trained":  # train missing peer weights now, not between two timed rows
+        from pomona.bench.peer_weights import prepare_peer_weights
+
+        prepare_peer_weights([parse_spec(p, cfg.size)[0] for p in cfg.peers], cfg.peer_recipe, cfg.peer_cache, log)
     frame, gt_masks = _bench_frame(tuple(cfg.size), cfg.seed)
     localize_ms, apples = _median_ms(lambda: localize(gt_masks, frame), cfg.repeats, cfg.warmup)
     log(f"localization of {len(gt_masks)} ground-truth apples: {localize_ms:.1f} ms")
@@ -81,15 +91,15 @@ def run_benchmark(cfg: BenchConfig, log: Callable[[str], None] = lambda s: None)
     for name in cfg.peers:
         log(f"timing peer {name} ...")
         torch.manual_seed(cfg.seed)
-        rows.append(bench_peer(name, cfg, frame, localize_ms))
+        rows.append(bench_peer(name, cfg, frame, localize_ms, log))
     for row in rows:
         if row.skipped:
             continue
         for size in cfg.memory_sizes:
             log(f"memory of {row.name} at {size[0]}x{size[1]} ...")
-            backend = "openvino" if "openvino" in row.path else "eager"
+            backend = next((b for b in ("openvino", "onnxruntime") if row.path.endswith("/" + b)), "eager")
             row.memory_mb[f"{size[0]}x{size[1]}"] = measure_memory(row.name, tuple(size), cfg.detections, cfg.threads,
-                                                                   backend)
+                                                                   backend, cfg.weights, row.weights_file)
     # The peak is measured again after the models (clock and memory state drift on shared machines);
     # the higher of the two is the peak.
     for dtype, value in list(peaks.items()):

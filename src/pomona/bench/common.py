@@ -49,6 +49,12 @@ class BenchConfig:
     compile: bool = False  # also time torch.compile (slow to compile on small CPUs)
     memory_sizes: Sequence[Tuple[int, int]] = ((640, 480), (1280, 720))
     seed: int = 0
+    #: "trained": YOLO peers with weights Ultralytics trained on synthetic scenes (cached, built when
+    #: absent: pomona.bench.peer_weights) and pomona rows of the built-in model's architecture with
+    #: the built-in weights; "random": every row randomly initialised
+    weights: str = "trained"
+    peer_recipe: Any = None  # a pomona.bench.peer_weights.YoloRecipe; None: its DEFAULT_RECIPE
+    peer_cache: Optional[str] = None  # folder of the trained peer weights; None: peer_weights.cache_dir()
 
 
 @dataclasses.dataclass
@@ -58,6 +64,8 @@ class ModelRow:
     path: str = ""
     stages_ms: Dict[str, float] = dataclasses.field(default_factory=dict)
     forward_ms: Dict[str, float] = dataclasses.field(default_factory=dict)  # per path tried
+    #: paths that were meant to be tried but could not run, and why (not installed, export failed, ...)
+    path_errors: Dict[str, str] = dataclasses.field(default_factory=dict)
     detections: int = 0
     params: int = 0
     gflops: Optional[float] = None
@@ -65,7 +73,10 @@ class ModelRow:
     profile: List[Dict[str, Any]] = dataclasses.field(default_factory=list)
     memory_mb: Dict[str, Dict[str, float]] = dataclasses.field(default_factory=dict)
     skipped: Optional[str] = None
-    weights: str = "random"  # "random" or "built-in demo" (trained)
+    #: which weights the row ran with: "random", "built-in weights (demo_model.pt)" or
+    #: "trained: Ultralytics <version> on <recipe>, val mask AP50 <x>" (with weights_file)
+    weights: str = "random"
+    weights_file: Optional[str] = None
 
     @property
     def total_ms(self) -> float:

@@ -18,9 +18,11 @@ from pomona.bench.peers import _openvino_network, _ultralytics, _YoloOutputs
 from pomona.bench.common import BenchConfig, _bf16_fast, _fast_config, parse_spec
 
 
-def _memory_child(spec: str, width: int, height: int, detections: int, backend: str = "eager") -> Dict[str, float]:
+def _memory_child(spec: str, width: int, height: int, detections: int, backend: str = "eager",
+                  weights: str = "trained", weights_file: Optional[str] = None) -> Dict[str, float]:
     """Run in a fresh process: build ``spec`` on its best path, infer 3 frames of ``width x height``;
-    resident memory (MB) after import, after building, and the peak."""
+    resident memory (MB) after import, after building, and the peak. ``weights`` as
+    :attr:`BenchConfig.weights`; a YOLO row loads its trained weights from ``weights_file``."""
     def rss_mb() -> float:
         try:
             with open("/proc/self/statm") as fh:
@@ -33,12 +35,25 @@ def _memory_child(spec: str, width: int, height: int, detections: int, backend: 
     cfg = BenchConfig(size=(width, height), detections=detections, repeats=1, warmup=0)
     image = torch.rand(3, height, width)
     name, (in_w, in_h) = parse_spec(spec, (width, height))
-    if name == "mask_rcnn_r50_fpn":
-        import torchvision
+    if name == "mask_rcnn_r50_fpn" and backend in ("onnxruntime", "openvino"):
+        from pomona.bench.mask_rcnn import build_mask_rcnn, export_mask_rcnn, exported_runner
 
-        model = torchvision.models.detection.maskrcnn_resnet50_fpn(
-            weights=None, weights_backbone=None, num_classes=2, min_size=min(in_w, in_h),
-            max_size=max(in_w, in_h), box_score_thresh=0.0, box_detections_per_img=detections).eval()
+        model = build_mask_rcnn(in_w, in_h, detections)
+        with torch.inference_mode():
+            batch, _ = model.transform([image])
+        graph = export_mask_rcnn(model, batch.tensors, batch.image_sizes[0])
+        run = exported_runner(graph, backend, "bf16" if backend == "openvino" and _bf16_fast() else "fp32")
+        transform = model.transform
+        del graph, model  # deployed, only the runtime's copy of the weights stays
+
+        def infer():  # the row's stages: transform, the exported network, paste-back
+            with torch.inference_mode():
+                images, _ = transform([image])
+                transform.postprocess(run(images.tensors), images.image_sizes, [(height, width)])
+    elif name == "mask_rcnn_r50_fpn":
+        from pomona.bench.mask_rcnn import build_mask_rcnn
+
+        model = build_mask_rcnn(in_w, in_h, detections)
         model.to(memory_format=torch.channels_last)
         bf16 = _bf16_fast()
 
@@ -63,6 +78,10 @@ def _memory_child(spec: str, width: int, height: int, detections: int, backend: 
             raise ModelError("ultralytics is not installed")
         with contextlib.redirect_stdout(open(os.devnull, "w")):
             model = modules[0](f"{name}.yaml", nc=1, verbose=False).eval()
+        if weights_file:
+            from pomona.bench.peer_weights import load_weights_file
+
+            load_weights_file(model, name, weights_file)
         bf16 = _bf16_fast()
         scale = min(in_w / width, in_h / height)
         h, w = int(round(height * scale)), int(round(width * scale))
@@ -83,7 +102,7 @@ def _memory_child(spec: str, width: int, height: int, detections: int, backend: 
     else:
         from pomona.inference import prepare_inference
 
-        runner = prepare_inference(build_pomona_model(spec, cfg.size, detections), _fast_config(backend=backend))
+        runner = prepare_inference(build_pomona_model(spec, cfg.size, detections, weights), _fast_config(backend=backend))
 
         def infer():
             runner([image])
@@ -108,12 +127,15 @@ def _peak_rss_mb() -> float:
 
 
 def measure_memory(spec: str, size: Tuple[int, int], detections: int, threads: Optional[int],
-                   backend: str = "eager") -> Dict[str, float]:
+                   backend: str = "eager", weights: str = "trained",
+                   weights_file: Optional[str] = None) -> Dict[str, float]:
     """Peak resident memory of ``spec`` inferring ``size`` frames on ``backend`` (``eager`` = the
-    PyTorch fast path, or ``openvino``), in a fresh Python process."""
+    PyTorch fast path, ``openvino``, or for Mask R-CNN also ``onnxruntime``), in a fresh Python
+    process (an exported path's peak includes exporting the graph in that process)."""
     code = ("import json, sys, torch; from pomona.bench.memory import _memory_child; "
             f"torch.set_num_threads({threads or torch.get_num_threads()}); "
-            f"print(json.dumps(_memory_child({spec!r}, {size[0]}, {size[1]}, {detections}, {backend!r})))")
+            f"print(json.dumps(_memory_child({spec!r}, {size[0]}, {size[1]}, {detections}, {backend!r}, "
+            f"{weights!r}, {weights_file!r})))")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=900)
     if proc.returncode != 0:
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]

@@ -19,61 +19,10 @@ from pomona.bench.common import (
 
 
 def _peer_mask_rcnn(spec: str, cfg: BenchConfig, frame, localize_ms: float) -> ModelRow:
-    import torchvision
+    """torchvision's Mask R-CNN R50-FPN on eager, onnxruntime and OpenVINO paths (:mod:`pomona.bench.mask_rcnn`)."""
+    from pomona.bench.mask_rcnn import peer_mask_rcnn
 
-    _, (width, height) = parse_spec(spec, cfg.size)
-    model = torchvision.models.detection.maskrcnn_resnet50_fpn(
-        weights=None, weights_backbone=None, num_classes=2, min_size=min(width, height), max_size=max(width, height),
-        box_score_thresh=0.0, box_detections_per_img=cfg.detections,
-    ).eval()
-    row = ModelRow(spec, "peer", params=sum(p.numel() for p in model.parameters()))
-    image = _to_tensor(frame.rgb)
-    original = [tuple(image.shape[-2:])]
-
-    def network(images, bf16: bool):
-        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            features = model.backbone(images.tensors)
-            proposals, _ = model.rpn(images, features)
-            detections, _ = model.roi_heads(features, proposals, images.image_sizes)
-        return [{k: (v.float() if v.is_floating_point() else v) for k, v in d.items()} for d in detections]
-
-    paths = _eager_paths(cfg, "bf16+cl/eager (autocast)")
-    results = {}
-    for label, (bf16, channels_last) in paths.items():
-        model.to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
-        with torch.inference_mode():
-            images, _ = model.transform([image])
-        if channels_last:
-            images.tensors = images.tensors.contiguous(memory_format=torch.channels_last)
-        ms, dets = _median_ms(lambda: network(images, bf16), cfg.repeats, cfg.warmup)
-        row.forward_ms[label] = ms
-        results[label] = (images, dets, bf16, channels_last)
-    best = min(results, key=lambda k: row.forward_ms[k])
-    images, dets, bf16, channels_last = results[best]
-    model.to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
-    row.path, row.dtype = best, "bf16" if bf16 else "fp32"
-    model.to(memory_format=torch.contiguous_format)
-    row.gflops = count_flops(lambda: model([image])) / 1e9
-    model.to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
-
-    def pre():
-        with torch.inference_mode():
-            out, _ = model.transform([image])
-        if channels_last:
-            out.tensors = out.tensors.contiguous(memory_format=torch.channels_last)
-        return out
-
-    pre_ms, _ = _median_ms(pre, cfg.repeats, cfg.warmup)
-
-    def post():
-        with torch.inference_mode():
-            out = model.transform.postprocess([dict(d) for d in dets], images.image_sizes, original)[0]
-        return _masks_to_numpy(out["masks"])
-
-    post_ms, masks = _median_ms(post, cfg.repeats, cfg.warmup)
-    row.detections = len(masks)
-    row.stages_ms = {"preprocess": pre_ms, "model": row.forward_ms[best], "postprocess": post_ms, "localize": localize_ms}
-    return row
+    return peer_mask_rcnn(spec, cfg, frame, localize_ms)
 
 
 def _eager_paths(cfg: BenchConfig, bf16_label: str) -> Dict[str, Tuple[bool, bool]]:
@@ -99,7 +48,8 @@ def _ultralytics():
     return SegmentationModel, nms, ops
 
 
-def _peer_yolo(spec: str, cfg: BenchConfig, frame, localize_ms: float) -> ModelRow:
+def _peer_yolo(spec: str, cfg: BenchConfig, frame, localize_ms: float,
+               log: Callable[[str], None] = lambda s: None) -> ModelRow:
     row = ModelRow(spec, "peer")
     name, (in_w, in_h) = parse_spec(spec, cfg.size)
     modules = _ultralytics()
@@ -110,6 +60,10 @@ def _peer_yolo(spec: str, cfg: BenchConfig, frame, localize_ms: float) -> ModelR
     SegmentationModel, nms, ops = modules
     with contextlib.redirect_stdout(open(os.devnull, "w")):
         model = SegmentationModel(f"{name}.yaml", nc=1, verbose=False).eval()
+    if cfg.weights == "trained":  # else the seeded random init
+        from pomona.bench.peer_weights import load_trained_yolo
+
+        row.weights, row.weights_file = load_trained_yolo(model, name, cfg.peer_recipe, cfg.peer_cache, log)
     row.params = sum(p.numel() for p in model.parameters())
     frame_h, frame_w = frame.rgb.shape[:2]
     scale = min(in_w / frame_w, in_h / frame_h)  # ultralytics' letterbox: fit, then pad to a stride multiple
@@ -281,12 +235,13 @@ def is_peer(name: str) -> bool:
 PEER_NAMES = "mask_rcnn_r50_fpn, yolact_r50_fpn, yolov8n-seg, yolov8s-seg, yolo11n-seg, ... (any Ultralytics *-seg.yaml)"
 
 
-def bench_peer(spec: str, cfg: BenchConfig, frame, localize_ms: float) -> ModelRow:
+def bench_peer(spec: str, cfg: BenchConfig, frame, localize_ms: float,
+               log: Callable[[str], None] = lambda s: None) -> ModelRow:
     name, _ = parse_spec(spec, cfg.size)
     if name == "mask_rcnn_r50_fpn":
         return _peer_mask_rcnn(spec, cfg, frame, localize_ms)
     if name.startswith("yolact_"):
         return _peer_yolact(spec, cfg, frame, localize_ms)
     if name.startswith("yolo"):
-        return _peer_yolo(spec, cfg, frame, localize_ms)
+        return _peer_yolo(spec, cfg, frame, localize_ms, log)
     raise ConfigError(f"unknown peer {name!r}; peers: {PEER_NAMES}")

@@ -65,11 +65,18 @@ def format_report(result: Dict[str, Any]) -> str:
             f"{s['localize']:6.1f} {r['total_ms']:8.1f} {r['detections']:4d} {r['params'] / 1e6:6.2f}M "
             f"{r['gflops']:6.1f} {achieved:8.0f} {100 * achieved / peak if peak else float('nan'):5.0f}%")
     if any(r.get("weights", "random") != "random" for r in rows):
-        lines.append("  * trained weights (the built-in demo model); every other row has random weights")
+        lines.append("  * trained weights; the other rows have random weights")
+    lines += ["", "weights per row:"]
+    for r in rows:
+        lines.append(f"  {r['name']:<26} {r.get('weights', 'random')}"
+                     + (f", cached at {r['weights_file']}" if r.get("weights_file") else ""))
     lines += ["", "forward (ms) per path tried:"]
     for r in rows:
         if not r.get("skipped"):
-            lines.append(f"  {r['name']:<26} " + ", ".join(f"{k} {v:.1f}" for k, v in r["forward_ms"].items()))
+            lines.append(f"  {r['name']:<26} " + ", ".join(f"{k} {v:.1f}" for k, v in r["forward_ms"].items())
+                         + f" (best: {r['path']})")
+            for label, reason in (r.get("path_errors") or {}).items():
+                lines.append(f"  {'':<26}   {label} not run: {reason}")
     done = [r for r in rows if not r.get("skipped")]
     if done:
         lines += ["", "end-to-end latency ratios (column / row; > 1: the row is faster):"]
