@@ -10,16 +10,23 @@ import numpy as np
 import torch
 
 from pomona.engine.flops import count_flops, count_flops_by_module
-from pomona.errors import ConfigError, ModelError
+from pomona.engine.checkpoint import inference_state, load_checkpoint, load_state_into
+from pomona.errors import CheckpointError, ConfigError, ModelError
 from pomona.bench.common import (
     CANDIDATES_PER_DETECTION, EDGE_MODEL, BenchConfig, _fast_config, _has_openvino, _masks_to_numpy,
     _median_ms, ModelRow, parse_spec, _to_tensor
 )
 
 
-def build_pomona_model(spec: str, size: Tuple[int, int], detections: int):
-    """Model ``spec`` (``name[@WxH]``; random init, no weights needed for timing) for ``size``
-    frames, made to return its top ``detections`` instances."""
+def build_pomona_model(spec: str, size: Tuple[int, int], detections: int, weights: str = "trained"):
+    """Model ``spec`` (``name[@WxH]``) for ``size`` frames, made to return its top ``detections`` instances.
+
+    With ``weights="trained"`` a model of the built-in model's architecture (its checkpoint's
+    ``model_name``) is built as that checkpoint stores it and gets its weights: its masks are
+    apple-sized, so post-processing does realistic work (random weights give masks of a third of
+    the frame). Every other model, and every model with ``weights="random"``, has random weights
+    (no weights are needed for timing). ``model.pomona_weights`` says which it got.
+    """
     from pomona.models import build_model
     from pomona.models.solov2 import SOLOv2
     from pomona.models.solov2.postprocess import PostprocessConfig
@@ -28,26 +35,37 @@ def build_pomona_model(spec: str, size: Tuple[int, int], detections: int):
     kwargs: Dict[str, Any] = {"min_size": min(width, height), "max_size": max(width, height)}
     if "lite" in name or "edge" in name:  # (EfficientNet-Lite trunks: no ImageNet weights needed for timing)
         kwargs["pretrained"] = False
-    model = build_model(name, **kwargs).eval()
+    builtin = _builtin_weights(name) if weights == "trained" else None
+    if builtin is not None:
+        data, path = builtin
+        stored = {k: v for k, v in (data.get("model_kwargs") or {}).items() if k not in ("min_size", "max_size", "test_cfg")}
+        model = build_model(name, **{**stored, **kwargs}).eval()
+        try:
+            load_state_into(model, inference_state(data), path)
+            model.pomona_weights = f"built-in weights ({path.name})"
+        except CheckpointError as exc:
+            model = build_model(name, **kwargs).eval()
+            model.pomona_weights = f"random (the built-in weights do not load: {exc})"
+    else:
+        model = build_model(name, **kwargs).eval()
+        model.pomona_weights = "random"
     if not isinstance(model, SOLOv2):
         raise ConfigError(f"{name} is not a SOLOv2 model; pass R-CNN and YOLACT baselines as peers")
-    model.pomona_weights = "random"
-    if name == EDGE_MODEL:
-        # The built-in demo model is this architecture trained: its masks are apple-sized, so
-        # post-processing does realistic work (random weights give masks of a third of the frame).
-        from pomona.resources import builtin_model_path as demo_checkpoint_path
-        from pomona.engine.checkpoint import load_checkpoint
-
-        try:
-            data = load_checkpoint(demo_checkpoint_path())
-        except ModelError:
-            data = None
-        if data is not None and data.get("model_name") == EDGE_MODEL:
-            model.load_state_dict(data["model"])
-            model.pomona_weights = "built-in demo"
     model.test_cfg = PostprocessConfig(score_thr=0.0, update_thr=0.0, nms_pre=CANDIDATES_PER_DETECTION * detections,
                                        max_per_img=detections)
     return model
+
+
+def _builtin_weights(name: str):
+    """``(checkpoint dict, path)`` of the built-in model when its architecture is ``name``, else None."""
+    from pomona.resources import builtin_model_path
+
+    try:
+        path = builtin_model_path()
+        data = load_checkpoint(path)
+    except (ModelError, CheckpointError):
+        return None
+    return (data, path) if data.get("model_name") == name else None
 
 
 def _profile_solov2(runner, x: torch.Tensor, repeats: int, reference: torch.nn.Module,
@@ -81,7 +99,7 @@ def _profile_solov2(runner, x: torch.Tensor, repeats: int, reference: torch.nn.M
 def bench_pomona(name: str, cfg: BenchConfig, frame, gt_masks: np.ndarray, localize_ms: float) -> ModelRow:
     from pomona.inference import REFERENCE, prepare_inference
 
-    model = build_pomona_model(name, cfg.size, cfg.detections)
+    model = build_pomona_model(name, cfg.size, cfg.detections, cfg.weights)
     row = ModelRow(name, "pomona", params=sum(p.numel() for p in model.parameters()), weights=model.pomona_weights)
     image = _to_tensor(frame.rgb)
     candidates = {"fp32 eager": REFERENCE}

@@ -25,7 +25,11 @@ run, a profile per model part and peak resident memory per frame size.
 
 The Ultralytics peers need the benchmark-only package ultralytics
 (pip install --no-deps ultralytics, plus polars psutil ultralytics-thop requests); without it those
-rows say they were skipped. Also runnable as: python benchmarks/latency.py"""
+rows say they were skipped. With --weights trained (the default) the YOLO rows use weights that
+Ultralytics trained on synthetic scenes, cached outside the repository and trained once when
+absent (the log says so and roughly for how long), and rows of the built-in model's architecture
+use the built-in weights; every row says which weights it used.
+Also runnable as: python benchmarks/latency.py"""
 
 
 def register(subparsers) -> None:
@@ -48,6 +52,11 @@ def register(subparsers) -> None:
                         help="sizes for peak resident memory, each in a fresh process (none: --memory)")
     parser.add_argument("--compile", action="store_true", help="also time torch.compile (slow to compile)")
     parser.add_argument("--fast-only", action="store_true", help="skip the fp32 eager reference timings")
+    parser.add_argument("--weights", "--peer-weights", dest="weights", choices=("trained", "random"), default="trained",
+                        help="trained (default): YOLO peers with weights Ultralytics trains on synthetic scenes "
+                             "(cached in $POMONA_CACHE/bench or ~/.cache/pomona/bench; trained once when absent, "
+                             "minutes), rows of the built-in model's architecture with the built-in weights; "
+                             "random: every row randomly initialised. Each row says which weights it used")
     parser.add_argument("--out", metavar="FILE", help="also write the result as JSON (atomically)")
     add_json_flag(parser)
     parser.set_defaults(func=run)
@@ -78,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
         models=list(DEFAULT_MODELS) if args.models is None else args.models,
         peers=list(DEFAULT_PEERS) if args.peers is None else args.peers, size=_size(args.size, "--size"), repeats=args.repeats,
         warmup=args.warmup, threads=args.threads, detections=args.detections, fast_only=args.fast_only,
-        compile=args.compile, memory_sizes=[_size(s, "--memory") for s in args.memory],
+        compile=args.compile, memory_sizes=[_size(s, "--memory") for s in args.memory], weights=args.weights,
     )
     quiet = bool(args.json)
     result = run_benchmark(cfg, log=(lambda s: None) if quiet else (lambda s: print(s, file=sys.stderr, flush=True)))
