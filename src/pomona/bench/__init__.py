@@ -72,8 +72,10 @@ def run_benchmark(cfg: BenchConfig, log: Callable[[str], None] = lambda s: None)
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     threads = torch.get_num_threads()
-    if cfg.weights == "trained":  # train missing peer weights now, not between two timed rows
-        from pomona.bench.peer_weights import prepare_peer_weights
+    from pomona.bench import peers as _peers
+
+    if cfg.weights == "trained" and _peers._ultralytics() is not None:  # train missing peer weights now,
+        from pomona.bench.peer_weights import prepare_peer_weights  # not between two timed rows
 
         prepare_peer_weights([parse_spec(p, cfg.size)[0] for p in cfg.peers], cfg.peer_recipe, cfg.peer_cache, log)
     frame, gt_masks = _bench_frame(tuple(cfg.size), cfg.seed)
