@@ -39,8 +39,8 @@ from pomona.errors import CheckpointError, ModelError
 #: bump when the way the weights are made changes (data writing, training call, stored fields)
 RECIPE_VERSION = 1
 FORMAT = "pomona-bench-peer-weights"
-#: training seconds per image-epoch of YOLOv8n-seg at imgsz 640 on 2 threads (measured on this
-#: project's 2-core VM while loaded); the time estimate scales it by FLOPs, imgsz^2 and threads
+#: training seconds per image-epoch of YOLOv8n-seg at imgsz 640 on 2 threads (about 1 CPU-second
+#: an image measured on this project's 2-core AVX-512 VM); the estimate scales it by FLOPs, imgsz^2, threads
 _SECONDS_PER_IMAGE_640_N = 0.55
 _YOLOV8N_SEG_GFLOPS_640 = 12.6
 #: seconds to render one synthetic 640x480 scene on one core
@@ -251,8 +251,14 @@ def _train(model: str, recipe: YoloRecipe, folder: Path) -> Dict[str, Any]:
     from ultralytics import YOLO
     from ultralytics.nn.tasks import load_checkpoint
 
+    from ultralytics.utils import torch_utils
+
     folder.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix=f".train-{model}-", dir=folder))
+    # Ultralytics' select_device sets torch's threads to min(8, cores - 1) for CPU training (1 on a
+    # 2-core machine) and leaves them so: train on the caller's threads, and give them back after
+    threads, ultralytics_threads = torch.get_num_threads(), torch_utils.NUM_THREADS
+    torch_utils.NUM_THREADS = threads
     t0 = time.perf_counter()
     try:
         data_yaml = _write_scenes(work / "data", recipe)
@@ -276,6 +282,8 @@ def _train(model: str, recipe: YoloRecipe, folder: Path) -> Dict[str, Any]:
         raise ModelError(f"Ultralytics could not train the {model} peer weights: {type(exc).__name__}: "
                          f"{str(exc).splitlines()[0] if str(exc) else ''}") from exc
     finally:
+        torch_utils.NUM_THREADS = ultralytics_threads
+        torch.set_num_threads(threads)
         shutil.rmtree(work, ignore_errors=True)
     train_s = time.perf_counter() - t0
     state = {k: v.detach().float().clone() if v.is_floating_point() else v.detach().clone()
@@ -325,3 +333,33 @@ def _detection_check(model: torch.nn.Module, recipe: YoloRecipe, conf: float = 0
             "median_side_px": median_side(confident), "top_median_side_px": median_side(top),
             "best_score": float(top[:, 4].max()) if len(top) else 0.0,
             "apple_median_side_px": float(np.median(gt_sides)) if len(gt_sides) else 0.0}
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """``python -m pomona.bench.peer_weights [MODEL ...]``: build (or show) the cached peer weights
+    that ``pomona bench --weights trained`` uses; recipe options try other recipes (their own cache
+    files, which ``pomona bench`` does not use)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m pomona.bench.peer_weights", description=main.__doc__)
+    parser.add_argument("models", nargs="*", default=["yolov8n-seg"], help="Ultralytics *-seg models (default yolov8n-seg)")
+    for field in dataclasses.fields(YoloRecipe):
+        if field.type in ("int", int):
+            parser.add_argument(f"--{field.name.replace('_', '-')}", type=int, default=field.default)
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    recipe = YoloRecipe(**{f.name: getattr(args, f.name) for f in dataclasses.fields(YoloRecipe) if hasattr(args, f.name)})
+    try:
+        for model in args.models:
+            entry, path = trained_yolo_weights(model, recipe, log=lambda s: print(s, file=sys.stderr, flush=True))
+            print(f"{model}: {entry['description']}, cached at {path}")
+    except (ModelError, CheckpointError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

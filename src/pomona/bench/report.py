@@ -67,7 +67,7 @@ def format_report(result: Dict[str, Any]) -> str:
     if any(r.get("weights", "random") != "random" for r in rows):
         lines.append("  * trained weights; the other rows have random weights")
     lines += ["", "weights per row:"]
-    for r in rows:
+    for r in (r for r in rows if not r.get("skipped")):
         lines.append(f"  {r['name']:<26} {r.get('weights', 'random')}"
                      + (f", cached at {r['weights_file']}" if r.get("weights_file") else ""))
     lines += ["", "forward (ms) per path tried:"]
