@@ -3,6 +3,8 @@
     python benchmarks/bench_postprocess_val.py runs/demo_512/checkpoint_last.pt --sizes 512 \
         --cfg '{"mask_thr": 0.4}' --cfg '{"sigma": 1.0}' --cfg '{"kernel": "linear"}'
     python benchmarks/bench_postprocess_val.py runs/demo_512/checkpoint_last.pt --sizes 448,576
+    python benchmarks/bench_postprocess_val.py runs/demo_640/checkpoint_last.pt --sizes 640,704 \
+        --data data/applebbch76/val.json --limit 200   # sizes on a set no run was tuned on
 
 For every input size the network runs once per val crop; its raw outputs are cached, so each
 post-processing setting (``--cfg``: fields of :class:`PostprocessConfig` over the checkpoint's own
@@ -59,17 +61,23 @@ def main() -> None:
     parser.add_argument("--sizes", default="512", help="comma-separated network input sizes (square)")
     parser.add_argument("--cfg", action="append", default=[], help="JSON object of PostprocessConfig fields")
     parser.add_argument("--data", default=None, help="AppleBBCH81 val.json (default: ../shared/data's)")
+    parser.add_argument("--limit", type=int, default=None, help="score a random subset of this many images")
+    parser.add_argument("--subset-seed", type=int, default=0, help="seed of that subset")
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     path = args.data or str(default_shared_data() / "applebbch81" / "val.json")
-    data = build_dataset({"source": "folder", "path": path, "kwargs": {}}, "--data")
+    spec = {"source": "folder", "path": path, "kwargs": {}}
+    if args.limit is not None:
+        spec.update(limit=args.limit, subset_seed=args.subset_seed)
+    data = build_dataset(spec, "--data")
     model = load_model(args.checkpoint)
     base = model.test_cfg
     model.network = CachedNetwork(model.network)
     settings = [{}] + [json.loads(c) for c in args.cfg]
     for size in (int(s) for s in args.sizes.split(",")):
         set_input_size(model, size, size)
+        model.network.cache.clear()  # outputs of one size are not reused at the next; keeps memory to one size
         for setting in settings:
             model.test_cfg = dataclasses.replace(base, **setting)
             box = evaluate(model, data, flops=False, max_overlays=0)["bbox"]
