@@ -74,6 +74,7 @@ def test_cache_key_follows_everything_that_makes_the_weights(monkeypatch, tmp_pa
 
 
 @needs_ultralytics
+@pytest.mark.slow
 def test_tiny_recipe_trains_once_then_loads_from_the_cache(tiny_weights):
     folder, path, calls, messages, _ = tiny_weights
     assert len(calls) == 1 and path.parent == folder and path.name == f"{MODEL}-{pw.cache_key(MODEL, TINY)}.pt"
@@ -132,6 +133,7 @@ def test_unreadable_cache_files_are_trained_again_or_refused(tmp_path, monkeypat
 
 
 @needs_ultralytics
+@pytest.mark.slow
 def test_yolo_rows_say_which_weights_they_used(tiny_weights):
     from pomona.bench.memory import _memory_child
     from pomona.bench.peers import bench_peer
@@ -157,6 +159,19 @@ def test_yolo_rows_say_which_weights_they_used(tiny_weights):
     assert lines[start + 2].split() == [MODEL, "random"]
     memory = _memory_child(MODEL, 128, 96, 5, "eager", "trained", str(path))
     assert memory["peak_mb"] >= memory["after_build_mb"] > 0
+
+
+@needs_ultralytics
+def test_the_detection_check_tells_random_weights_from_apple_detections():
+    torch.manual_seed(0)
+    check = pw._detection_check(_segmentation_model(), dataclasses.replace(TINY, scene_size=(320, 240), imgsz=320))
+    assert check["apples"] > 0 and check["best_score"] < 0.05 and check["detections"] == 0
+    assert check["top_median_side_px"] > 4 * check["apple_median_side_px"]  # random init: frame-sized boxes
+    assert not pw.detects_apples(check)
+    good = dict(check, detections=check["apples"] // 2, top_median_side_px=1.2 * check["apple_median_side_px"])
+    assert pw.detects_apples(good)
+    assert not pw.detects_apples(dict(good, top_median_side_px=3 * check["apple_median_side_px"]))
+    assert not pw.detects_apples(dict(good, detections=0))
 
 
 def test_pomona_rows_of_the_builtin_architecture_use_the_builtin_weights():

@@ -195,6 +195,10 @@ def trained_yolo_weights(model: str, recipe: YoloRecipe = DEFAULT_RECIPE, folder
     with atomic_open(path, "wb") as fh:
         torch.save(entry, fh)
     log(f"trained {model} in {entry['train_s'] / 60:.1f} min: {entry['description']}")
+    if not detects_apples(entry.get("check") or {}):
+        log(f"warning: the trained {model} weights do not yet find apples on the held-out scene (no confident "
+            f"apple-sized boxes); its rows time post-processing of poor detections. A longer recipe: "
+            f"python -m pomona.bench.peer_weights {model} --epochs {2 * recipe.epochs} (its own cache file)")
     return load_weights(path, model, key), path
 
 
@@ -231,6 +235,15 @@ def _load_state(model: torch.nn.Module, state: Mapping[str, torch.Tensor], path:
     dtype = next(model.parameters()).dtype
     load_state_into(model, state, path)  # a CheckpointError naming the file when they do not fit
     model.to(dtype)
+
+
+def detects_apples(check: Mapping[str, Any]) -> bool:
+    """Whether a :func:`_detection_check` shows a model that finds apples: at least a quarter of the
+    scene's apples boxed at the confidence threshold, the benchmark's top boxes at most twice the
+    apples' median side (random weights: ~0.01 scores, top boxes the size of the frame)."""
+    apples, side = int(check.get("apples", 0)), float(check.get("apple_median_side_px", 0.0))
+    return (apples > 0 and check.get("detections", 0) >= max(1, apples // 4)
+            and 0 < check.get("top_median_side_px", float("inf")) <= 2 * side)
 
 
 def _write_scenes(root: Path, recipe: YoloRecipe) -> Path:
