@@ -197,8 +197,9 @@ def trained_yolo_weights(model: str, recipe: YoloRecipe = DEFAULT_RECIPE, folder
     log(f"trained {model} in {entry['train_s'] / 60:.1f} min: {entry['description']}")
     if not detects_apples(entry.get("check") or {}):
         log(f"warning: the trained {model} weights do not yet find apples on the held-out scene (no confident "
-            f"apple-sized boxes); its rows time post-processing of poor detections. A longer recipe: "
-            f"python -m pomona.bench.peer_weights {model} --epochs {2 * recipe.epochs} (its own cache file)")
+            f"apple-sized boxes); its rows time post-processing of poor detections. Try a longer recipe with "
+            f"python -m pomona.bench.peer_weights {model} --epochs {2 * recipe.epochs} and make it DEFAULT_RECIPE "
+            f"in pomona/bench/peer_weights.py")
     return load_weights(path, model, key), path
 
 
