@@ -24,9 +24,11 @@ HAS_ORT = importlib.util.find_spec("onnxruntime") is not None
 HAS_OV = importlib.util.find_spec("openvino") is not None
 SIZE = (128, 96)  # width, height
 DETECTIONS = 20
-#: parity tolerances, fp32 on both sides (measured: boxes <= 5e-3 px, scores <= 2e-4, mask
-#: probabilities <= 6e-3; the R50-FPN peer at this size: 4e-3 px, 1.3e-4, 5.9e-3)
-BOX_IOU, SCORE_TOL, MASK_TOL, TOP_K = 0.99, 2e-3, 3e-2, 10
+#: parity tolerances, fp32 on both sides, on eager's top TOP_K detections matched by box IoU. Measured
+#: here on the synthetic frame (worst of onnxruntime 1.32 / OpenVINO 2026.5, top 20): this model score
+#: 4e-7, box IoU 0.999998, mask probability 3e-5; the R50-FPN peer at 128x96 and 160x128 score 1.6e-5,
+#: IoU 0.9996, mask 1.5e-3 (on uniform-noise input: score 1.3e-4, box 4e-3 px, mask 6e-3).
+BOX_IOU, SCORE_TOL, MASK_TOL, TOP_K = 0.999, 1e-4, 2e-3, 10
 
 
 def small_mask_rcnn(width: int, height: int, detections: int) -> torch.nn.Module:

@@ -287,6 +287,16 @@ def test_bench_cli_measures_every_stage(tmp_path, capsys, monkeypatch):
         memory = row["memory_mb"]["160x128"]
         assert memory["peak_mb"] >= memory["after_build_mb"] > memory["after_import_mb"] > 50
     assert rcnn["params"] > 40e6
+    import importlib.util  # Mask R-CNN's exported paths (pomona.bench.mask_rcnn): timed, or why not
+    from pomona.bench.common import _bf16_fast
+
+    openvino = ("bf16" if _bf16_fast() else "fp32") + "/openvino"
+    for label, module in (("fp32/onnxruntime", "onnxruntime"), (openvino, "openvino")):
+        if importlib.util.find_spec(module) is not None:
+            assert label in rcnn["forward_ms"], rcnn["path_errors"]
+        else:
+            assert "not installed" in rcnn["path_errors"][label]
+    assert rcnn["path"] in rcnn["forward_ms"]
     assert {p["part"] for p in tiny["profile"]} == {"backbone", "neck", "mask_branch", "head"}
     assert result["matmul_peak_gflops"]["fp32"] > 0 and result["threads"] >= 1
     fp32_target = [t for t in result["targets"] if t["target"].startswith("solov2_tiny forward")]

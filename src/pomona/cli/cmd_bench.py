@@ -20,8 +20,9 @@ DESCRIPTION = """\
 End-to-end CPU latency of one RGB-D frame -> picking points, stage by stage (pre-processing, model,
 post-processing, localization), for pomona's SOLOv2 models beside torchvision's Mask R-CNN, YOLACT
 and Ultralytics YOLO segmenters, timed in the same run: every model returns the same number of
-detections, fp32 eager and its fast path, with GFLOP/s against the matmul peak measured in the
-run, a profile per model part and peak resident memory per frame size.
+detections, each timed fp32 eager, on its fast path and exported where the runtimes are installed
+(OpenVINO; Mask R-CNN also onnxruntime), its fastest path kept, with GFLOP/s against the matmul peak
+measured in the run, a profile per model part and peak resident memory per frame size.
 
 The Ultralytics peers need the benchmark-only package ultralytics
 (pip install --no-deps ultralytics, plus polars psutil ultralytics-thop requests); without it those
