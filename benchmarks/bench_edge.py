@@ -44,7 +44,8 @@ from pomona.bench.common import (  # noqa: E402
 )
 from pomona.bench.peers import _openvino_network, _ultralytics, _YoloOutputs  # noqa: E402
 
-DEFAULT_MODELS = ("solov2_edge_p34", "solov2_edge_p34_att", "solov2_edge_p345", "solov2_lite0_att")
+DEFAULT_MODELS = ("solov2_edge_p34", "solov2_edge_p34_att", "solov2_edge_p345", "solov2_edge_p34_slim",
+                  "solov2_lite0_att")
 PEER = "yolov8n-seg"
 
 Fns = Tuple[Callable[[], object], Callable[[], object], str]  # (forward, end to end, path)

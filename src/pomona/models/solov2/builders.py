@@ -26,6 +26,7 @@ __all__ = [
     "solov2_edge_p34",
     "solov2_edge_p34_att",
     "solov2_edge_p345",
+    "solov2_edge_p34_slim",
     "EDGE_SCALE_RANGES",
 ]
 
@@ -165,3 +166,20 @@ def solov2_edge_p345(*, num_classes: int = 1, weights_path=None, pretrained: Opt
     """
     return _build_edge(("p3", "p4", "p5"), num_classes=num_classes, weights_path=weights_path,
                        pretrained=pretrained, backbone_kwargs=backbone_kwargs, **kwargs)
+
+
+@register_model("solov2_edge_p34_slim")
+def solov2_edge_p34_slim(*, num_classes: int = 1, weights_path=None, pretrained: Optional[bool] = None,
+                         backbone_kwargs: Optional[dict] = None, **kwargs) -> SOLOv2:
+    """As solov2_edge_p34 with a 64-channel head tower and a 1x1 last conv in the mask branch.
+
+    3,464,833 parameters with one class: 126,048 fewer. 8.07 GFLOP at 640x480 (solov2_edge_p34:
+    10.44; YOLOv8n-seg: 8.51), 2.15 at 320x256 (2.78): the two costs after the backbone's 4.46 --
+    the head's tower on the 80x60 P3 grid (head 2.69 -> 1.57 GFLOP) and the mask branch's 3x3
+    64 -> 64 conv at 1/4 scale (branch 2.17 -> 0.92) -- made cheaper (``head_channels=64``;
+    ``mask_out_kernel=1``: the 1x1 conv to E that SOLOv2's mask-feature branch ends in).
+    """
+    kwargs.setdefault("head_channels", 64)
+    kwargs.setdefault("mask_out_kernel", 1)
+    return _build_edge(("p3", "p4"), num_classes=num_classes, weights_path=weights_path, pretrained=pretrained,
+                       backbone_kwargs=backbone_kwargs, **kwargs)

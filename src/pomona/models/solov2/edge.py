@@ -28,8 +28,13 @@ maps that are slow in bf16, and memory-bound depthwise convs):
   copy of the conv at export), ReLU, then a 3x3 kernel and a 3x3 category output conv.
 * **Mask features**: at 1/4 of the input, from P3 (which carries P4 and P5 through the FPN's
   top-down path) and C2: a 3x3 conv on P3 + coordinates at 1/8, a 1x1 conv to 4x the channels and
-  a pixel shuffle to 1/4 (no bilinear upsampling), a 1x1 lateral from C2 added, a 3x3 conv. Every
-  norm is a BatchNorm that folds away (no GroupNorm on large maps).
+  a pixel shuffle to 1/4 (no bilinear upsampling), a 1x1 lateral from C2 added, a 3x3 conv (or a
+  1x1 conv to E as in SOLOv2's branch, ``mask_out_kernel=1``: the 3x3 64 -> 64 conv at 1/4 is 1.42
+  of the branch's 2.17 GFLOP at 640x480). Every norm is a BatchNorm that folds away (no GroupNorm on
+  large maps).
+* **Cost** at 640x480 (``solov2_edge_p34``, 10.44 GFLOP): backbone 4.46, neck 1.13, mask branch
+  2.17, head 2.69. ``solov2_edge_p34_slim`` (``head_channels=64``, ``mask_out_kernel=1``) brings the
+  head to 1.57 and the branch to 0.92: 8.07 GFLOP, under YOLOv8n-seg's 8.51.
 
 Parts: :class:`EdgeFPN`, :class:`EdgeMaskBranch`, :class:`EdgeSOLOv2Head`, :class:`EdgeSOLOv2Network`
 (the traceable part, same outputs as :class:`~.model.SOLOv2Network`), composed by
@@ -100,11 +105,15 @@ class EdgeMaskBranch(nn.Module):
 
     ``level`` + 2 coordinate channels -> 3x3 conv-BN-ReLU [-> Att-Block's strip attention] -> 1x1
     conv-BN-ReLU to 4x channels -> pixel shuffle (2x) -> + 1x1 conv-BN of ``skip`` -> ReLU -> 3x3
-    conv-BN-ReLU to ``out_channels`` (E, the dynamic-kernel length).
+    (or 1x1, ``out_kernel``) conv-BN-ReLU to ``out_channels`` (E, the dynamic-kernel length).
 
     Args:
         in_channels: channels of the level (FPN width); skip_channels: of the skip feature (C2).
         feat_channels: width of the branch; out_channels: E.
+        out_kernel: kernel size of the last conv, 3 or 1. At 1/4 of the input a 3x3 64 -> 64 conv is
+            most of the branch's cost (1.42 of its 2.17 GFLOP at 640x480); 1 ends the branch in a 1x1
+            conv to E as SOLOv2's mask-feature branch does (9x cheaper; the 3x3 convs before it at
+            1/8 and the pixel shuffle still give each pixel spatial context).
         attention: gate the 1/8-scale features with the paper's strip attention.
         attention_kernel_size, attention_mid_channels: its K and squeezed channels.
 
@@ -112,8 +121,11 @@ class EdgeMaskBranch(nn.Module):
     """
 
     def __init__(self, in_channels: int, skip_channels: int, *, feat_channels: int = 64, out_channels: int = 64,
-                 attention: bool = False, attention_kernel_size: int = 31, attention_mid_channels: int = 1):
+                 out_kernel: int = 3, attention: bool = False, attention_kernel_size: int = 31,
+                 attention_mid_channels: int = 1):
         super().__init__()
+        if out_kernel not in (1, 3):
+            raise ModelError(f"the mask branch's last conv must be 3x3 or 1x1 (out_kernel 3 or 1), got {out_kernel!r}")
         self.out_channels = out_channels
         self.reduce = conv_bn_relu(in_channels + 2, feat_channels, 3)
         self.attention = (StripSpatialAttention(feat_channels, attention_kernel_size, attention_mid_channels)
@@ -122,7 +134,7 @@ class EdgeMaskBranch(nn.Module):
         self.shuffle = nn.PixelShuffle(2)
         self.skip = conv_bn_relu(skip_channels, feat_channels, 1, relu=False)
         self.act = nn.ReLU(inplace=True)
-        self.out = conv_bn_relu(feat_channels, out_channels, 3)
+        self.out = conv_bn_relu(feat_channels, out_channels, out_kernel)
 
     def forward(self, level: Tensor, skip: Tensor) -> Tensor:
         x = self.attention(self.reduce(torch.cat([level, coordinate_channels(level)], 1)))
@@ -257,6 +269,7 @@ def build_solov2_edge(
     head_convs: int = 2,
     mask_feat_channels: int = 64,
     mask_out_channels: int = 64,
+    mask_out_kernel: int = 3,
     grid_reference: int = 640,
     mask_attention_kernel: int = 31,
     kernel_attention_kernel: Optional[int] = None,
@@ -276,6 +289,7 @@ def build_solov2_edge(
             head's tower), ``both``.
         fpn_channels, head_channels, head_convs, mask_feat_channels, mask_out_channels: widths and
             depth (``mask_out_channels`` is E, the dynamic-kernel length).
+        mask_out_kernel: kernel size (3 or 1) of the mask branch's last conv (:class:`EdgeMaskBranch`).
         grid_reference: the input side at which ``num_grids`` are reported (grids follow the input).
         min_size, max_size: the transform's resize (default: a 640x480 frame at its size).
         **kwargs: :class:`~.model.SOLOv2` options (``scale_ranges`` -- one per head level --,
@@ -295,8 +309,8 @@ def build_solov2_edge(
     head_levels = sorted(head_levels, key=lambda name: levels[name].stride)
     mask_branch = EdgeMaskBranch(
         fpn_channels, shape["c2"].channels, feat_channels=mask_feat_channels, out_channels=mask_out_channels,
-        attention=attention in ("mask_feature", "both"), attention_kernel_size=mask_attention_kernel,
-        attention_mid_channels=attention_mid_channels,
+        out_kernel=mask_out_kernel, attention=attention in ("mask_feature", "both"),
+        attention_kernel_size=mask_attention_kernel, attention_mid_channels=attention_mid_channels,
     )
     head = EdgeSOLOv2Head(
         fpn_channels, num_classes, mask_out_channels, [levels[name].stride for name in head_levels],
