@@ -20,7 +20,7 @@ import torch.nn as nn
 from pomona.errors import ModelError
 from pomona.models import build_model, get_builder
 
-EDGE = ("solov2_edge_p34", "solov2_edge_p34_att", "solov2_edge_p345")
+EDGE = ("solov2_edge_p34", "solov2_edge_p34_att", "solov2_edge_p345", "solov2_edge_p34_slim")
 APPLEBBCH81_TRAIN = Path(__file__).resolve().parents[2] / "shared" / "data" / "applebbch81" / "train.json"
 
 
@@ -56,30 +56,32 @@ def _conv_params(cin, cout, k, bias=False):
     return cin * cout * k * k + (cout if bias else 0)
 
 
-def _expected_params(levels: int, attention: bool) -> int:
-    """The parameter count computed from the design (independently of the modules)."""
+def _expected_params(levels: int, attention: bool, head: int = 96, mask_out_kernel: int = 3) -> int:
+    """The parameter count computed from the design (independently of the modules): ``head`` is the
+    tower width, ``mask_out_kernel`` the kernel of the mask branch's last conv (64 -> E = 64)."""
     from pomona.models.efficientnet_lite import efficientnet_lite_backbone
 
     backbone = sum(p.numel() for p in efficientnet_lite_backbone("efficientnet_lite0", pretrained=False).parameters())
     bn = lambda c: 2 * c  # noqa: E731  (weight + bias; running statistics are buffers)
     fpn = sum(_conv_params(c, 96, 1) + bn(96) + _conv_params(96, 96, 3) + bn(96) for c in (40, 112, 320))
     # one 3x3 conv-BN per skip/level, the shared tower (2 convs, a BatchNorm per level), two output convs
-    head = _conv_params(98, 96, 3) + _conv_params(96, 96, 3) + levels * 2 * bn(96)
-    head += _conv_params(96, 64, 3, bias=True) + _conv_params(96, 1, 3, bias=True)
+    width = head  # the tower reads the 96-channel FPN maps + 2 coordinates
+    head = _conv_params(98, width, 3) + _conv_params(width, width, 3) + levels * 2 * bn(width)
+    head += _conv_params(width, 64, 3, bias=True) + _conv_params(width, 1, 3, bias=True)
     mask = (_conv_params(98, 64, 3) + bn(64) + _conv_params(64, 256, 1) + bn(256) + _conv_params(24, 64, 1) + bn(64)
-            + _conv_params(64, 64, 3) + bn(64))
+            + _conv_params(64, 64, mask_out_kernel) + bn(64))
     if attention:  # strip attention (squeeze 1x1 to 1 channel, K x 1, 1 x K): C + 1 + K + 1 + K + 1
-        head += 2 * (96 + 1 + 2 * 159 + 2)  # K = 2 * 80 - 1: the whole axis at the 640 reference
+        head += 2 * (width + 1 + 2 * 159 + 2)  # K = 2 * 80 - 1: the whole axis at the 640 reference
         mask += 64 + 1 + 2 * 31 + 2
     return backbone + fpn + head + mask
 
 
-@pytest.mark.parametrize("name, levels, attention", [("solov2_edge_p34", 2, False),
-                                                     ("solov2_edge_p34_att", 2, True),
-                                                     ("solov2_edge_p345", 3, False)])
-def test_parameter_count_is_the_documented_one(name, levels, attention):
+@pytest.mark.parametrize("name, levels, attention, head, mask_out_kernel",
+                         [("solov2_edge_p34", 2, False, 96, 3), ("solov2_edge_p34_att", 2, True, 96, 3),
+                          ("solov2_edge_p345", 3, False, 96, 3), ("solov2_edge_p34_slim", 2, False, 64, 1)])
+def test_parameter_count_is_the_documented_one(name, levels, attention, head, mask_out_kernel):
     count = sum(p.numel() for p in _edge(name).parameters())
-    assert count == _expected_params(levels, attention)
+    assert count == _expected_params(levels, attention, head, mask_out_kernel)
     documented = re.search(r"([\d,]+) parameters", get_builder(name).__doc__ or "")
     assert documented is not None, f"{name}'s docstring states no parameter count"
     assert int(documented.group(1).replace(",", "")) == count
@@ -103,6 +105,21 @@ def test_bad_options_are_refused():
         _edge("solov2_edge_p34", attention="everywhere")
     with pytest.raises(ModelError, match="scale ranges"):
         _edge("solov2_edge_p34", scale_ranges=((1, 64),))
+    with pytest.raises(ModelError, match="out_kernel 3 or 1"):
+        _edge("solov2_edge_p34", mask_out_kernel=5)
+
+
+def test_slim_design_changes_only_the_head_width_and_the_last_mask_conv():
+    default, slim = _edge("solov2_edge_p34"), _edge("solov2_edge_p34_slim")
+    shapes = {k: tuple(v.shape) for k, v in default.state_dict().items()}
+    slim_shapes = {k: tuple(v.shape) for k, v in slim.state_dict().items()}
+    assert slim_shapes.keys() == shapes.keys()
+    changed = {k for k in shapes if shapes[k] != slim_shapes[k]}
+    assert changed and all(k.startswith(("network.head.", "network.mask_branch.out.")) for k in changed)
+    assert slim_shapes["network.mask_branch.out.0.weight"] == (64, 64, 1, 1)
+    assert shapes["network.mask_branch.out.0.weight"] == (64, 64, 3, 3)
+    assert slim.network.head.towers[0][0][0].out_channels == 64
+    assert default.network.head.towers[0][0][0].out_channels == 96
 
 
 @pytest.mark.skipif(not APPLEBBCH81_TRAIN.exists(), reason="AppleBBCH81 is not in ../shared/data (skipped)")
@@ -224,13 +241,14 @@ def test_onnx_export_matches_eager(name, tmp_path):
         torch.testing.assert_close(a, b, atol=1e-3, rtol=1e-3)
 
 
+@pytest.mark.parametrize("name", ["solov2_edge_p34_att", "solov2_edge_p34_slim"])
 @pytest.mark.parametrize("backend", ["eager", "openvino"])
-def test_fast_paths_fold_the_batchnorms_and_match_eager(backend):
+def test_fast_paths_fold_the_batchnorms_and_match_eager(backend, name):
     if backend == "openvino":
         pytest.importorskip("openvino", reason="openvino is not installed (pip install pomona[deploy])")
     from pomona.inference import REFERENCE, InferenceConfig, prepare_inference
 
-    model = _with_trained_like_norms(_edge("solov2_edge_p34_att", min_size=128, max_size=160))
+    model = _with_trained_like_norms(_edge(name, min_size=128, max_size=160))
     reference = prepare_inference(model, REFERENCE)
     fast = prepare_inference(model, InferenceConfig(precision="fp32", backend=backend))
     if backend == "eager":  # every BatchNorm of the network folds into its conv
