@@ -179,3 +179,14 @@ def cpu_flags() -> Dict[str, bool]:
     from pomona.inference.config import cpu_bf16_support
 
     return cpu_bf16_support()
+
+
+def _eager_paths(cfg: BenchConfig, bf16_label: str) -> Dict[str, Tuple[bool, bool]]:
+    """The PyTorch set-ups a peer is timed in: ``{label: (bf16, channels_last)}``; bf16 only where
+    the CPU has bf16 units, fp32 eager left out with ``fast_only`` when there is another."""
+    paths = {"fp32 eager": (False, False)}
+    if _bf16_fast():
+        paths[bf16_label] = (True, True)
+    if cfg.fast_only and len(paths) > 1:
+        paths.pop("fp32 eager")
+    return paths

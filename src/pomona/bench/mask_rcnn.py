@@ -42,7 +42,7 @@ from torch import Tensor, nn
 
 from pomona.engine.flops import count_flops
 from pomona.bench.common import (
-    BenchConfig, ModelRow, _bf16_fast, _has_openvino, _masks_to_numpy, _median_ms, parse_spec, _to_tensor
+    BenchConfig, ModelRow, _bf16_fast, _eager_paths, _has_openvino, _masks_to_numpy, _median_ms, parse_spec, _to_tensor
 )
 
 #: the exported graph's outputs, in this order
@@ -137,7 +137,6 @@ def peer_mask_rcnn(spec: str, cfg: BenchConfig, frame, localize_ms: float,
     (``row.path``), the others' forward times in ``row.forward_ms`` and the paths that could not
     run in ``row.path_errors``. ``build(width, height, detections)`` makes the model (default
     :func:`build_mask_rcnn`)."""
-    from pomona.bench.peers import _eager_paths
 
     _, (width, height) = parse_spec(spec, cfg.size)
     model = (build or build_mask_rcnn)(width, height, cfg.detections)

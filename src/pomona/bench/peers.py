@@ -14,7 +14,7 @@ import torch
 from pomona.engine.flops import count_flops
 from pomona.errors import ConfigError
 from pomona.bench.common import (
-    BenchConfig, _bf16_fast, _has_openvino, _masks_to_numpy, _median_ms, ModelRow, parse_spec, _to_tensor
+    BenchConfig, _bf16_fast, _eager_paths, _has_openvino, _masks_to_numpy, _median_ms, ModelRow, parse_spec, _to_tensor
 )
 
 
@@ -23,17 +23,6 @@ def _peer_mask_rcnn(spec: str, cfg: BenchConfig, frame, localize_ms: float) -> M
     from pomona.bench.mask_rcnn import peer_mask_rcnn
 
     return peer_mask_rcnn(spec, cfg, frame, localize_ms)
-
-
-def _eager_paths(cfg: BenchConfig, bf16_label: str) -> Dict[str, Tuple[bool, bool]]:
-    """The PyTorch set-ups a peer is timed in: ``{label: (bf16, channels_last)}``; bf16 only where
-    the CPU has bf16 units, fp32 eager left out with ``fast_only`` when there is another."""
-    paths = {"fp32 eager": (False, False)}
-    if _bf16_fast():
-        paths[bf16_label] = (True, True)
-    if cfg.fast_only and len(paths) > 1:
-        paths.pop("fp32 eager")
-    return paths
 
 
 def _ultralytics():
