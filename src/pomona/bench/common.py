@@ -190,3 +190,13 @@ def _eager_paths(cfg: BenchConfig, bf16_label: str) -> Dict[str, Tuple[bool, boo
     if cfg.fast_only and len(paths) > 1:
         paths.pop("fp32 eager")
     return paths
+
+
+def _transformed(model: torch.nn.Module, image: torch.Tensor, channels_last: bool):
+    """``model.transform([image])``'s ImageList (a torchvision-style resize-normalise-pad transform),
+    its tensor made channels_last when asked: the pre-processing stage of the R-CNN-style peers."""
+    with torch.inference_mode():
+        images, _ = model.transform([image])
+    if channels_last:
+        images.tensors = images.tensors.contiguous(memory_format=torch.channels_last)
+    return images

@@ -42,7 +42,8 @@ from torch import Tensor, nn
 
 from pomona.engine.flops import count_flops
 from pomona.bench.common import (
-    BenchConfig, ModelRow, _bf16_fast, _eager_paths, _has_openvino, _masks_to_numpy, _median_ms, parse_spec, _to_tensor
+    BenchConfig, ModelRow, _bf16_fast, _eager_paths, _has_openvino, _masks_to_numpy, _median_ms, parse_spec,
+    _to_tensor, _transformed,
 )
 
 #: the exported graph's outputs, in this order
@@ -177,11 +178,7 @@ def peer_mask_rcnn(spec: str, cfg: BenchConfig, frame, localize_ms: float,
         runs[label] = (run, False, precision)
 
     def pre(channels_last: bool):
-        with torch.inference_mode():
-            out, _ = model.transform([image])
-        if channels_last:
-            out.tensors = out.tensors.contiguous(memory_format=torch.channels_last)
-        return out
+        return _transformed(model, image, channels_last)
 
     results = {}
     for label, (run, channels_last, _) in runs.items():

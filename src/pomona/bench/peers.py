@@ -14,7 +14,8 @@ import torch
 from pomona.engine.flops import count_flops
 from pomona.errors import ConfigError
 from pomona.bench.common import (
-    BenchConfig, _bf16_fast, _eager_paths, _has_openvino, _masks_to_numpy, _median_ms, ModelRow, parse_spec, _to_tensor
+    BenchConfig, _bf16_fast, _eager_paths, _has_openvino, _masks_to_numpy, _median_ms, ModelRow, parse_spec,
+    _to_tensor, _transformed,
 )
 
 
@@ -176,11 +177,7 @@ def _peer_yolact(spec: str, cfg: BenchConfig, frame, localize_ms: float) -> Mode
     original = [tuple(image.shape[-2:])]
 
     def pre(channels_last: bool):
-        with torch.inference_mode():
-            images, _ = model.transform([image])
-        if channels_last:
-            images.tensors = images.tensors.contiguous(memory_format=torch.channels_last)
-        return images
+        return _transformed(model, image, channels_last)
 
     def network(x: torch.Tensor, bf16: bool):
         with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
