@@ -1,15 +1,18 @@
-"""Learning curves on real orchard boxes: pomona's edge SOLOv2, torchvision's Faster R-CNN and Ultralytics YOLOv8n-seg.
+"""Learning curves on real orchard boxes: pomona's edge SOLOv2s, torchvision's Faster R-CNN and Ultralytics YOLOv8n-seg.
 
-All three train on the same images -- AppleBBCH81 ``train.json`` (1332 crops of 640x640) with masks
+All arms train on the same images -- AppleBBCH81 ``train.json`` (1332 crops of 640x640) with masks
 derived from the boxes as inscribed ellipses (YOLO gets the same masks as segmentation polygons,
 :func:`pomona.data.formats.yolo.write_yolo`) -- at the same network input size, for the same number
 of epochs, one after the other on an otherwise idle machine (2 torch threads each). Every epoch's
 weights are kept; afterwards each is scored once on the whole ``val.json`` (229 crops of photos
 in neither split) with pomona's COCO box evaluation (pycocotools), so AP is computed the same way
-for all three. Each arm trains with its own library's recipe:
+for every arm. Each arm trains with its own library's recipe:
 
 - ``solov2``: ``configs/applebbch81_solov2_lite0.yaml`` (the recipe of ``benchmarks/README.md``,
   EfficientNet-Lite0 ImageNet backbone from ``pomona[pretrained]``) through ``pomona train``.
+- ``edge``: ``configs/applebbch81_solov2_edge_slim.yaml`` -- pomona's edge design for CPUs,
+  ``solov2_edge_p34_slim``, on the same recipe as ``solov2`` (scale ranges derived from the training boxes
+  at this input size).
 - ``faster_rcnn``: ``configs/applebbch81_faster_rcnn_lite0.yaml`` (torchvision's Faster R-CNN on the
   same pretrained Lite0 + FPN) through ``pomona train``.
 - ``yolo``: ``YOLO("yolov8n-seg.yaml").train(...)`` with Ultralytics' defaults (random initialisation:
@@ -39,9 +42,10 @@ from pathlib import Path
 from typing import Any, Dict, List
 
 REPO = Path(__file__).resolve().parents[1]
-ARMS = ("solov2", "faster_rcnn", "yolo")
-CONFIGS = {"solov2": "configs/applebbch81_solov2_lite0.yaml", "faster_rcnn": "configs/applebbch81_faster_rcnn_lite0.yaml"}
-SCORE_THR = {"solov2": 0.1, "faster_rcnn": 0.05, "yolo": 0.001}
+ARMS = ("solov2", "faster_rcnn", "yolo", "edge")
+CONFIGS = {"solov2": "configs/applebbch81_solov2_lite0.yaml", "faster_rcnn": "configs/applebbch81_faster_rcnn_lite0.yaml",
+           "edge": "configs/applebbch81_solov2_edge_slim.yaml"}
+SCORE_THR = {"solov2": 0.1, "faster_rcnn": 0.05, "yolo": 0.001, "edge": 0.1}
 
 
 def data_dir() -> Path:
