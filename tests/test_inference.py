@@ -286,6 +286,8 @@ def test_bench_cli_measures_every_stage(tmp_path, capsys, monkeypatch):
         assert "fp32 eager" in row["forward_ms"] and row["stages_ms"]["model"] == min(row["forward_ms"].values())
         memory = row["memory_mb"]["160x128"]
         assert memory["peak_mb"] >= memory["after_build_mb"] > memory["after_import_mb"] > 50
+        if "inference_peak_mb" in memory:  # (Linux) the high-water mark reset after building
+            assert memory["after_build_mb"] * 0.9 <= memory["inference_peak_mb"] <= memory["peak_mb"]
     assert rcnn["params"] > 40e6
     import importlib.util  # Mask R-CNN's exported paths (pomona.bench.mask_rcnn): timed, or why not
     from pomona.bench.common import _bf16_fast

@@ -30,7 +30,10 @@ Used by ``pomona bench`` and ``benchmarks/latency.py``. For every model, in one 
   forward time, against the matmul peak of the CPU it runs on, measured in the same run for the same dtype;
 * **profile**: for pomona's models, the forward split into backbone / neck / mask branch / head
   with the FLOPs of each, so a missed target shows where the time goes;
-* **memory**: peak resident memory of a fresh process running the model at each size (optional).
+* **memory**: peak resident memory of a fresh process running the model at each size (optional):
+  the process's peak (exporting the graph included, on an exported path) and the peak while
+  inferring alone (the high-water mark reset after building, where Linux allows it), which a
+  deployment that loads an exported graph sees.
 """
 
 from __future__ import annotations
@@ -40,9 +43,10 @@ from typing import Any, Callable, Dict, List
 
 import torch
 
-from pomona.errors import ConfigError
+from pomona.errors import CheckpointError, ConfigError
 from pomona.bench.common import (
-    DEFAULT_MODELS, DEFAULT_PEERS, EDGE_MODEL, EDGE_SHIPPED, PAPER_MODEL, TARGETS, BenchConfig, ModelRow,
+    DEFAULT_MODELS, DEFAULT_PEERS, EDGE_DESIGN, EDGE_MODEL, EDGE_SHIPPED, MEMORY_TARGETS, PAPER_MODEL, TARGETS,
+    BenchConfig, ModelRow,
     _bench_frame, _bf16_fast, _median_ms, cpu_description, cpu_flags, matmul_peak, parse_spec,
 )
 from pomona.bench.memory import measure_memory
@@ -52,7 +56,7 @@ from pomona.bench.report import evaluate_targets, format_report
 
 __all__ = ["BenchConfig", "ModelRow", "run_benchmark", "format_report", "evaluate_targets", "matmul_peak",
            "parse_spec", "measure_memory", "build_pomona_model", "PAPER_MODEL", "EDGE_MODEL", "EDGE_SHIPPED",
-           "DEFAULT_MODELS", "DEFAULT_PEERS", "TARGETS"]
+           "EDGE_DESIGN", "DEFAULT_MODELS", "DEFAULT_PEERS", "TARGETS", "MEMORY_TARGETS"]
 
 
 def run_benchmark(cfg: BenchConfig, log: Callable[[str], None] = lambda s: None) -> Dict[str, Any]:
@@ -69,6 +73,16 @@ def run_benchmark(cfg: BenchConfig, log: Callable[[str], None] = lambda s: None)
             raise ConfigError(f"unknown model {name!r}; see `pomona model list`", "--models")
     if cfg.weights not in ("trained", "random"):
         raise ConfigError(f"weights must be 'trained' or 'random', got {cfg.weights!r}", "--weights")
+    benched = {parse_spec(m, cfg.size)[0] for m in cfg.models}
+    for name, path in (cfg.checkpoints or {}).items():  # before any timing: a wrong name or path fails now
+        if name not in benched:
+            raise ConfigError(f"checkpoint for {name!r}, which is not among the models timed "
+                              f"({', '.join(sorted(benched)) or 'none'})", "--checkpoint")
+        from pomona.engine.checkpoint import load_checkpoint
+
+        stored = load_checkpoint(path).get("model_name")
+        if stored != name:
+            raise CheckpointError(f"holds weights of {stored!r}, not of {name!r}", path)
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     threads = torch.get_num_threads()

@@ -13,19 +13,30 @@ import torch
 from pomona.errors import ConfigError
 
 PAPER_MODEL = "solov2_effv2s_att"
+#: the built-in model's architecture (the weights of ``pomona demo`` / ``predict``, trained at 640 px)
 EDGE_MODEL = "solov2_lite0_att"
-#: the edge model as shipped (the built-in demo model): trained and run at 320x240 network input
+#: the built-in model at 320x240 network input: its fast setting (``--input-size 320``)
 EDGE_SHIPPED = EDGE_MODEL + "@320x240"
-DEFAULT_MODELS = (PAPER_MODEL, "solov2_r50", EDGE_MODEL, EDGE_SHIPPED)
-DEFAULT_PEERS = ("mask_rcnn_r50_fpn", "yolact_r50_fpn", "yolov8n-seg", "yolov8s-seg", "yolov8n-seg@320x240")
-#: (ours, peer, required ratio peer_total / ours_total): "at least this many times faster"
+#: pomona's edge design for CPUs (``pomona model list``: "the default edge design")
+EDGE_DESIGN = "solov2_edge_p34"
+DEFAULT_MODELS = (PAPER_MODEL, "solov2_r50", EDGE_MODEL, EDGE_SHIPPED, EDGE_DESIGN, EDGE_DESIGN + "@320x240")
+#: YOLOv8s-seg is not a default peer: its trained weights take over an hour to build on 2 cores
+#: (``--peers ... yolov8s-seg`` adds it, and the paper model's target against it)
+DEFAULT_PEERS = ("mask_rcnn_r50_fpn", "yolact_r50_fpn", "yolov8n-seg", "yolov8n-seg@320x240")
+#: (ours, peer, required ratio peer_total / ours_total, required ratio peer_forward / ours_forward or
+#: None): "at least this many times faster", end to end and forward alone
 TARGETS = (
-    (PAPER_MODEL, "mask_rcnn_r50_fpn", 3.0),
-    (PAPER_MODEL, "yolov8s-seg", 1.0),
-    (EDGE_MODEL, "yolov8n-seg", 1.0),
-    (EDGE_SHIPPED, "yolov8n-seg", 1.0),
-    (EDGE_SHIPPED, "yolov8n-seg@320x240", 1.0),
+    (PAPER_MODEL, "mask_rcnn_r50_fpn", 3.0, None),
+    (PAPER_MODEL, "yolov8s-seg", 1.0, None),
+    (EDGE_MODEL, "yolov8n-seg", 1.0, None),
+    (EDGE_SHIPPED, "yolov8n-seg", 1.0, None),
+    (EDGE_SHIPPED, "yolov8n-seg@320x240", 1.0, None),
+    # the edge design: end to end <= 0.8x YOLOv8n-seg's time, forward alone <= 1.0x, at both input sizes
+    (EDGE_DESIGN, "yolov8n-seg", 1.25, 1.0),
+    (EDGE_DESIGN + "@320x240", "yolov8n-seg@320x240", 1.25, 1.0),
 )
+#: (ours, peer, frame size): ours needs less peak resident memory than the peer at that size
+MEMORY_TARGETS = ((EDGE_DESIGN, "yolov8n-seg", "1280x720"),)
 PEAK_FRACTION_TARGET = 0.5
 STAGES = ("preprocess", "model", "postprocess", "localize")
 #: SOLOv2 grid cells that reach Matrix NMS per returned instance: the upper end of what the trained
@@ -55,6 +66,8 @@ class BenchConfig:
     weights: str = "trained"
     peer_recipe: Any = None  # a pomona.bench.peer_weights.YoloRecipe; None: its DEFAULT_RECIPE
     peer_cache: Optional[str] = None  # folder of the trained peer weights; None: peer_weights.cache_dir()
+    #: model name (without @WxH) -> a trained checkpoint of it, for pomona rows (``--checkpoint``)
+    checkpoints: Optional[Dict[str, str]] = None
 
 
 @dataclasses.dataclass
@@ -73,7 +86,8 @@ class ModelRow:
     profile: List[Dict[str, Any]] = dataclasses.field(default_factory=list)
     memory_mb: Dict[str, Dict[str, float]] = dataclasses.field(default_factory=dict)
     skipped: Optional[str] = None
-    #: which weights the row ran with: "random", "built-in weights (demo_model.pt)" or
+    #: which weights the row ran with: "random", "built-in weights (demo_model.pt)",
+    #: "trained checkpoint (<path>)" (with weights_file) or
     #: "trained: Ultralytics <version> on <recipe>, val mask AP50 <x>" (with weights_file)
     weights: str = "random"
     weights_file: Optional[str] = None

@@ -21,8 +21,9 @@ from pomona.bench.common import BenchConfig, _bf16_fast, _fast_config, parse_spe
 def _memory_child(spec: str, width: int, height: int, detections: int, backend: str = "eager",
                   weights: str = "trained", weights_file: Optional[str] = None) -> Dict[str, float]:
     """Run in a fresh process: build ``spec`` on its best path, infer 3 frames of ``width x height``;
-    resident memory (MB) after import, after building, and the peak. ``weights`` as
-    :attr:`BenchConfig.weights`; a YOLO row loads its trained weights from ``weights_file``."""
+    resident memory (MB) after import, after building, the process's peak, and (where Linux lets
+    the high-water mark be reset after building) the peak while inferring. ``weights`` as
+    :attr:`BenchConfig.weights`; a YOLO row loads its trained weights from ``weights_file``, a pomona row its trained checkpoint."""
     def rss_mb() -> float:
         try:
             with open("/proc/self/statm") as fh:
@@ -102,14 +103,31 @@ def _memory_child(spec: str, width: int, height: int, detections: int, backend: 
     else:
         from pomona.inference import prepare_inference
 
-        runner = prepare_inference(build_pomona_model(spec, cfg.size, detections, weights), _fast_config(backend=backend))
+        model = build_pomona_model(spec, cfg.size, detections, weights, weights_file)
+        runner = prepare_inference(model, _fast_config(backend=backend))
 
         def infer():
             runner([image])
     after_build = rss_mb()
+    build_peak = _peak_rss_mb()
+    reset = _reset_peak_rss()
     for _ in range(3):
         infer()
-    return {"after_import_mb": after_import, "after_build_mb": after_build, "peak_mb": _peak_rss_mb()}
+    out = {"after_import_mb": after_import, "after_build_mb": after_build, "peak_mb": max(build_peak, _peak_rss_mb())}
+    if reset:
+        out["inference_peak_mb"] = _peak_rss_mb()
+    return out
+
+
+def _reset_peak_rss() -> bool:
+    """Reset this process's resident high-water mark to its current size (Linux: ``5`` to
+    ``/proc/self/clear_refs``); False where that is not possible."""
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+        return True
+    except OSError:
+        return False
 
 
 def _peak_rss_mb() -> float:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import statistics
 import time
+from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
@@ -18,14 +19,18 @@ from pomona.bench.common import (
 )
 
 
-def build_pomona_model(spec: str, size: Tuple[int, int], detections: int, weights: str = "trained"):
+def build_pomona_model(spec: str, size: Tuple[int, int], detections: int, weights: str = "trained",
+                       checkpoint: Optional[str] = None):
     """Model ``spec`` (``name[@WxH]``) for ``size`` frames, made to return its top ``detections`` instances.
 
-    With ``weights="trained"`` a model of the built-in model's architecture (its checkpoint's
-    ``model_name``) is built as that checkpoint stores it and gets its weights: its masks are
-    apple-sized, so post-processing does realistic work (random weights give masks of a third of
-    the frame). Every other model, and every model with ``weights="random"``, has random weights
-    (no weights are needed for timing). ``model.pomona_weights`` says which it got.
+    ``checkpoint`` (a ``pomona train`` checkpoint or exported weights of model ``name``) gives the
+    model those trained weights, built with the settings the checkpoint stores (scale ranges, grid
+    reference, position prior), whatever ``weights`` says. Otherwise, with ``weights="trained"`` a
+    model of the built-in model's architecture (its checkpoint's ``model_name``) is built as that
+    checkpoint stores it and gets its weights: its masks are apple-sized, so post-processing does
+    realistic work (random weights give masks of a third of the frame). Every other model, and
+    every model with ``weights="random"``, has random weights (no weights are needed for timing).
+    ``model.pomona_weights`` says which it got.
     """
     from pomona.models import build_model
     from pomona.models.solov2 import SOLOv2
@@ -35,25 +40,38 @@ def build_pomona_model(spec: str, size: Tuple[int, int], detections: int, weight
     kwargs: Dict[str, Any] = {"min_size": min(width, height), "max_size": max(width, height)}
     if "lite" in name or "edge" in name:  # (EfficientNet-Lite trunks: no ImageNet weights needed for timing)
         kwargs["pretrained"] = False
-    builtin = _builtin_weights(name) if weights == "trained" else None
-    if builtin is not None:
-        data, path = builtin
-        stored = {k: v for k, v in (data.get("model_kwargs") or {}).items() if k not in ("min_size", "max_size", "test_cfg")}
-        model = build_model(name, **{**stored, **kwargs}).eval()
-        try:
-            load_state_into(model, inference_state(data), path)
-            model.pomona_weights = f"built-in weights ({path.name})"
-        except CheckpointError as exc:
-            model = build_model(name, **kwargs).eval()
-            model.pomona_weights = f"random (the built-in weights do not load: {exc})"
+    if checkpoint is not None:
+        path = Path(checkpoint)
+        data = load_checkpoint(path)
+        if data.get("model_name") != name:
+            raise CheckpointError(f"holds weights of {data.get('model_name')!r}, not of {name!r}", path)
+        model = build_model(name, **{**_stored_kwargs(data), **kwargs}).eval()
+        load_state_into(model, inference_state(data), path)
+        model.pomona_weights = f"trained checkpoint ({path})"
     else:
-        model = build_model(name, **kwargs).eval()
-        model.pomona_weights = "random"
+        builtin = _builtin_weights(name) if weights == "trained" else None
+        if builtin is not None:
+            data, path = builtin
+            model = build_model(name, **{**_stored_kwargs(data), **kwargs}).eval()
+            try:
+                load_state_into(model, inference_state(data), path)
+                model.pomona_weights = f"built-in weights ({path.name})"
+            except CheckpointError as exc:
+                model = build_model(name, **kwargs).eval()
+                model.pomona_weights = f"random (the built-in weights do not load: {exc})"
+        else:
+            model = build_model(name, **kwargs).eval()
+            model.pomona_weights = "random"
     if not isinstance(model, SOLOv2):
         raise ConfigError(f"{name} is not a SOLOv2 model; pass R-CNN and YOLACT baselines as peers")
     model.test_cfg = PostprocessConfig(score_thr=0.0, update_thr=0.0, nms_pre=CANDIDATES_PER_DETECTION * detections,
                                        max_per_img=detections)
     return model
+
+
+def _stored_kwargs(data: Dict[str, Any]) -> Dict[str, Any]:
+    """A checkpoint's model settings, less the input size and test settings the benchmark sets."""
+    return {k: v for k, v in (data.get("model_kwargs") or {}).items() if k not in ("min_size", "max_size", "test_cfg")}
 
 
 def _builtin_weights(name: str):
@@ -99,8 +117,10 @@ def _profile_solov2(runner, x: torch.Tensor, repeats: int, reference: torch.nn.M
 def bench_pomona(name: str, cfg: BenchConfig, frame, gt_masks: np.ndarray, localize_ms: float) -> ModelRow:
     from pomona.inference import REFERENCE, prepare_inference
 
-    model = build_pomona_model(name, cfg.size, cfg.detections, cfg.weights)
-    row = ModelRow(name, "pomona", params=sum(p.numel() for p in model.parameters()), weights=model.pomona_weights)
+    checkpoint = (cfg.checkpoints or {}).get(parse_spec(name, cfg.size)[0])
+    model = build_pomona_model(name, cfg.size, cfg.detections, cfg.weights, checkpoint)
+    row = ModelRow(name, "pomona", params=sum(p.numel() for p in model.parameters()), weights=model.pomona_weights,
+                   weights_file=checkpoint)
     image = _to_tensor(frame.rgb)
     candidates = {"fp32 eager": REFERENCE}
     fast = _fast_config()

@@ -4,26 +4,45 @@ from __future__ import annotations
 
 from typing import Any, Dict, List
 
-from pomona.bench.common import PEAK_FRACTION_TARGET, TARGETS
+from pomona.bench.common import MEMORY_TARGETS, PEAK_FRACTION_TARGET, TARGETS
+
 
 def evaluate_targets(result: Dict[str, Any]) -> List[Dict[str, Any]]:
     """The targets against the measured rows: ratios, met or not, and by how much.
 
-    The targets are the ones pomona sets itself: the paper's model at least 3x faster than Mask R-CNN
-    and no slower than YOLOv8s-seg, the edge model no slower than YOLOv8n-seg (at the frame size and as
-    shipped), and every pomona forward at >= 50 % of the matmul peak of its dtype.
+    The targets are the ones pomona sets itself (:data:`~pomona.bench.common.TARGETS`): the paper's
+    model at least 3x faster than Mask R-CNN and no slower than YOLOv8s-seg, the built-in model no
+    slower than YOLOv8n-seg (at the frame size and at 320x240), the edge design at <= 0.8x
+    YOLOv8n-seg's end-to-end time and <= 1.0x its forward at 640x480 and 320x240, the edge design
+    below YOLOv8n-seg's peak memory at 1280x720 (:data:`~pomona.bench.common.MEMORY_TARGETS`; the
+    peak while inferring where measured, else the process's), and every pomona forward at >= 50 % of
+    the matmul peak of its dtype. A target whose rows were not run is left out.
     """
     rows = {r["name"]: r for r in result["rows"] if not r.get("skipped")}
     out = []
-    for ours, peer, required in TARGETS:
+
+    def verdict(target: str, ratio: float, required: float, **extra) -> Dict[str, Any]:
+        return {"target": target, "ratio": ratio, "required": required, "met": ratio >= required,
+                "shortfall": None if ratio >= required else required / ratio, **extra}
+
+    for ours, peer, required, forward_required in TARGETS:
         if ours in rows and peer in rows:
             ratio = rows[peer]["total_ms"] / rows[ours]["total_ms"]
             forward = rows[peer]["stages_ms"]["model"] / rows[ours]["stages_ms"]["model"]
-            out.append({"target": f"{ours} at least {required:g}x faster than {peer} (end to end)",
-                        "ratio": ratio, "required": required, "met": ratio >= required,
-                        "shortfall": None if ratio >= required else required / ratio,
-                        # weight-independent: the peers' post-processing depends on their random weights
-                        "forward_ratio": forward})
+            # forward_ratio is weight-independent: the peers' post-processing depends on their weights
+            out.append(verdict(f"{ours} at least {required:g}x faster than {peer} (end to end)", ratio, required,
+                               forward_ratio=forward))
+            if forward_required is not None:
+                out.append(verdict(f"{ours} forward at least {forward_required:g}x as fast as {peer}'s", forward,
+                                   forward_required))
+    for ours, peer, size in MEMORY_TARGETS:
+        mem = [(rows.get(name) or {}).get("memory_mb", {}).get(size) or {} for name in (ours, peer)]
+        if all("peak_mb" in m for m in mem):
+            key = "inference_peak_mb" if all("inference_peak_mb" in m for m in mem) else "peak_mb"
+            # "below": the peer's peak over ours, required > 1
+            ratio = mem[1][key] / mem[0][key]
+            out.append({**verdict(f"{ours} peak memory at {size} below {peer}'s ({key[:-3].replace('_', ' ')})",
+                                  ratio, 1.0), "met": ratio > 1.0, "ours_mb": mem[0][key], "peer_mb": mem[1][key]})
     for name, row in rows.items():
         if row["family"] != "pomona" or not row.get("gflops"):
             continue
@@ -69,7 +88,8 @@ def format_report(result: Dict[str, Any]) -> str:
     lines += ["", "weights per row:"]
     for r in (r for r in rows if not r.get("skipped")):
         lines.append(f"  {r['name']:<26} {r.get('weights', 'random')}"
-                     + (f", cached at {r['weights_file']}" if r.get("weights_file") else ""))
+                     + (f", cached at {r['weights_file']}" if r.get("weights_file")
+                        and r["weights_file"] not in r.get("weights", "") else ""))
     lines += ["", "forward (ms) per path tried:"]
     for r in rows:
         if not r.get("skipped"):
@@ -104,11 +124,12 @@ def format_report(result: Dict[str, Any]) -> str:
     mem = [r for r in done if r.get("memory_mb")]
     if mem:
         lines += ["", "peak resident memory of a fresh process inferring on the row's path (openvino or PyTorch; "
-                      "MB; after import / after build / peak):"]
+                      "MB; after import / after build / peak / peak while inferring):"]
         for r in mem:
             cells = []
             for size, m in r["memory_mb"].items():
                 cells.append(f"{size}: " + (m["error"] if "error" in m else
-                                            f"{m['after_import_mb']:.0f} / {m['after_build_mb']:.0f} / {m['peak_mb']:.0f}"))
+                                            f"{m['after_import_mb']:.0f} / {m['after_build_mb']:.0f} / {m['peak_mb']:.0f}"
+                                            + (f" / {m['inference_peak_mb']:.0f}" if "inference_peak_mb" in m else "")))
             lines.append(f"  {r['name']:<26} " + "; ".join(cells))
     return "\n".join(lines)

@@ -39,11 +39,13 @@ def register(subparsers) -> None:
     # (defaults resolved in run(): importing the benchmark here would load torch for every `pomona` call)
     parser.add_argument("--models", nargs="*", default=None, metavar="NAME",
                         help="pomona SOLOv2 models, NAME or NAME@WxH for a network input size (default: the paper "
-                             "model, SOLOv2-R50, the edge model at the frame size and as shipped at 320x240)")
+                             "model, SOLOv2-R50, the built-in model's architecture and the default edge design, "
+                             "each at the frame size and at 320x240)")
     parser.add_argument("--peers", nargs="*", default=None, metavar="NAME",
                         help="peers: mask_rcnn_r50_fpn, yolact_r50_fpn, yolov8n-seg, yolov8s-seg, ... also @WxH "
-                             "(default: Mask R-CNN, YOLACT, YOLOv8n-seg and YOLOv8s-seg at the frame size, YOLOv8n-seg "
-                             "at 320x240; none: --peers with no names)")
+                             "(default: Mask R-CNN, YOLACT and YOLOv8n-seg at the frame size, YOLOv8n-seg at 320x240; "
+                             "YOLOv8s-seg on request, its trained weights take over an hour to build once on 2 cores; "
+                             "none: --peers with no names)")
     parser.add_argument("--size", default="640x480", help="frame and network input WIDTHxHEIGHT (default 640x480)")
     parser.add_argument("--repeats", type=int, default=10, help="timed runs per stage (median; default 10)")
     parser.add_argument("--warmup", type=int, default=2, help="untimed runs first (default 2)")
@@ -58,6 +60,9 @@ def register(subparsers) -> None:
                              "(cached in $POMONA_CACHE/bench or ~/.cache/pomona/bench; trained once when absent, "
                              "minutes), rows of the built-in model's architecture with the built-in weights; "
                              "random: every row randomly initialised. Each row says which weights it used")
+    parser.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
+                        help="time pomona model NAME (every NAME[@WxH] row, memory included) with the trained "
+                             "weights of a pomona train checkpoint; repeatable")
     parser.add_argument("--out", metavar="FILE", help="also write the result as JSON (atomically)")
     add_json_flag(parser)
     parser.set_defaults(func=run)
@@ -84,11 +89,19 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"must be >= 0, got {args.warmup}", "--warmup")
     if args.threads is not None and args.threads < 1:
         raise ConfigError(f"must be at least 1, got {args.threads}", "--threads")
+    checkpoints = {}
+    for item in args.checkpoint:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            raise ConfigError(f"must look like NAME=PATH (e.g. solov2_edge_p34_slim=runs/x/checkpoint_last.pt), "
+                              f"got {item!r}", "--checkpoint")
+        checkpoints[name] = path
     cfg = BenchConfig(
         models=list(DEFAULT_MODELS) if args.models is None else args.models,
         peers=list(DEFAULT_PEERS) if args.peers is None else args.peers, size=_size(args.size, "--size"), repeats=args.repeats,
         warmup=args.warmup, threads=args.threads, detections=args.detections, fast_only=args.fast_only,
         compile=args.compile, memory_sizes=[_size(s, "--memory") for s in args.memory], weights=args.weights,
+        checkpoints=checkpoints,
     )
     quiet = bool(args.json)
     result = run_benchmark(cfg, log=(lambda s: None) if quiet else (lambda s: print(s, file=sys.stderr, flush=True)))

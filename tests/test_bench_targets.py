@@ -1,0 +1,109 @@
+"""`pomona bench`'s targets and trained checkpoints for pomona rows (no timing: tiny models, hand-made rows)."""
+
+import pytest
+import torch
+
+from pomona.bench import (DEFAULT_MODELS, DEFAULT_PEERS, EDGE_DESIGN, MEMORY_TARGETS, TARGETS, build_pomona_model,
+                          evaluate_targets)
+from pomona.errors import CheckpointError, ConfigError
+
+
+def _row(name, total, model, memory=None, family="peer"):
+    pre = 1.0
+    return {"name": name, "family": family, "stages_ms": {"preprocess": pre, "model": model, "postprocess": total - model - pre,
+                                                          "localize": 0.0},
+            "total_ms": total, "memory_mb": memory or {}, "gflops": None, "dtype": "fp32"}
+
+
+def _by_target(targets):
+    return {t["target"]: t for t in targets}
+
+
+def test_the_edge_design_targets_are_end_to_end_forward_and_memory():
+    assert MEMORY_TARGETS == ((EDGE_DESIGN, "yolov8n-seg", "1280x720"),)
+    assert EDGE_DESIGN in DEFAULT_MODELS and EDGE_DESIGN + "@320x240" in DEFAULT_MODELS
+    assert "yolov8s-seg" not in DEFAULT_PEERS and "yolov8n-seg@320x240" in DEFAULT_PEERS
+    mem = lambda peak, inf: {"1280x720": {"after_import_mb": 500.0, "after_build_mb": 600.0, "peak_mb": peak,
+                                          "inference_peak_mb": inf}}
+    rows = [_row(EDGE_DESIGN, 80.0, 50.0, mem(900.0, 700.0), "pomona"),
+            _row("yolov8n-seg", 100.0, 48.0, mem(850.0, 750.0)),
+            _row(EDGE_DESIGN + "@320x240", 30.0, 20.0, family="pomona"),
+            _row("yolov8n-seg@320x240", 40.0, 22.0)]
+    got = _by_target(evaluate_targets({"rows": rows, "matmul_peak_gflops": {}}))
+    e2e = got[f"{EDGE_DESIGN} at least 1.25x faster than yolov8n-seg (end to end)"]
+    assert e2e["ratio"] == pytest.approx(100 / 80) and e2e["met"] and e2e["forward_ratio"] == pytest.approx(48 / 50)
+    fwd = got[f"{EDGE_DESIGN} forward at least 1x as fast as yolov8n-seg's"]
+    assert fwd["ratio"] == pytest.approx(48 / 50) and not fwd["met"] and fwd["shortfall"] == pytest.approx(50 / 48)
+    small = got[f"{EDGE_DESIGN}@320x240 at least 1.25x faster than yolov8n-seg@320x240 (end to end)"]
+    assert small["ratio"] == pytest.approx(40 / 30) and small["met"]
+    assert got[f"{EDGE_DESIGN}@320x240 forward at least 1x as fast as yolov8n-seg@320x240's"]["met"]
+    # memory: the peak while inferring when both rows have it (the process peak would say the opposite here)
+    memory = got[f"{EDGE_DESIGN} peak memory at 1280x720 below yolov8n-seg's (inference peak)"]
+    assert (memory["ours_mb"], memory["peer_mb"]) == (700.0, 750.0) and memory["met"]
+    assert memory["ratio"] == pytest.approx(750 / 700)
+    # a target whose rows did not run is left out; without inference peaks the process peaks decide
+    rows[1]["memory_mb"]["1280x720"].pop("inference_peak_mb")
+    got = _by_target(evaluate_targets({"rows": rows[:2], "matmul_peak_gflops": {}}))
+    assert not any("320x240" in t for t in got)
+    memory = got[f"{EDGE_DESIGN} peak memory at 1280x720 below yolov8n-seg's (peak)"]
+    assert not memory["met"] and memory["shortfall"] == pytest.approx(900 / 850)
+    assert [ours for ours, _, _, forward in TARGETS if forward is not None] == [EDGE_DESIGN, EDGE_DESIGN + "@320x240"]
+
+
+def test_the_edge_design_is_the_one_model_list_calls_the_default_edge_design():
+    from pomona.model_info import MODEL_ROLES
+
+    assert [name for name, role in MODEL_ROLES.items() if role == "edge"] == [EDGE_DESIGN]
+
+
+def _tiny_checkpoint(tmp_path, name="solov2_tiny", **kwargs):
+    from pomona.engine.checkpoint import attach_identity, save_checkpoint
+    from pomona.models import build_model
+
+    torch.manual_seed(3)
+    model = attach_identity(build_model(name, **kwargs), name, kwargs)  # as pomona train stores it
+    return model, save_checkpoint(tmp_path / "trained.pt", model)
+
+
+def test_a_trained_checkpoint_gives_a_pomona_row_its_weights_and_settings(tmp_path):
+    # settings the checkpoint stores (scale ranges, grid reference) come with it; the input size is the bench's
+    ranges = ((1.0, 20.0), (10.0, 40.0), (20.0, 80.0), (40.0, 160.0), (80.0, 2048.0))
+    trained, path = _tiny_checkpoint(tmp_path, scale_ranges=ranges, grid_reference=128)
+    model = build_pomona_model("solov2_tiny@96x64", (160, 128), 5, "random", str(path))
+    assert model.pomona_weights == f"trained checkpoint ({path})"
+    assert model.scale_ranges == ranges and model.network.head.grid_reference == 128
+    state, want = model.state_dict(), trained.state_dict()
+    assert state.keys() == want.keys() and all(torch.equal(state[k], want[k]) for k in want)
+    assert model.test_cfg.max_per_img == 5 and model.test_cfg.score_thr == 0.0
+    random = build_pomona_model("solov2_tiny", (160, 128), 5, "random")
+    assert random.pomona_weights == "random" and not all(torch.equal(random.state_dict()[k], want[k]) for k in want)
+    with pytest.raises(CheckpointError, match="trained.pt: holds weights of 'solov2_tiny', not of 'solov2_r18_lite'"):
+        build_pomona_model("solov2_r18_lite", (160, 128), 5, "random", str(path))
+
+
+def test_bench_checkpoint_option_is_checked_before_anything_is_timed(tmp_path, capsys):
+    from pomona.cli import main
+
+    _, path = _tiny_checkpoint(tmp_path)
+    base = ["bench", "--models", "solov2_tiny", "--peers", "--memory", "--repeats", "1"]
+    assert main([*base, "--checkpoint", "solov2_tiny"]) == 2
+    assert "--checkpoint: must look like NAME=PATH" in capsys.readouterr().err
+    for item, message in ((f"solov2_r50={path}", "checkpoint for 'solov2_r50', which is not among the models timed "
+                                                   "(solov2_tiny)"),
+                          (f"solov2_tiny={tmp_path / 'missing.pt'}", "missing.pt: checkpoint file not found")):
+        assert main([*base, "--checkpoint", item]) == 2
+        assert message in capsys.readouterr().err
+
+
+def test_the_peak_while_inferring_is_measured_apart_from_the_build():
+    import numpy as np
+
+    from pomona.bench.memory import _peak_rss_mb, _reset_peak_rss
+
+    if not _reset_peak_rss():
+        pytest.skip("this kernel does not let a process reset its resident high-water mark")
+    block = np.ones(200 * 2**20 // 8)  # 200 MB resident, then freed
+    high = _peak_rss_mb()
+    del block
+    assert _reset_peak_rss()
+    assert _peak_rss_mb() < high - 150
