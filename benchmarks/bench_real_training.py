@@ -12,7 +12,8 @@ for every arm. Each arm trains with its own library's recipe:
   EfficientNet-Lite0 ImageNet backbone from ``pomona[pretrained]``) through ``pomona train``.
 - ``edge``: ``configs/applebbch81_solov2_edge_slim.yaml`` -- pomona's edge design for CPUs,
   ``solov2_edge_p34_slim``, on the same recipe as ``solov2`` (scale ranges derived from the training boxes
-  at this input size).
+  at this input size); ``edge_p34``: ``configs/applebbch81_solov2_edge_p34.yaml``, the wider
+  ``solov2_edge_p34`` on the same recipe.
 - ``faster_rcnn``: ``configs/applebbch81_faster_rcnn_lite0.yaml`` (torchvision's Faster R-CNN on the
   same pretrained Lite0 + FPN) through ``pomona train``.
 - ``yolo``: ``YOLO("yolov8n-seg.yaml").train(...)`` with Ultralytics' defaults (random initialisation:
@@ -42,10 +43,10 @@ from pathlib import Path
 from typing import Any, Dict, List
 
 REPO = Path(__file__).resolve().parents[1]
-ARMS = ("solov2", "faster_rcnn", "yolo", "edge")
+ARMS = ("solov2", "faster_rcnn", "yolo", "edge", "edge_p34")
 CONFIGS = {"solov2": "configs/applebbch81_solov2_lite0.yaml", "faster_rcnn": "configs/applebbch81_faster_rcnn_lite0.yaml",
-           "edge": "configs/applebbch81_solov2_edge_slim.yaml"}
-SCORE_THR = {"solov2": 0.1, "faster_rcnn": 0.05, "yolo": 0.001, "edge": 0.1}
+           "edge": "configs/applebbch81_solov2_edge_slim.yaml", "edge_p34": "configs/applebbch81_solov2_edge_p34.yaml"}
+SCORE_THR = {"solov2": 0.1, "faster_rcnn": 0.05, "yolo": 0.001, "edge": 0.1, "edge_p34": 0.1}
 
 
 def data_dir() -> Path:
