@@ -94,4 +94,8 @@ def test_synthetic_part_and_cli_without_real_data(tmp_path, capsys):
     assert "Nothing was run" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         main(["experiment", "sizing", "--out"])
+    for experiment in ("sizing", "localization"):  # the shared scene arguments are checked the same way
+        assert main(["experiment", experiment, "--num", "-1", "--data", str(empty), "--out", str(tmp_path / "neg")]) == 2
+        assert "--num must be >= 0, got -1" in capsys.readouterr().err
+    assert not (tmp_path / "neg").exists()
     shutil.rmtree(tmp_path / "cli")

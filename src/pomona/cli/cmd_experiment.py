@@ -36,33 +36,40 @@ def register(subparsers) -> None:
         q.set_defaults(func=add_arguments(q))
 
 
-def _default_shared_data() -> Path:
+def _add_scene_arguments(p: argparse.ArgumentParser, zero: str) -> None:
+    """``--num`` synthetic scenes (``zero``: what 0 means), ``--seed`` and ``--data``, shared by the
+    experiments that score synthetic scenes beside the real frames."""
+    p.add_argument("--num", type=int, default=20, help=f"synthetic scenes (0 = {zero})")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--data", default=None, help="shared real-data folder (default: ../shared/data beside the checkout)")
+
+
+def _shared_data(args: argparse.Namespace) -> Path:
+    """The checked ``--num`` and the real-data folder of :func:`_add_scene_arguments`."""
+    from pomona.errors import ConfigError
     from pomona.experiments.real_data import default_shared_data
 
-    return default_shared_data()
+    if args.num < 0:
+        raise ConfigError(f"--num must be >= 0, got {args.num}")
+    return Path(args.data) if args.data else default_shared_data()
 
 
 @experiment("localization", "picking-point localization: the paper's method vs the robust one, with exact truth")
 def _localization(p: argparse.ArgumentParser):
-    p.add_argument("--num", type=int, default=20, help="synthetic scenes (0 = only the real check)")
-    p.add_argument("--seed", type=int, default=0)
+    _add_scene_arguments(p, "only the real check")
     p.add_argument("--masks", default="gt", help="'gt' (the generator's masks) or a model checkpoint")
     p.add_argument("--camera", default="realsense-d435", help="synthetic camera preset")
     p.add_argument("--size", default="640x480", help="synthetic image size WxH")
     p.add_argument("--preset", default="default", help="synthetic scene preset (default, hard-occlusion)")
-    p.add_argument("--data", default=None, help="shared real-data folder (default: ../shared/data beside the checkout)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--out", required=True, help="output folder")
     add_json_flag(p)
 
     def run(args: argparse.Namespace) -> int:
         from pomona.data.synthetic import parse_size
-        from pomona.errors import ConfigError
         from pomona.experiments.localization import run_localization
 
-        if args.num < 0:
-            raise ConfigError(f"--num must be >= 0, got {args.num}")
-        data = Path(args.data) if args.data else _default_shared_data()
+        data = _shared_data(args)
         result = run_localization(
             args.out, num=args.num, seed=args.seed, masks=args.masks, data_dir=data,
             camera=args.camera, size=parse_size(args.size), preset=args.preset, device=args.device,
@@ -84,19 +91,14 @@ def _localization_text(result, out) -> str:
 
 @experiment("sizing", "fruit diameters on the real RGB-D frame vs calipers (table, scatter) and on synthetic scenes")
 def _sizing(p: argparse.ArgumentParser):
-    p.add_argument("--num", type=int, default=20, help="synthetic scenes (0 = only the real frame)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--data", default=None, help="shared real-data folder (default: ../shared/data beside the checkout)")
+    _add_scene_arguments(p, "only the real frame")
     p.add_argument("--out", required=True, help="output folder")
     add_json_flag(p)
 
     def run(args: argparse.Namespace) -> int:
-        from pomona.errors import ConfigError
         from pomona.experiments.sizing import markdown_report, run_sizing
 
-        if args.num < 0:
-            raise ConfigError(f"--num must be >= 0, got {args.num}")
-        data = Path(args.data) if args.data else _default_shared_data()
+        data = _shared_data(args)
         result = run_sizing(args.out, data_dir=data, num=args.num, seed=args.seed)
         emit(args, result, lambda r: markdown_report(r) + "\nwritten: " + ", ".join(r["files"].values()))
         return 0
