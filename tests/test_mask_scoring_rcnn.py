@@ -18,7 +18,7 @@ from pomona.models import build_model, list_models
 from pomona.models.mask_scoring_rcnn import MaskIoUHead, MaskScoringRoIHeads, mask_iou_targets
 
 from test_rcnn import check_eval_contract, tiny_batch
-from test_solov2_train import _disc_image, _mask_iou
+from test_solov2_train import _disc_image, best_confident_ious, overfit
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -152,22 +152,9 @@ def test_overfitting_two_scenes_reaches_mask_iou_above_0_7():
     torch.manual_seed(0)
     model = build_model("mask_scoring_rcnn_tiny")
     images, targets = zip(_disc_image([(45, 50, 20)], seed=1), _disc_image([(80, 75, 26), (30, 30, 14)], seed=2))
-    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
-    model.train()
-    for _ in range(45):
-        losses = model(list(images), list(targets))
-        total = sum(losses.values())
-        assert torch.isfinite(total)
-        optimizer.zero_grad()
-        total.backward()
-        optimizer.step()
-    model.eval()
-    with torch.no_grad():
-        outputs = model(list(images))
-    for out, target in zip(outputs, targets):
-        confident = out["scores"] > 0.3
-        iou = _mask_iou(out["masks"][confident, 0] > 0.5, target["masks"].bool())
-        assert (iou.max(0).values > 0.7).all(), iou  # every disc found by a confident mask
+    overfit(model, images, targets, 45, 3e-3)
+    for iou in best_confident_ious(model, images, targets):
+        assert (iou > 0.7).all(), iou  # every disc found by a confident mask
 
 
 def test_images_without_apples_train_and_predict(blank_scene):

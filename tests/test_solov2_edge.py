@@ -156,12 +156,6 @@ def _scene(discs, height=128, width=160, seed=0):
                    "labels": torch.ones(len(discs), dtype=torch.int64), "masks": torch.stack(masks)}
 
 
-def _mask_iou(pred: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
-    inter = (pred[:, None] & truth[None]).flatten(2).sum(-1).float()
-    union = (pred[:, None] | truth[None]).flatten(2).sum(-1).float()
-    return inter / union.clamp(min=1)
-
-
 def _recalibrate_batchnorm(model, images) -> None:
     """Re-estimate the BatchNorm statistics on ``images`` with the final weights (precise BN).
 
@@ -179,34 +173,20 @@ def _recalibrate_batchnorm(model, images) -> None:
             model.network(batch)
 
 
-def test_overfitting_two_scenes_reaches_mask_iou_above_0_8():
+@pytest.mark.parametrize("name", ["solov2_edge_p34", "solov2_edge_p34_slim"])
+def test_overfitting_two_scenes_reaches_mask_iou_above_0_8(name):
+    from test_solov2_train import best_confident_ious, overfit
+
     torch.set_num_threads(2)
     # apples of 22-40 px: both head levels get positives under the 128 x 160 scale ranges below; the
     # position prior (as the AppleBBCH81 recipe trains) makes masks local from the first step
-    model = _edge("solov2_edge_p34", min_size=128, max_size=160, scale_ranges=((1, 32), (24, 2048)),
-                  position_prior=True)
+    model = _edge(name, min_size=128, max_size=160, scale_ranges=((1, 32), (24, 2048)), position_prior=True)
     images, targets = zip(_scene([(40, 45, 11), (84, 110, 20)], seed=1), _scene([(70, 60, 16), (35, 120, 13)], seed=2))
-    optimizer = torch.optim.Adam(model.parameters(), lr=5e-3)
-    model.train()
-    history = []
-    for _ in range(120):
-        losses = model(list(images), list(targets))
-        total = sum(losses.values())
-        assert torch.isfinite(total)
-        optimizer.zero_grad()
-        total.backward()
-        optimizer.step()
-        history.append({k: v.item() for k, v in losses.items()})
+    history = overfit(model, images, targets, 120, 5e-3)
     assert history[-1]["loss_ins"] < 0.3 * history[0]["loss_ins"]
     _recalibrate_batchnorm(model, images)
-    model.eval()
-    with torch.no_grad():
-        outputs = model(list(images))
-    for out, target in zip(outputs, targets):
-        confident = out["scores"] > 0.3
-        assert confident.any()
-        iou = _mask_iou(out["masks"][confident, 0] > 0.5, target["masks"].bool())
-        assert (iou.max(0).values > 0.8).all(), iou  # every apple found by a confident mask
+    for iou in best_confident_ious(model, images, targets):
+        assert (iou > 0.8).all(), iou  # every apple found by a confident mask
 
 
 # ------------------------------------------------------------------------------------------ parity

@@ -35,15 +35,12 @@ def _mask_iou(pred: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
     return inter / union.clamp(min=1)
 
 
-def test_overfitting_two_images_reaches_iou_above_0_8():
-    torch.manual_seed(0)
-    torch.set_num_threads(2)
-    model = build_model("solov2_tiny", attention="both")
-    images, targets = zip(_disc_image([(45, 50, 20)], seed=1), _disc_image([(80, 75, 26)], seed=2))
-    optimizer = torch.optim.Adam(model.parameters(), lr=5e-3)
+def overfit(model, images, targets, iterations: int, lr: float):
+    """Adam on ``images`` for ``iterations`` steps in train mode, every loss finite; the loss history."""
+    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
     model.train()
     history = []
-    for _ in range(50):
+    for _ in range(iterations):
         losses = model(list(images), list(targets))
         total = sum(losses.values())
         assert torch.isfinite(total)
@@ -51,14 +48,29 @@ def test_overfitting_two_images_reaches_iou_above_0_8():
         total.backward()
         optimizer.step()
         history.append({k: v.item() for k, v in losses.items()})
-    assert history[-1]["loss_ins"] < 0.3 * history[0]["loss_ins"]
-    assert history[-1]["loss_cate"] < 0.3 * history[0]["loss_cate"]
+    return history
 
+
+def best_confident_ious(model, images, targets, score: float = 0.3):
+    """In eval mode, per image: each truth mask's best IoU with a confident (score > ``score``) mask."""
     model.eval()
     with torch.no_grad():
         outputs = model(list(images))
+    best = []
     for out, target in zip(outputs, targets):
-        confident = out["scores"] > 0.3
-        assert confident.any()
-        iou = _mask_iou(out["masks"][confident, 0] > 0.5, target["masks"].bool())
-        assert (iou.max(0).values > 0.8).all(), iou  # every disc found by a confident mask
+        confident = out["scores"] > score
+        assert confident.any(), out["scores"]
+        best.append(_mask_iou(out["masks"][confident, 0] > 0.5, target["masks"].bool()).max(0).values)
+    return best
+
+
+def test_overfitting_two_images_reaches_iou_above_0_8():
+    torch.manual_seed(0)
+    torch.set_num_threads(2)
+    model = build_model("solov2_tiny", attention="both")
+    images, targets = zip(_disc_image([(45, 50, 20)], seed=1), _disc_image([(80, 75, 26)], seed=2))
+    history = overfit(model, images, targets, 50, 5e-3)
+    assert history[-1]["loss_ins"] < 0.3 * history[0]["loss_ins"]
+    assert history[-1]["loss_cate"] < 0.3 * history[0]["loss_cate"]
+    for iou in best_confident_ious(model, images, targets):
+        assert (iou > 0.8).all(), iou  # every disc found by a confident mask
