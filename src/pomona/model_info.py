@@ -40,8 +40,8 @@ ROLES: Dict[str, str] = {
 MODEL_ROLES: Dict[str, str] = {
     "solov2_effv2s_att": "paper",
     "solov2_lite0_att": "default",
-    "solov2_edge_p34": "edge",
-    **dict.fromkeys(("solov2_edge_p34_att", "solov2_edge_p345", "solov2_edge_p34_slim"), "variant"),
+    "solov2_edge_p34_slim": "edge",
+    **dict.fromkeys(("solov2_edge_p34", "solov2_edge_p34_att", "solov2_edge_p345"), "variant"),
     **dict.fromkeys(("solov2_effv2s", "solov2_effv2s_att_mask", "solov2_effv2s_att_kernel"), "ablation"),
     **dict.fromkeys(("solov2_r50", "mask_rcnn_r50_fpn", "mask_scoring_rcnn_r50_fpn", "yolact_r50_fpn",
                      "faster_rcnn_vgg16", "faster_rcnn_zf", "faster_rcnn_r50_fpn", "faster_rcnn_lite0_fpn"),

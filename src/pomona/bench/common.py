@@ -18,7 +18,7 @@ EDGE_MODEL = "solov2_lite0_att"
 #: the built-in model at 320x240 network input: its fast setting (``--input-size 320``)
 EDGE_SHIPPED = EDGE_MODEL + "@320x240"
 #: pomona's edge design for CPUs (``pomona model list``: "the default edge design")
-EDGE_DESIGN = "solov2_edge_p34"
+EDGE_DESIGN = "solov2_edge_p34_slim"
 DEFAULT_MODELS = (PAPER_MODEL, "solov2_r50", EDGE_MODEL, EDGE_SHIPPED, EDGE_DESIGN, EDGE_DESIGN + "@320x240")
 #: YOLOv8s-seg is not a default peer: its trained weights take over an hour to build on 2 cores
 #: (``--peers ... yolov8s-seg`` adds it, and the paper model's target against it)

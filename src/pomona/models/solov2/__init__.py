@@ -27,9 +27,9 @@ paper's model), ``solov2_effv2s_att_mask``, ``solov2_effv2s_att_kernel``, CPU va
 
 pomona's edge SOLOv2 for CPUs (:mod:`.edge`: a narrow BatchNorm FPN on C3..C5, one head shared by
 P3 + P4 on their native grids, mask features by pixel shuffle, nothing resampled or group-normed):
-``solov2_edge_p34`` (the default edge design), ``solov2_edge_p34_att`` (Att-Blocks),
-``solov2_edge_p345`` (a third level, P5) and ``solov2_edge_p34_slim`` (a 64-channel head and a 1x1
-last mask conv: 8.07 GFLOP at 640x480 against 10.44).
+``solov2_edge_p34_slim`` (the default edge design: a 64-channel head and a 1x1 last mask conv, 8.07
+GFLOP at 640x480), ``solov2_edge_p34`` (a 96-channel head and a 3x3 last mask conv, 10.44 GFLOP),
+``solov2_edge_p34_att`` (Att-Blocks) and ``solov2_edge_p345`` (a third level, P5).
 """
 
 from pomona.models.solov2 import builders  # noqa: F401  (registers the named builders)

@@ -171,7 +171,12 @@ def solov2_edge_p345(*, num_classes: int = 1, weights_path=None, pretrained: Opt
 @register_model("solov2_edge_p34_slim")
 def solov2_edge_p34_slim(*, num_classes: int = 1, weights_path=None, pretrained: Optional[bool] = None,
                          backbone_kwargs: Optional[dict] = None, **kwargs) -> SOLOv2:
-    """As solov2_edge_p34 with a 64-channel head tower and a 1x1 last conv in the mask branch.
+    """pomona's default edge design: solov2_edge_p34 with a 64-channel head tower and a 1x1 last mask conv.
+
+    Chosen as the default at equal training budget (``benchmarks/README.md``, "The edge designs at
+    equal budget"): AppleBBCH81 val box AP50 84.5 after 3 epochs, against YOLOv8n-seg's 65.0 and
+    solov2_lite0_att's 86.4 on the same images, at half solov2_lite0_att's training time per image.
+    Recipe: ``configs/applebbch81_solov2_edge_slim.yaml``.
 
     3,464,833 parameters with one class: 126,048 fewer. 8.07 GFLOP at 640x480 (solov2_edge_p34:
     10.44; YOLOv8n-seg: 8.51), 2.15 at 320x256 (2.78): the two costs after the backbone's 4.46 --
