@@ -32,7 +32,7 @@ Used by ``pomona bench`` and ``benchmarks/latency.py``. For every model, in one 
   with the FLOPs of each, so a missed target shows where the time goes;
 * **memory**: peak resident memory of a fresh process running the model at each size (optional):
   the process's peak (exporting the graph included, on an exported path) and the peak while
-  inferring alone (the high-water mark reset after building, where Linux allows it), which a
+  inferring after a first frame (the high-water mark reset then, where Linux allows it), which a
   deployment that loads an exported graph sees.
 """
 

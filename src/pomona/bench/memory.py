@@ -22,7 +22,8 @@ def _memory_child(spec: str, width: int, height: int, detections: int, backend: 
                   weights: str = "trained", weights_file: Optional[str] = None) -> Dict[str, float]:
     """Run in a fresh process: build ``spec`` on its best path, infer 3 frames of ``width x height``;
     resident memory (MB) after import, after building, the process's peak, and (where Linux lets
-    the high-water mark be reset after building) the peak while inferring. ``weights`` as
+    the high-water mark be reset) the peak while inferring the frames after the first, which is when
+    pomona's exported paths export for the input size and YOLO's has exported at build. ``weights`` as
     :attr:`BenchConfig.weights`; a YOLO row loads its trained weights from ``weights_file``, a pomona row its trained checkpoint."""
     def rss_mb() -> float:
         try:
@@ -109,11 +110,12 @@ def _memory_child(spec: str, width: int, height: int, detections: int, backend: 
         def infer():
             runner([image])
     after_build = rss_mb()
-    build_peak = _peak_rss_mb()
+    infer()  # the first frame: exported paths that export per input size (pomona's) do it now
+    first_peak = _peak_rss_mb()
     reset = _reset_peak_rss()
     for _ in range(3):
         infer()
-    out = {"after_import_mb": after_import, "after_build_mb": after_build, "peak_mb": max(build_peak, _peak_rss_mb())}
+    out = {"after_import_mb": after_import, "after_build_mb": after_build, "peak_mb": max(first_peak, _peak_rss_mb())}
     if reset:
         out["inference_peak_mb"] = _peak_rss_mb()
     return out
