@@ -206,3 +206,25 @@ def test_bench_refuses_unknown_weights(capsys):
     with pytest.raises(SystemExit):
         main(["bench", "--weights", "imagenet"])
     assert "invalid choice" in capsys.readouterr().err
+
+
+@needs_ultralytics
+def test_yolo_nms_gets_the_candidate_budget_solov2_gets(monkeypatch):
+    # at score threshold 0 Ultralytics' NMS would take every anchor; both sides get 4 x detections candidates
+    from ultralytics.utils import nms
+
+    from pomona.bench.common import CANDIDATES_PER_DETECTION
+    from pomona.bench.peers import bench_peer
+
+    seen = []
+    real = nms.non_max_suppression
+
+    def recording(*args, **kwargs):
+        seen.append(kwargs.get("max_nms"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(nms, "non_max_suppression", recording)
+    frame, _ = _bench_frame((128, 96), 0)
+    cfg = BenchConfig(size=(128, 96), repeats=1, warmup=0, detections=5, fast_only=True, weights="random")
+    row = bench_peer(MODEL, cfg, frame, localize_ms=1.0)
+    assert seen and set(seen) == {CANDIDATES_PER_DETECTION * 5} and row.detections == 5

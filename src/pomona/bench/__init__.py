@@ -10,8 +10,10 @@ Used by ``pomona bench`` and ``benchmarks/latency.py``. For every model, in one 
   timed on the frame's ground-truth apple masks and added to every row);
 * **equal work**: every model is made to return its top ``detections`` instances (score
   thresholds 0), so post-processing does the same amount of work whatever the weights. SOLOv2 sends
-  ``4 x detections`` grid cells to Matrix NMS, the upper end of what the trained demo model does per apple; Mask
-  R-CNN, YOLACT and YOLO run their own NMS over all their proposals / anchors;
+  ``4 x detections`` grid cells to Matrix NMS, the upper end of what the trained demo model does per apple, and
+  YOLO the same number of its highest-scoring boxes to its NMS (Ultralytics' ``max_nms``: at a score
+  threshold of 0 its NMS would otherwise take every anchor, hundreds of ms at 640x480); Mask R-CNN and
+  YOLACT run their own NMS over all their proposals / anchors;
 * **weights** (``weights``, ``pomona bench --weights``; every row says which it used): random
   weights make masks far larger than apples (SOLOv2: about a third of the frame, against ~1-2k
   pixels for a trained model's apple) and YOLO boxes nearly all full-frame, so post-processing

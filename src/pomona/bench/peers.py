@@ -14,8 +14,8 @@ import torch
 from pomona.engine.flops import count_flops
 from pomona.errors import ConfigError
 from pomona.bench.common import (
-    BenchConfig, _bf16_fast, _eager_paths, _has_openvino, _masks_to_numpy, _median_ms, ModelRow, parse_spec,
-    _to_tensor, _transformed,
+    CANDIDATES_PER_DETECTION, BenchConfig, _bf16_fast, _eager_paths, _has_openvino, _masks_to_numpy, _median_ms,
+    ModelRow, parse_spec, _to_tensor, _transformed,
 )
 
 
@@ -107,7 +107,9 @@ def _peer_yolo(spec: str, cfg: BenchConfig, frame, localize_ms: float,
     pre_ms, _ = _median_ms(lambda: pre(channels_last, bf16), cfg.repeats, cfg.warmup)
 
     def post():
-        det = nms.non_max_suppression(pred, 0.0, 0.7, max_det=cfg.detections, nc=1)[0]
+        # the same candidate budget SOLOv2 gets (nms_pre): the top 4 x detections boxes enter NMS
+        det = nms.non_max_suppression(pred, 0.0, 0.7, max_det=cfg.detections, nc=1,
+                                      max_nms=CANDIDATES_PER_DETECTION * cfg.detections)[0]
         if len(det) == 0:
             return np.zeros((0, height, width), bool)
         masks = ops.process_mask(protos[0], det[:, 6:], det[:, :4], (pad_h, pad_w), upsample=True)[:, :height, :width]
