@@ -20,9 +20,10 @@ Used by ``pomona bench`` and ``benchmarks/latency.py``. For every model, in one 
   time then depends on the initialisation. With ``trained`` (the default) rows of the built-in
   model's architecture use the built-in weights, and the YOLO peers weights that Ultralytics
   trained briefly on synthetic scenes (:mod:`pomona.bench.peer_weights`: cached outside the
-  repository, trained when absent), so both sides post-process realistic detections; the other
-  rows (Mask R-CNN, YOLACT, other SOLOv2 models) stay random, seeded (``seed``) so a run is
-  reproducible. The demo model is also timed as deployed, with its own thresholds
+  repository, trained when absent), so both sides post-process realistic detections; a pomona
+  model given a trained checkpoint (``checkpoints``, ``pomona bench --checkpoint NAME=PATH``) runs
+  with it; the other rows (Mask R-CNN, YOLACT, other SOLOv2 models) stay random, seeded (``seed``)
+  so a run is reproducible. The demo model is also timed as deployed, with its own thresholds
   (``trained_edge``), and every target is also given as a forward-only ratio, which no weights affect;
 * **paths**: each model is timed fp32 eager and on its fast path (bf16 + channels_last + fused
   BatchNorm when the CPU has bf16 units), exported to OpenVINO where it is installed (Mask R-CNN
