@@ -175,7 +175,8 @@ def solov2_edge_p34_slim(*, num_classes: int = 1, weights_path=None, pretrained:
 
     Chosen as the default at equal training budget (``benchmarks/README.md``, "The edge designs at
     equal budget"): AppleBBCH81 val box AP50 84.5 after 3 epochs, against YOLOv8n-seg's 65.0 and
-    solov2_lite0_att's 86.4 on the same images, at half solov2_lite0_att's training time per image.
+    solov2_lite0_att's 86.4 on the same images, in 21.6 training minutes against its 44.1 (both
+    shared the cores with other jobs: upper bounds).
     Recipe: ``configs/applebbch81_solov2_edge_slim.yaml``.
 
     3,464,833 parameters with one class: 126,048 fewer. 8.07 GFLOP at 640x480 (solov2_edge_p34:
