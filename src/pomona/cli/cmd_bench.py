@@ -39,8 +39,8 @@ def register(subparsers) -> None:
     # (defaults resolved in run(): importing the benchmark here would load torch for every `pomona` call)
     parser.add_argument("--models", nargs="*", default=None, metavar="NAME",
                         help="pomona SOLOv2 models, NAME or NAME@WxH for a network input size (default: the paper "
-                             "model, SOLOv2-R50, the built-in model's architecture and the default edge design, "
-                             "each at the frame size and at 320x240)")
+                             "model and SOLOv2-R50 at the frame size; the built-in model's architecture and the "
+                             "default edge design at the frame size and at 320x240)")
     parser.add_argument("--peers", nargs="*", default=None, metavar="NAME",
                         help="peers: mask_rcnn_r50_fpn, yolact_r50_fpn, yolov8n-seg, yolov8s-seg, ... also @WxH "
                              "(default: Mask R-CNN, YOLACT and YOLOv8n-seg at the frame size, YOLOv8n-seg at 320x240; "
