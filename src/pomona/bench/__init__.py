@@ -46,14 +46,14 @@ from typing import Any, Callable, Dict, List
 
 import torch
 
-from pomona.errors import CheckpointError, ConfigError
+from pomona.errors import ConfigError
 from pomona.bench.common import (
     DEFAULT_MODELS, DEFAULT_PEERS, EDGE_DESIGN, EDGE_MODEL, EDGE_SHIPPED, MEMORY_TARGETS, PAPER_MODEL, TARGETS,
     BenchConfig, ModelRow,
     _bench_frame, _bf16_fast, _median_ms, cpu_description, cpu_flags, matmul_peak, parse_spec,
 )
 from pomona.bench.memory import measure_memory
-from pomona.bench.ours import bench_pomona, bench_trained_edge, build_pomona_model
+from pomona.bench.ours import bench_pomona, bench_trained_edge, build_pomona_model, checked_checkpoint
 from pomona.bench.peers import PEER_NAMES, bench_peer, is_peer
 from pomona.bench.report import evaluate_targets, format_report
 
@@ -81,11 +81,7 @@ def run_benchmark(cfg: BenchConfig, log: Callable[[str], None] = lambda s: None)
         if name not in benched:
             raise ConfigError(f"checkpoint for {name!r}, which is not among the models timed "
                               f"({', '.join(sorted(benched)) or 'none'})", "--checkpoint")
-        from pomona.engine.checkpoint import load_checkpoint
-
-        stored = load_checkpoint(path).get("model_name")
-        if stored != name:
-            raise CheckpointError(f"holds weights of {stored!r}, not of {name!r}", path)
+        checked_checkpoint(name, path)
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     threads = torch.get_num_threads()

@@ -40,33 +40,42 @@ def build_pomona_model(spec: str, size: Tuple[int, int], detections: int, weight
     kwargs: Dict[str, Any] = {"min_size": min(width, height), "max_size": max(width, height)}
     if "lite" in name or "edge" in name:  # (EfficientNet-Lite trunks: no ImageNet weights needed for timing)
         kwargs["pretrained"] = False
+    source = None  # (checkpoint dict, path, what the row says)
     if checkpoint is not None:
         path = Path(checkpoint)
-        data = load_checkpoint(path)
-        if data.get("model_name") != name:
-            raise CheckpointError(f"holds weights of {data.get('model_name')!r}, not of {name!r}", path)
-        model = build_model(name, **{**_stored_kwargs(data), **kwargs}).eval()
-        load_state_into(model, inference_state(data), path)
-        model.pomona_weights = f"trained checkpoint ({path})"
-    else:
-        builtin = _builtin_weights(name) if weights == "trained" else None
+        source = (checked_checkpoint(name, path), path, f"trained checkpoint ({path})")
+    elif weights == "trained":
+        builtin = _builtin_weights(name)
         if builtin is not None:
-            data, path = builtin
-            model = build_model(name, **{**_stored_kwargs(data), **kwargs}).eval()
-            try:
-                load_state_into(model, inference_state(data), path)
-                model.pomona_weights = f"built-in weights ({path.name})"
-            except CheckpointError as exc:
-                model = build_model(name, **kwargs).eval()
-                model.pomona_weights = f"random (the built-in weights do not load: {exc})"
-        else:
-            model = build_model(name, **kwargs).eval()
-            model.pomona_weights = "random"
+            source = (*builtin, f"built-in weights ({builtin[1].name})")
+    model, random_because = None, ""
+    if source is not None:
+        data, path, label = source
+        model = build_model(name, **{**_stored_kwargs(data), **kwargs}).eval()
+        try:
+            load_state_into(model, inference_state(data), path)
+            model.pomona_weights = label
+        except CheckpointError as exc:
+            if checkpoint is not None:  # the user's checkpoint must fit; the built-in one may not
+                raise
+            model, random_because = None, f" (the built-in weights do not load: {exc})"
+    if model is None:
+        model = build_model(name, **kwargs).eval()
+        model.pomona_weights = "random" + random_because
     if not isinstance(model, SOLOv2):
         raise ConfigError(f"{name} is not a SOLOv2 model; pass R-CNN and YOLACT baselines as peers")
     model.test_cfg = PostprocessConfig(score_thr=0.0, update_thr=0.0, nms_pre=CANDIDATES_PER_DETECTION * detections,
                                        max_per_img=detections)
     return model
+
+
+def checked_checkpoint(name: str, path: Path) -> Dict[str, Any]:
+    """The checkpoint at ``path``, read safely; a :class:`CheckpointError` naming the file unless it
+    holds weights of model ``name``."""
+    data = load_checkpoint(path)
+    if data.get("model_name") != name:
+        raise CheckpointError(f"holds weights of {data.get('model_name')!r}, not of {name!r}", path)
+    return data
 
 
 def _stored_kwargs(data: Dict[str, Any]) -> Dict[str, Any]:

@@ -88,8 +88,8 @@ def format_report(result: Dict[str, Any]) -> str:
     lines += ["", "weights per row:"]
     for r in (r for r in rows if not r.get("skipped")):
         lines.append(f"  {r['name']:<26} {r.get('weights', 'random')}"
-                     + (f", cached at {r['weights_file']}" if r.get("weights_file")
-                        and r["weights_file"] not in r.get("weights", "") else ""))
+                     # (a pomona row's weights name its checkpoint; a peer's file is in pomona's cache)
+                     + (f", cached at {r['weights_file']}" if r.get("weights_file") and r.get("family") == "peer" else ""))
     lines += ["", "forward (ms) per path tried:"]
     for r in rows:
         if not r.get("skipped"):
