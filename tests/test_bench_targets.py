@@ -107,3 +107,33 @@ def test_the_peak_while_inferring_is_measured_apart_from_the_build():
     del block
     assert _reset_peak_rss()
     assert _peak_rss_mb() < high - 150
+
+
+def test_bench_ratios_reads_runs_and_gives_the_medians(tmp_path, capsys):
+    import json
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import bench_ratios
+
+    mem = lambda inf: {"1280x720": {"after_import_mb": 1.0, "after_build_mb": 1.0, "peak_mb": inf, "inference_peak_mb": inf}}
+    paths = []
+    for k, (ours_total, peer_total) in enumerate([(80.0, 100.0), (90.0, 99.0), (50.0, 100.0)]):
+        rows = [_row(EDGE_DESIGN, ours_total, 40.0, mem(1200.0), "pomona"), _row("yolov8n-seg", peer_total, 44.0, mem(1000.0))]
+        for r in rows:
+            r["stages_ms"]["localize"] = 10.0
+        paths.append(tmp_path / f"run{k}.json")
+        paths[-1].write_text(json.dumps({"rows": rows}))
+    assert bench_ratios.main([*map(str, paths), "--json"]) == 0
+    found = json.loads(capsys.readouterr().out)
+    speed, memory = found  # the 320x240 pair is in no run, so it is left out
+    assert (speed["ours"], speed["peer"]) == (EDGE_DESIGN, "yolov8n-seg")
+    assert speed["median"]["end to end"] == pytest.approx(100 / 80)  # runs 1.25, 1.1, 2.0
+    assert speed["median"]["forward"] == pytest.approx(1.1)
+    assert speed["median"]["end to end without localization"] == pytest.approx(90 / 70)  # 1.29, 1.11, 2.25
+    assert memory["median"]["peak memory at 1280x720"] == pytest.approx(1000 / 1200)
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    with pytest.raises(SystemExit, match="bad.json: not a `pomona bench --out` file"):
+        bench_ratios.main([str(bad)])
