@@ -107,3 +107,22 @@ def test_matches_pairwise_definition_on_random_overlaps(kernel):
     expected = scores_in[order] * _naive_decay(masks[order], labels[order].tolist(), None, kernel, 2.0)
     by_input = dict(zip(order.tolist(), expected.tolist()))
     assert scores.tolist() == pytest.approx([by_input[k] for k in keep.tolist()], abs=1e-5)
+
+
+def test_intersections_accumulated_over_pixel_blocks_equal_one_matmul(monkeypatch):
+    from pomona.ops import matrix_nms as module
+
+    gen = torch.Generator().manual_seed(5)
+    masks = torch.rand(9, 90, 100, generator=gen) > 0.6  # 9000 pixels: three blocks of 4096 at most
+    order = torch.randperm(9, generator=gen)[:7]
+    monkeypatch.setattr(module, "_BLOCK_ELEMENTS", 1)  # the smallest block the step allows (4096 columns)
+    got = module._pairwise_intersections(masks.flatten(1), order)
+    flat = masks.flatten(1)[order].double()
+    assert torch.equal(got.double(), flat @ flat.t())  # exact: integer counts
+    labels = torch.zeros(9, dtype=torch.long)
+    scores_in = torch.rand(9, generator=gen)
+    scores, _, _, keep = matrix_nms(masks, labels, scores_in)
+    by_score = scores_in.argsort(descending=True)
+    expected = scores_in[by_score] * _naive_decay(masks[by_score], labels[by_score].tolist(), None, "gaussian", 2.0)
+    by_input = dict(zip(by_score.tolist(), expected.tolist()))
+    assert scores.tolist() == pytest.approx([by_input[k] for k in keep.tolist()], abs=1e-5)

@@ -205,6 +205,9 @@ def test_position_prior_equals_a_direct_quadratic_in_stride_units(height, width,
     near = direct > -50  # where a mask can be on; far away the logit is hugely negative either way
     assert torch.allclose(out.double()[near], direct[near], atol=5e-3)  # fp32 expansion; 1920-px inputs included
     assert ((out.double() > 0) == (direct > 0)).float().mean() > 0.9999
+    with torch.no_grad():  # inference adds the features' logits into the prior's buffer: same numbers
+        torch.testing.assert_close(dynamic_masks(kernels, feats, cell_centres(grid, (height, width), unit)[cells]),
+                                   out, atol=1e-4, rtol=1e-5)
     plain = dynamic_masks(kernels[:, :channels], feats)  # without the prior: the features alone
     assert torch.allclose(plain.double(), torch.einsum("ne,ehw->nhw", kernels[:, :channels].double(), feats.double()),
                           atol=1e-4)

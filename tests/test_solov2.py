@@ -315,3 +315,15 @@ def test_model_info_cli_reports_params_and_flops(capsys):
     assert "WIDTHxHEIGHT" in capsys.readouterr().err
     assert main(["model", "list", "--json"]) == 0
     assert "solov2_effv2s_att" in json.loads(capsys.readouterr().out)
+
+
+def test_maskness_sums_a_few_masks_at_a_time_as_one_product_does():
+    from pomona.models.solov2.postprocess import _sum_where
+
+    gen = torch.Generator().manual_seed(0)
+    probs = torch.rand(40, 23, 31, generator=gen)
+    binary = probs > 0.5
+    expected = (probs * binary).flatten(1).sum(1)
+    for chunk in (1, 16, 64):  # several chunks with a short last one, and one chunk
+        torch.testing.assert_close(_sum_where(probs, binary, chunk), expected)
+    assert _sum_where(probs[:0], binary[:0]).shape == (0,)

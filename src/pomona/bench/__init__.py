@@ -114,7 +114,7 @@ def run_benchmark(cfg: BenchConfig, log: Callable[[str], None] = lambda s: None)
             log(f"memory of {row.name} at {size[0]}x{size[1]} ...")
             backend = next((b for b in ("openvino", "onnxruntime") if row.path.endswith("/" + b)), "eager")
             row.memory_mb[f"{size[0]}x{size[1]}"] = measure_memory(row.name, tuple(size), cfg.detections, cfg.threads,
-                                                                   backend, cfg.weights, row.weights_file)
+                                                                   backend, cfg.weights, row.weights_file, cfg.seed)
     # The peak is measured again after the models (clock and memory state drift on shared machines);
     # the higher of the two is the peak.
     for dtype, value in list(peaks.items()):

@@ -14,17 +14,22 @@ import torch
 
 from pomona.errors import ModelError
 from pomona.bench.ours import build_pomona_model
-from pomona.bench.peers import _openvino_network, _ultralytics, _YoloOutputs
-from pomona.bench.common import BenchConfig, _bf16_fast, _fast_config, parse_spec
+from pomona.bench.peers import _openvino_network, _ultralytics, _YoloOutputs, yolo_pipeline
+from pomona.bench.common import BenchConfig, _bench_frame, _bf16_fast, _fast_config, _to_tensor, parse_spec
+from pomona.utils.memory import release_free_heap
 
 
 def _memory_child(spec: str, width: int, height: int, detections: int, backend: str = "eager",
-                  weights: str = "trained", weights_file: Optional[str] = None) -> Dict[str, float]:
-    """Run in a fresh process: build ``spec`` on its best path, infer 3 frames of ``width x height``;
-    resident memory (MB) after import, after building, the process's peak, and (where Linux lets
-    the high-water mark be reset) the peak while inferring the frames after the first, which is when
-    pomona's exported paths export for the input size and YOLO's has exported at build. ``weights`` as
-    :attr:`BenchConfig.weights`; a YOLO row loads its trained weights from ``weights_file``, a pomona row its trained checkpoint."""
+                  weights: str = "trained", weights_file: Optional[str] = None, seed: int = 0) -> Dict[str, float]:
+    """Run in a fresh process: build ``spec`` on its best path and infer the benchmark's synthetic
+    frame (``seed``) at ``width x height`` 4 times, each row with its own pre- and post-processing
+    (as timed; localization is not part of it). Resident memory (MB) after import, after building,
+    the process's peak, and (where Linux lets the high-water mark be reset) the peak while
+    inferring the frames after the first: pomona's exported paths export for the input size at the
+    first frame, YOLO's at build, and the freed heap of exporting is given back before the reset
+    (:func:`release_free_heap`), so every row is measured as if its graph had been exported
+    offline. ``weights`` as :attr:`BenchConfig.weights`; a YOLO row loads its trained weights from
+    ``weights_file``, a pomona row its trained checkpoint."""
     def rss_mb() -> float:
         try:
             with open("/proc/self/statm") as fh:
@@ -35,7 +40,8 @@ def _memory_child(spec: str, width: int, height: int, detections: int, backend: 
     after_import = rss_mb()
     torch.manual_seed(0)
     cfg = BenchConfig(size=(width, height), detections=detections, repeats=1, warmup=0)
-    image = torch.rand(3, height, width)
+    frame, _ = _bench_frame((width, height), seed)
+    image = _to_tensor(frame.rgb)
     name, (in_w, in_h) = parse_spec(spec, (width, height))
     if name == "mask_rcnn_r50_fpn" and backend in ("onnxruntime", "openvino"):
         from pomona.bench.mask_rcnn import build_mask_rcnn, export_mask_rcnn, exported_runner
@@ -78,6 +84,10 @@ def _memory_child(spec: str, width: int, height: int, detections: int, backend: 
         modules = _ultralytics()
         if modules is None:
             raise ModelError("ultralytics is not installed")
+        # Ultralytics' predictor imports torchvision before its first frame (AutoBackend.warmup, for
+        # NMS models such as YOLOv8), so its NMS is torchvision's: the same libraries as pomona's rows.
+        import torchvision  # noqa: F401
+
         with contextlib.redirect_stdout(open(os.devnull, "w")):
             model = modules[0](f"{name}.yaml", nc=1, verbose=False).eval()
         if weights_file:
@@ -85,22 +95,19 @@ def _memory_child(spec: str, width: int, height: int, detections: int, backend: 
 
             load_weights_file(model, name, weights_file)
         bf16 = _bf16_fast()
-        scale = min(in_w / width, in_h / height)
-        h, w = int(round(height * scale)), int(round(width * scale))
-        x = torch.nn.functional.interpolate(image[None], size=(h, w), mode="bilinear", align_corners=False)
-        x = torch.nn.functional.pad(x, (0, -(-w // 32) * 32 - w, 0, -(-h // 32) * 32 - h))
+        pre, post = yolo_pipeline(frame.rgb, in_w, in_h, detections, modules)
         if backend == "openvino":
-            run = _openvino_network(_YoloOutputs(model).eval(), x, bf16)
+            run = _openvino_network(_YoloOutputs(model).eval(), pre(), bf16)
 
             def infer():
-                run(x)
+                post(*run(pre()))
         else:
             model.to(dtype=torch.bfloat16 if bf16 else torch.float32, memory_format=torch.channels_last)
-            x = x.to(torch.bfloat16 if bf16 else torch.float32).contiguous(memory_format=torch.channels_last)
 
             def infer():
                 with torch.inference_mode():
-                    model(x)
+                    pred, protos = model(pre(True, bf16))[0]
+                post(pred.float(), protos.float())
     else:
         from pomona.inference import prepare_inference
 
@@ -112,6 +119,7 @@ def _memory_child(spec: str, width: int, height: int, detections: int, backend: 
     after_build = rss_mb()
     infer()  # the first frame: exported paths that export per input size (pomona's) do it now
     first_peak = _peak_rss_mb()
+    release_free_heap()
     reset = _reset_peak_rss()
     for _ in range(3):
         infer()
@@ -148,14 +156,14 @@ def _peak_rss_mb() -> float:
 
 def measure_memory(spec: str, size: Tuple[int, int], detections: int, threads: Optional[int],
                    backend: str = "eager", weights: str = "trained",
-                   weights_file: Optional[str] = None) -> Dict[str, float]:
+                   weights_file: Optional[str] = None, seed: int = 0) -> Dict[str, float]:
     """Peak resident memory of ``spec`` inferring ``size`` frames on ``backend`` (``eager`` = the
     PyTorch fast path, ``openvino``, or for Mask R-CNN also ``onnxruntime``), in a fresh Python
     process (an exported path's peak includes exporting the graph in that process)."""
     code = ("import json, sys, torch; from pomona.bench.memory import _memory_child; "
             f"torch.set_num_threads({threads or torch.get_num_threads()}); "
             f"print(json.dumps(_memory_child({spec!r}, {size[0]}, {size[1]}, {detections}, {backend!r}, "
-            f"{weights!r}, {weights_file!r})))")
+            f"{weights!r}, {weights_file!r}, {seed!r})))")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=900)
     if proc.returncode != 0:
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]

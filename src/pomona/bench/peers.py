@@ -47,7 +47,7 @@ def _peer_yolo(spec: str, cfg: BenchConfig, frame, localize_ms: float,
         row.skipped = ("ultralytics is not installed (benchmark-only: pip install --no-deps ultralytics && "
                        "pip install polars psutil ultralytics-thop requests)")
         return row
-    SegmentationModel, nms, ops = modules
+    SegmentationModel = modules[0]
     with contextlib.redirect_stdout(open(os.devnull, "w")):
         model = SegmentationModel(f"{name}.yaml", nc=1, verbose=False).eval()
     if cfg.weights == "trained":  # else the seeded random init
@@ -55,20 +55,7 @@ def _peer_yolo(spec: str, cfg: BenchConfig, frame, localize_ms: float,
 
         row.weights, row.weights_file = load_trained_yolo(model, name, cfg.peer_recipe, cfg.peer_cache, log)
     row.params = sum(p.numel() for p in model.parameters())
-    frame_h, frame_w = frame.rgb.shape[:2]
-    scale = min(in_w / frame_w, in_h / frame_h)  # ultralytics' letterbox: fit, then pad to a stride multiple
-    height, width = int(round(frame_h * scale)), int(round(frame_w * scale))
-    pad_h, pad_w = -(-height // 32) * 32, -(-width // 32) * 32
-
-    def pre(channels_last: bool, bf16: bool):
-        x = torch.from_numpy(np.ascontiguousarray(frame.rgb)).permute(2, 0, 1).float().div_(255.0)[None]
-        if (height, width) != (frame_h, frame_w):
-            x = torch.nn.functional.interpolate(x, size=(height, width), mode="bilinear", align_corners=False)
-        if (pad_h, pad_w) != (height, width):
-            x = torch.nn.functional.pad(x, (0, pad_w - width, 0, pad_h - height), value=114 / 255)
-        if channels_last:
-            x = x.contiguous(memory_format=torch.channels_last)
-        return x.to(torch.bfloat16) if bf16 else x
+    pre, post = yolo_pipeline(frame.rgb, in_w, in_h, cfg.detections, modules)
 
     def network(x, bf16: bool):
         with torch.inference_mode():
@@ -105,23 +92,46 @@ def _peer_yolo(spec: str, cfg: BenchConfig, frame, localize_ms: float,
     model.to(dtype=torch.float32, memory_format=torch.contiguous_format)
     row.gflops = count_flops(lambda: model(pre(False, False))) / 1e9
     pre_ms, _ = _median_ms(lambda: pre(channels_last, bf16), cfg.repeats, cfg.warmup)
+    post_ms, masks = _median_ms(lambda: post(pred, protos), cfg.repeats, cfg.warmup)
+    row.detections = len(masks)
+    row.stages_ms = {"preprocess": pre_ms, "model": row.forward_ms[best], "postprocess": post_ms, "localize": localize_ms}
+    return row
 
-    def post():
-        # the same candidate budget SOLOv2 gets (nms_pre): the top 4 x detections boxes enter NMS
-        det = nms.non_max_suppression(pred, 0.0, 0.7, max_det=cfg.detections, nc=1,
-                                      max_nms=CANDIDATES_PER_DETECTION * cfg.detections)[0]
+
+def yolo_pipeline(rgb: np.ndarray, in_w: int, in_h: int, detections: int, modules=None):
+    """A YOLO segmenter's stages around its network for an ``rgb`` frame (uint8 [H, W, 3]) and a
+    ``in_w x in_h`` network input: ``pre(channels_last, bf16)`` -> the letterboxed input (Ultralytics'
+    letterbox: fit, then pad to a stride multiple) and ``post(pred, protos)`` -> bool masks
+    [N, H, W] at the frame's size, as ``Results.masks`` are scaled for use. NMS gets the candidate
+    budget SOLOv2 gets (``nms_pre``): the top ``CANDIDATES_PER_DETECTION x detections`` boxes."""
+    _, nms, ops = modules or _ultralytics()
+    frame_h, frame_w = rgb.shape[:2]
+    scale = min(in_w / frame_w, in_h / frame_h)
+    height, width = int(round(frame_h * scale)), int(round(frame_w * scale))
+    pad_h, pad_w = -(-height // 32) * 32, -(-width // 32) * 32
+
+    def pre(channels_last: bool = False, bf16: bool = False) -> torch.Tensor:
+        x = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float().div_(255.0)[None]
+        if (height, width) != (frame_h, frame_w):
+            x = torch.nn.functional.interpolate(x, size=(height, width), mode="bilinear", align_corners=False)
+        if (pad_h, pad_w) != (height, width):
+            x = torch.nn.functional.pad(x, (0, pad_w - width, 0, pad_h - height), value=114 / 255)
+        if channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        return x.to(torch.bfloat16) if bf16 else x
+
+    def post(pred: torch.Tensor, protos: torch.Tensor) -> np.ndarray:
+        det = nms.non_max_suppression(pred, 0.0, 0.7, max_det=detections, nc=1,
+                                      max_nms=CANDIDATES_PER_DETECTION * detections)[0]
         if len(det) == 0:
-            return np.zeros((0, height, width), bool)
+            return np.zeros((0, frame_h, frame_w), bool)
         masks = ops.process_mask(protos[0], det[:, 6:], det[:, :4], (pad_h, pad_w), upsample=True)[:, :height, :width]
-        if (height, width) != (frame_h, frame_w):  # back to the frame, as Results.masks are scaled for use
+        if (height, width) != (frame_h, frame_w):
             masks = torch.nn.functional.interpolate(masks[None].float(), size=(frame_h, frame_w), mode="bilinear",
                                                     align_corners=False)[0]
         return (masks > 0.5).cpu().numpy()
 
-    post_ms, masks = _median_ms(post, cfg.repeats, cfg.warmup)
-    row.detections = len(masks)
-    row.stages_ms = {"preprocess": pre_ms, "model": row.forward_ms[best], "postprocess": post_ms, "localize": localize_ms}
-    return row
+    return pre, post
 
 
 def _openvino_network(module: torch.nn.Module, example: torch.Tensor, bf16: bool) -> Callable[[torch.Tensor], Any]:

@@ -34,7 +34,9 @@ from pomona.errors import ModelError
 from pomona.inference.config import InferenceConfig
 from pomona.inference.fusion import fuse_conv_activation, fuse_conv_bn
 from pomona.inference.rewrite import rewrite_solov2_network
+from pomona.models.channel_groups import DEFAULT_GROUPS, group_wide_blocks
 from pomona.models.export import _NetworkOutputs
+from pomona.utils.memory import release_free_heap
 
 __all__ = ["SOLOv2Inference", "GenericInference", "prepare_inference"]
 
@@ -83,6 +85,11 @@ class SOLOv2Inference(nn.Module):
         # pieces; inductor does its own folding, so the compile backend runs without them.
         self.rewrites = (rewrite_solov2_network(network) if self.config.rewrite and self.config.backend != "compile"
                          else [])
+        if self.config.rewrite and self.config.backend in _EXPORTED:
+            # exported graphs only: the same time there, less activation memory (eager keeps one conv each)
+            grouped = group_wide_blocks(network)
+            if grouped:
+                self.rewrites.append(f"{len(grouped)} wide MBConv blocks in {DEFAULT_GROUPS} channel groups")
         if self.config.channels_last:
             network.to(memory_format=torch.channels_last)
         self.network = network
@@ -167,6 +174,7 @@ class SOLOv2Inference(nn.Module):
         run = self._sessions.get(key)
         if run is None:
             run = self._sessions[key] = self._export_session(key)
+            release_free_heap()  # the export's garbage: a robot process should not carry it
         outs = [torch.from_numpy(o) for o in run(x.detach().cpu().float().contiguous().numpy())]
         n = self.num_levels
         return outs[:n], outs[n : 2 * n], outs[2 * n]

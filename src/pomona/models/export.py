@@ -15,6 +15,7 @@ inside the ONNX file as metadata (key ``pomona``).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import io
 import json
@@ -27,6 +28,7 @@ import torch.nn as nn
 from torch import Tensor
 
 from pomona.errors import CheckpointError, ModelError
+from pomona.models.channel_groups import group_wide_blocks
 from pomona.models.solov2.postprocess import PostprocessConfig, predict_batch
 from pomona.models.runner import ExportedRunner, transform_metadata
 from pomona.utils.io import atomic_write_bytes
@@ -112,7 +114,9 @@ def export_onnx(model: nn.Module, path: PathLike, input_size: Tuple[int, int] = 
     if height % divisor or width % divisor:
         raise ModelError(f"export input size {height}x{width} must be a multiple of {divisor}", path)
     meta = _metadata(model, (height, width))
-    wrapper = _NetworkOutputs(model.network).eval()
+    network = copy.deepcopy(model.network).eval()
+    group_wide_blocks(network)  # a smaller activation arena for the runtime, the same numbers
+    wrapper = _NetworkOutputs(network).eval()
     num_levels = len(model.network.head.num_grids)
     buffer = io.BytesIO()
     with torch.no_grad():

@@ -59,14 +59,14 @@ def matrix_nms(
     if len(scores) == 0:
         return _empty(masks, scores, labels)
 
-    flat = masks.reshape(len(masks), -1).float()
-    area = flat.sum(1) if mask_area is None else mask_area.float()
+    flat = masks.reshape(len(masks), -1)
+    area = flat.sum(1, dtype=torch.float32) if mask_area is None else mask_area.float()
     scores, order = scores.sort(descending=True)
     if nms_pre > 0:
         order, scores = order[:nms_pre], scores[:nms_pre]
-    flat, area, sorted_labels = flat[order], area[order], labels[order]
+    area, sorted_labels = area[order], labels[order]
 
-    inter = flat @ flat.t()
+    inter = _pairwise_intersections(flat, order)
     union = area[:, None] + area[None, :] - inter
     # iou[i, j] for i ranked above j only; empty-vs-empty union is 0 and counts as no overlap.
     iou = torch.where(union > 0, inter / union.clamp(min=1e-6), torch.zeros_like(inter)).triu(diagonal=1)
@@ -91,3 +91,21 @@ def matrix_nms(
         resort, scores = resort[:max_num], scores[:max_num]
     keep_inds = keep_inds[resort]
     return scores, sorted_labels[resort], masks[keep_inds], keep_inds
+
+
+#: elements of one float block of :func:`_pairwise_intersections` (4 MB)
+_BLOCK_ELEMENTS = 1 << 20
+
+
+def _pairwise_intersections(flat: Tensor, order: Tensor) -> Tensor:
+    """``float32[n, n]``: ``flat[order] @ flat[order].T`` for binary ``flat [N, P]``, accumulated
+    over blocks of pixel columns, so only one small float block of the masks exists at a time
+    (at 1280x720 a float copy of 120 masks at 1/4 scale is 28 MB). Sums of 0/1 products stay
+    exact integers in float32 below 2^24 pixels, as in a single matmul."""
+    n, pixels = len(order), flat.shape[1]
+    inter = torch.zeros((n, n), dtype=torch.float32, device=flat.device)
+    step = max(4096, _BLOCK_ELEMENTS // max(n, 1))
+    for start in range(0, pixels, step):
+        block = flat[order, start : start + step].float()
+        inter.addmm_(block, block.t())
+    return inter

@@ -124,6 +124,8 @@ def dynamic_masks(kernels: Tensor, mask_feats: Tensor, centres: Optional[Tensor]
     with torch.autocast(device_type=feats.device.type, enabled=False):
         coef = _prior_to_monomials(kernels[:, channels:].float(), centres.float())
         prior = coef @ prior_monomials(height, width, feats.device, torch.float32)
+        if not torch.is_grad_enabled():  # inference: one fp32 [N, H, W] buffer, not three
+            return prior.addmm_(kernels[:, :channels].float(), feats.float()).reshape(-1, height, width)
     logits = kernels[:, :channels] @ feats
     return (logits.float() + prior).reshape(-1, height, width)
 

@@ -128,7 +128,7 @@ def predict_image(
     if not bool(keep.all()):  # (indexing copies every mask: skip it when nothing is dropped)
         mask_probs, binary, area = mask_probs[keep], binary[keep], area[keep]
         classes, cell_scores = classes[keep], cell_scores[keep]
-    maskness = (mask_probs * binary).flatten(1).sum(1) / area
+    maskness = _sum_where(mask_probs, binary) / area
     cell_scores = cell_scores * maskness
 
     scores_out, labels_out, _, keep_inds = matrix_nms(
@@ -164,6 +164,15 @@ def predict_image(
         "scores": scores_out.float(),
         "masks": masks.float(),
     }
+
+
+def _sum_where(probs: Tensor, binary: Tensor, chunk: int = 16) -> Tensor:
+    """``(probs * binary).flatten(1).sum(1)`` a few masks at a time: no full-size product
+    (28 MB for 120 candidates at 1280x720)."""
+    out = probs.new_empty(len(probs))
+    for start in range(0, len(probs), chunk):
+        out[start : start + chunk] = (probs[start : start + chunk] * binary[start : start + chunk]).flatten(1).sum(1)
+    return out
 
 
 def bilinear_matrix(in_size: int, out_size: int) -> Tensor:
