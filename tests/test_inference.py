@@ -397,3 +397,15 @@ def test_cli_predict_runs_and_reports_the_path(tmp_path, capsys, flags, precisio
     assert path["backend"] == backend and path["fast_postprocess"] == (flags != ["--reference"])
     if precision:
         assert path["precision"] == precision
+
+
+def test_preprocess_without_resize_is_the_transforms_batch_and_resizing_frames_use_the_transform():
+    model = build_model("solov2_edge_p34_slim", pretrained=False, min_size=480, max_size=640).eval()
+    runner = prepare_inference(model, InferenceConfig(backend="openvino"))
+    gen = torch.Generator().manual_seed(0)
+    for shapes in ([(480, 640)], [(480, 640), (480, 600)], [(470, 630)], [(240, 320)]):
+        images = [torch.rand(3, h, w, generator=gen) for h, w in shapes]
+        expected, _ = model.transform(images)
+        x, sizes, originals = runner.preprocess(images)
+        assert torch.equal(x, expected.tensors), shapes  # bit for bit, resized or not
+        assert sizes == [tuple(s) for s in expected.image_sizes] and originals == shapes

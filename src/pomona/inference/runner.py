@@ -20,6 +20,7 @@ from __future__ import annotations
 import copy
 import io
 import logging
+import math
 import os
 import time
 import warnings
@@ -28,6 +29,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import torch
 import torch.nn as nn
 from torch import Tensor
+from torchvision.models.detection.transform import GeneralizedRCNNTransform
 
 from pomona.models.input_size import check_images_fit, find_transform
 from pomona.errors import ModelError
@@ -119,13 +121,16 @@ class SOLOv2Inference(nn.Module):
         check_images_fit(images, self.transform)
         original_sizes = [tuple(int(v) for v in img.shape[-2:]) for img in images]
         with torch.inference_mode():
-            image_list, _ = self.transform([img.to(self.device, torch.float32) for img in images])
-            x = image_list.tensors
+            batch = _unresized_batch(self.transform, images, self.device)
+            if batch is None:
+                image_list, _ = self.transform([img.to(self.device, torch.float32) for img in images])
+                batch = image_list.tensors, [tuple(s) for s in image_list.image_sizes]
+            x, image_sizes = batch
             if self.config.backend not in _EXPORTED:
                 x = x.to(self.dtype)
                 if self.config.channels_last:
                     x = x.contiguous(memory_format=torch.channels_last)
-        return x, [tuple(s) for s in image_list.image_sizes], original_sizes
+        return x, image_sizes, original_sizes
 
     def run_network(self, x: Tensor) -> Tuple[List[Tensor], List[Tensor], Tensor]:
         """The network forward on a pre-processed batch -> (cate logits, kernels, mask features)."""
@@ -205,6 +210,35 @@ class SOLOv2Inference(nn.Module):
                 raise ModelError("the onnxruntime path needs pomona[deploy] (pip install onnx onnxruntime)") from exc
         # the same reader that serves files written by export_onnx (pomona predict --model x.onnx)
         return open_session(self._onnx_bytes(shape), self.config.backend, self.precision, torch.get_num_threads())
+
+
+def _unresized_batch(transform: nn.Module, images: Sequence[Tensor], device: torch.device
+                     ) -> Optional[Tuple[Tensor, List[Tuple[int, int]]]]:
+    """torchvision's ``GeneralizedRCNNTransform`` at evaluation for images it would not resize
+    (scale exactly 1), normalised straight into the zero-padded batch: the same numbers as the
+    transform (the same subtraction and division per pixel) without its two intermediate copies
+    of every image (22 MB at 1280x720). None where it would resize (the transform then runs)."""
+    if type(transform) is not GeneralizedRCNNTransform or transform.training or transform.fixed_size is not None:
+        return None
+    size, max_size = float(transform.min_size[-1]), float(transform.max_size)
+    for img in images:
+        h, w = (int(v) for v in img.shape[-2:])
+        if min(size / min(h, w), max_size / max(h, w)) != 1.0:
+            return None
+    stride = float(transform.size_divisible)
+    height = int(math.ceil(max(int(img.shape[-2]) for img in images) / stride) * stride)
+    width = int(math.ceil(max(int(img.shape[-1]) for img in images) / stride) * stride)
+    batch = torch.zeros((len(images), 3, height, width), dtype=torch.float32, device=device)
+    mean = torch.as_tensor(transform.image_mean, dtype=torch.float32, device=device)[:, None, None]
+    std = torch.as_tensor(transform.image_std, dtype=torch.float32, device=device)[:, None, None]
+    sizes = []
+    for i, img in enumerate(images):
+        h, w = (int(v) for v in img.shape[-2:])
+        view = batch[i, :, :h, :w]
+        view.copy_(img)
+        view.sub_(mean).div_(std)
+        sizes.append((h, w))
+    return batch, sizes
 
 
 class GenericInference(nn.Module):

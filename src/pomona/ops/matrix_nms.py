@@ -7,6 +7,8 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor
 
+from pomona.ops.bool_reductions import any_along, count_on
+
 __all__ = ["matrix_nms"]
 
 
@@ -59,14 +61,13 @@ def matrix_nms(
     if len(scores) == 0:
         return _empty(masks, scores, labels)
 
-    flat = masks.reshape(len(masks), -1)
-    area = flat.sum(1, dtype=torch.float32) if mask_area is None else mask_area.float()
+    area = count_on(masks) if mask_area is None else mask_area.float()
     scores, order = scores.sort(descending=True)
     if nms_pre > 0:
         order, scores = order[:nms_pre], scores[:nms_pre]
     area, sorted_labels = area[order], labels[order]
 
-    inter = _pairwise_intersections(flat, order)
+    inter = _pairwise_intersections(masks, order)
     union = area[:, None] + area[None, :] - inter
     # iou[i, j] for i ranked above j only; empty-vs-empty union is 0 and counts as no overlap.
     iou = torch.where(union > 0, inter / union.clamp(min=1e-6), torch.zeros_like(inter)).triu(diagonal=1)
@@ -97,15 +98,62 @@ def matrix_nms(
 _BLOCK_ELEMENTS = 1 << 20
 
 
-def _pairwise_intersections(flat: Tensor, order: Tensor) -> Tensor:
-    """``float32[n, n]``: ``flat[order] @ flat[order].T`` for binary ``flat [N, P]``, accumulated
-    over blocks of pixel columns, so only one small float block of the masks exists at a time
-    (at 1280x720 a float copy of 120 masks at 1/4 scale is 28 MB). Sums of 0/1 products stay
-    exact integers in float32 below 2^24 pixels, as in a single matmul."""
-    n, pixels = len(order), flat.shape[1]
-    inter = torch.zeros((n, n), dtype=torch.float32, device=flat.device)
-    step = max(4096, _BLOCK_ELEMENTS // max(n, 1))
-    for start in range(0, pixels, step):
-        block = flat[order, start : start + step].float()
-        inter.addmm_(block, block.t())
+def _extent(on: Tensor) -> Tuple[Tensor, Tensor]:
+    """First and last True index along dim 1 of ``bool[n, L]`` (rows without one: L and -1)."""
+    length = on.shape[1]
+    index = torch.arange(length, device=on.device)
+    first = torch.where(on, index, length).amin(1)
+    last = torch.where(on, index, -1).amax(1)
+    return first, last
+
+
+def _overlap_clusters(masks: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Bounding boxes ``(y0, y1, x0, x1)`` of ``masks [n, H, W]`` and a cluster label per mask:
+    masks whose boxes overlap, directly or through others, share a label (label propagation on
+    the box-overlap graph); an empty mask is a cluster of its own."""
+    rows, cols = any_along(masks, 2), any_along(masks, 1)
+    y0, y1 = _extent(rows)
+    x0, x1 = _extent(cols)
+    present = y1 >= 0
+    adjacent = ((y0[:, None] <= y1[None, :]) & (y0[None, :] <= y1[:, None]) & (x0[:, None] <= x1[None, :])
+                & (x0[None, :] <= x1[:, None]) & present[:, None] & present[None, :])
+    adjacent |= torch.eye(len(masks), dtype=torch.bool, device=masks.device)
+    label = torch.arange(len(masks), device=masks.device)
+    while True:  # converges in as many rounds as the longest chain of overlaps
+        new = torch.where(adjacent, label[None, :], len(masks)).amin(1)
+        if torch.equal(new, label):
+            return y0, y1, x0, x1, label
+        label = new
+
+
+def _pairwise_intersections(masks: Tensor, order: Tensor) -> Tensor:
+    """``float32[n, n]``: ``flat @ flat.T`` for the binary masks ``masks[order]`` (``[N, H, W]``)
+    flattened, computed only where it can be non-zero: per cluster of masks whose bounding boxes
+    overlap (:func:`_overlap_clusters`), over the cluster's box, a band of rows at a time (one
+    small float block of the masks exists at a time; a float copy of 120 masks at 1/4 scale of
+    1280x720 would be 28 MB). Duplicates of one fruit form a cluster, separate fruit do not, so
+    this is a fraction of the full product; masks spread over the whole frame make it the full
+    product. Exact: integer counts in float32 below 2^24 pixels, as in a single matmul."""
+    if masks.dim() == 2:
+        masks = masks[:, None, :]
+    ranked = masks[order]
+    n = len(ranked)
+    inter = torch.zeros((n, n), dtype=torch.float32, device=masks.device)
+    if n == 0:
+        return inter
+    y0, y1, x0, x1, label = _overlap_clusters(ranked)
+    area = count_on(ranked)
+    inter[torch.arange(n), torch.arange(n)] = area
+    sizes = torch.bincount(label, minlength=n)
+    for root in (sizes > 1).nonzero().flatten().tolist():
+        members = (label == root).nonzero().flatten()
+        top, bottom = int(y0[members].min()), int(y1[members].max()) + 1
+        left, right = int(x0[members].min()), int(x1[members].max()) + 1
+        band = max(1, _BLOCK_ELEMENTS // max(len(members) * (right - left), 1))
+        block_inter = torch.zeros((len(members), len(members)), dtype=torch.float32, device=masks.device)
+        crop = ranked[members]
+        for start in range(top, bottom, band):
+            block = crop[:, start : min(start + band, bottom), left:right].reshape(len(members), -1).float()
+            block_inter.addmm_(block, block.t())
+        inter[members[:, None], members[None, :]] = block_inter
     return inter

@@ -15,6 +15,7 @@ from torch import Tensor
 from torchvision.ops import masks_to_boxes
 
 from pomona.models.solov2.losses import cell_centres, dynamic_masks, prior_unit
+from pomona.ops.bool_reductions import any_along, count_on
 from pomona.ops.matrix_nms import matrix_nms
 
 __all__ = ["PostprocessConfig", "point_nms", "predict_image", "predict_batch", "paste_masks", "paste_masks_in_boxes",
@@ -121,7 +122,7 @@ def predict_image(
         centres = None
     mask_probs = dynamic_masks(flat_kernels[cells], mask_feats, centres).sigmoid_()
     binary = mask_probs > cfg.mask_thr
-    area = binary.flatten(1).sum(1).float()
+    area = count_on(binary)
     keep = area > cell_strides[cells]
     if not bool(keep.any()):
         return empty_result(original_size, mask_feats.device)
@@ -153,7 +154,7 @@ def predict_image(
     masks = paste_masks(mask_probs[keep_inds], input_size, image_size, original_size)
     final_binary = masks[:, 0] > cfg.mask_thr
     # A mask that vanishes when resized to the original size has no box: drop it.
-    present = final_binary.flatten(1).any(1)
+    present = any_along(final_binary.flatten(1), 1)
     masks, scores_out, labels_out, final_binary = masks[present], scores_out[present], labels_out[present], final_binary[present]
     boxes = masks_to_boxes(final_binary) if len(masks) else torch.zeros((0, 4), device=masks.device)
     # masks_to_boxes gives inclusive pixel indices; +1 makes xyxy boxes that enclose the pixels.
@@ -255,7 +256,7 @@ def paste_masks_in_boxes(
     boxes = torch.zeros((count, 4), dtype=torch.float32)
     if count == 0:
         return out, boxes.to(mask_probs.device)
-    rows_on, cols_on = binary.any(2).cpu(), binary.any(1).cpu()
+    rows_on, cols_on = any_along(binary, 2).cpu(), any_along(binary, 1).cpu()
     big = max(original_size) + max(height, width) + 1
     # Output extent of every mask: the union of what its low-res rows/columns reach.
     y0s = torch.where(rows_on, y_first_out[None], big).amin(1)
