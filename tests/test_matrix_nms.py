@@ -126,3 +126,19 @@ def test_intersections_accumulated_over_pixel_blocks_equal_one_matmul(monkeypatc
     expected = scores_in[by_score] * _naive_decay(masks[by_score], labels[by_score].tolist(), None, "gaussian", 2.0)
     by_input = dict(zip(by_score.tolist(), expected.tolist()))
     assert scores.tolist() == pytest.approx([by_input[k] for k in keep.tolist()], abs=1e-5)
+
+
+def test_intersections_of_separate_clusters_equal_the_full_product():
+    from pomona.ops.matrix_nms import _overlap_clusters, _pairwise_intersections
+
+    # three groups of overlapping squares far apart, an empty mask, and a chain a-b-c where a and c
+    # do not overlap but share a cluster through b
+    masks = torch.stack([_square(2, 2, 6, (64, 64)), _square(4, 4, 6, (64, 64)), _square(40, 40, 8, (64, 64)),
+                         _square(44, 44, 8, (64, 64)), torch.zeros(64, 64, dtype=torch.bool),
+                         _square(2, 40, 5, (64, 64)), _square(5, 43, 5, (64, 64)), _square(8, 46, 5, (64, 64))])
+    *_, label = _overlap_clusters(masks)
+    groups = {tuple((label == v).nonzero().flatten().tolist()) for v in label.unique().tolist()}
+    assert groups == {(0, 1), (2, 3), (4,), (5, 6, 7)}
+    order = torch.tensor([7, 3, 0, 4, 1, 6, 2, 5])
+    flat = masks.flatten(1)[order].float()
+    assert torch.equal(_pairwise_intersections(masks, order), flat @ flat.t())

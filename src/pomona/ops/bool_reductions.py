@@ -7,10 +7,12 @@ reinterpretation is free): 1.7 ms against 0.3 ms for ``any`` over 120 masks of 1
 
 from __future__ import annotations
 
+from typing import Tuple
+
 import torch
 from torch import Tensor
 
-__all__ = ["any_along", "count_on"]
+__all__ = ["any_along", "count_on", "extent"]
 
 
 def any_along(masks: Tensor, dim: int) -> Tensor:
@@ -26,3 +28,10 @@ def count_on(masks: Tensor) -> Tensor:
     if flat.dtype == torch.bool:
         return flat.view(torch.uint8).sum(1).float()
     return (flat != 0).sum(1).float()
+
+
+def extent(on: Tensor) -> Tuple[Tensor, Tensor]:
+    """First and last True index along dim 1 of ``bool[n, L]`` (rows without one: ``L`` and ``-1``)."""
+    length = on.shape[1]
+    index = torch.arange(length, device=on.device)
+    return torch.where(on, index, length).amin(1), torch.where(on, index, -1).amax(1)

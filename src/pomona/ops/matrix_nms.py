@@ -7,7 +7,7 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor
 
-from pomona.ops.bool_reductions import any_along, count_on
+from pomona.ops.bool_reductions import any_along, count_on, extent
 
 __all__ = ["matrix_nms"]
 
@@ -98,22 +98,13 @@ def matrix_nms(
 _BLOCK_ELEMENTS = 1 << 20
 
 
-def _extent(on: Tensor) -> Tuple[Tensor, Tensor]:
-    """First and last True index along dim 1 of ``bool[n, L]`` (rows without one: L and -1)."""
-    length = on.shape[1]
-    index = torch.arange(length, device=on.device)
-    first = torch.where(on, index, length).amin(1)
-    last = torch.where(on, index, -1).amax(1)
-    return first, last
-
-
 def _overlap_clusters(masks: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Bounding boxes ``(y0, y1, x0, x1)`` of ``masks [n, H, W]`` and a cluster label per mask:
     masks whose boxes overlap, directly or through others, share a label (label propagation on
     the box-overlap graph); an empty mask is a cluster of its own."""
     rows, cols = any_along(masks, 2), any_along(masks, 1)
-    y0, y1 = _extent(rows)
-    x0, x1 = _extent(cols)
+    y0, y1 = extent(rows)
+    x0, x1 = extent(cols)
     present = y1 >= 0
     adjacent = ((y0[:, None] <= y1[None, :]) & (y0[None, :] <= y1[:, None]) & (x0[:, None] <= x1[None, :])
                 & (x0[None, :] <= x1[:, None]) & present[:, None] & present[None, :])

@@ -15,7 +15,7 @@ from torch import Tensor
 from torchvision.ops import masks_to_boxes
 
 from pomona.models.solov2.losses import cell_centres, dynamic_masks, prior_unit
-from pomona.ops.bool_reductions import any_along, count_on
+from pomona.ops.bool_reductions import any_along, count_on, extent
 from pomona.ops.matrix_nms import matrix_nms
 
 __all__ = ["PostprocessConfig", "point_nms", "predict_image", "predict_batch", "paste_masks", "paste_masks_in_boxes",
@@ -265,18 +265,19 @@ def paste_masks_in_boxes(
     x1s = torch.where(cols_on, x_last_out[None], -1).amax(1)
     valid = (y1s >= y0s) & (x1s >= x0s)  # False where the support lies only in the padding
     probs = mask_probs.float()
+    # plain ints for the loop: indexing with tensor scalars costs more than the small matmuls
+    y0l, y1l, x0l, x1l = y0s.tolist(), y1s.tolist(), x0s.tolist(), x1s.tolist()
+    yfi, yli, xfi, xli = y_first_in.tolist(), y_last_in.tolist(), x_first_in.tolist(), x_last_in.tolist()
     for i in valid.nonzero().flatten().tolist():
-        y0, y1, x0, x1 = int(y0s[i]), int(y1s[i]), int(x0s[i]), int(x1s[i])
-        r0, r1 = int(y_first_in[y0]), int(y_last_in[y1])
-        c0, c1 = int(x_first_in[x0]), int(x_last_in[x1])
+        y0, y1, x0, x1 = y0l[i], y1l[i], x0l[i], x1l[i]
+        r0, r1, c0, c1 = yfi[y0], yli[y1], xfi[x0], xli[x1]
         crop = ay[y0 : y1 + 1, r0 : r1 + 1] @ probs[i, r0 : r1 + 1, c0 : c1 + 1] @ ax[x0 : x1 + 1, c0 : c1 + 1].t()
         out[i, y0 : y1 + 1, x0 : x1 + 1] = crop > mask_thr
-        # (a float max is ~10x faster than torch.any over a bool map on the CPU)
-        on_rows, on_cols = crop.amax(1) > mask_thr, crop.amax(0) > mask_thr
-        if bool(on_rows.any()):
-            top, bottom = int(on_rows.byte().argmax()), len(on_rows) - int(on_rows.flip(0).byte().argmax())
-            left, right = int(on_cols.byte().argmax()), len(on_cols) - int(on_cols.flip(0).byte().argmax())
-            boxes[i] = torch.tensor([x0 + left, y0 + top, x0 + right, y0 + bottom], dtype=torch.float32)
+    # the boxes of all masks at once: first and last row / column with a pixel on
+    top, bottom = extent(any_along(out, 2))
+    left, right = extent(any_along(out, 1))
+    present = bottom >= 0
+    boxes[present] = torch.stack([left, top, right + 1, bottom + 1], 1)[present].float().cpu()
     return out, boxes.to(mask_probs.device)
 
 
