@@ -209,6 +209,8 @@ def test_score_floor_drops_only_low_scores(demo_model, scenes, reference_outputs
 
 
 def test_generic_path_for_rcnn_baselines():
+    # seeded: with random weights the 100th and 101st boxes can tie, and either path may keep either
+    torch.manual_seed(0)
     model = build_model("faster_rcnn_lite0_fpn", pretrained=False, min_size=128, max_size=160).eval()
     image = torch.rand(3, 120, 160)
     with torch.no_grad():
