@@ -134,7 +134,7 @@ def test_unreadable_cache_files_are_trained_again_or_refused(tmp_path, monkeypat
 
 @needs_ultralytics
 @pytest.mark.slow
-def test_yolo_rows_say_which_weights_they_used(tiny_weights):
+def test_yolo_rows_say_which_weights_they_used(tiny_weights, monkeypatch):
     from pomona.bench.memory import _memory_child
     from pomona.bench.peers import bench_peer
     from pomona.bench.report import format_report
@@ -157,8 +157,20 @@ def test_yolo_rows_say_which_weights_they_used(tiny_weights):
     start = lines.index("weights per row:")
     assert lines[start + 1].split() [:2] == [MODEL, "trained:"] and lines[start + 1].endswith(f"cached at {path}")
     assert lines[start + 2].split() == [MODEL, "random"]
+    from pomona.bench import memory as memory_module
+
+    posts = []
+    real_pipeline = memory_module.yolo_pipeline
+
+    def spying_pipeline(*args, **kwargs):
+        pre, post = real_pipeline(*args, **kwargs)
+        return pre, lambda *a: posts.append(post(*a)) or posts[-1]
+
+    monkeypatch.setattr(memory_module, "yolo_pipeline", spying_pipeline)
     memory = _memory_child(MODEL, 128, 96, 5, "eager", "trained", str(path))
     assert memory["peak_mb"] >= memory["after_build_mb"] > 0
+    # the memory row post-processes like the timed row: 5 masks of the frame's size, every frame
+    assert len(posts) == 4 and all(p.shape == (5, 96, 128) for p in posts)
 
 
 @needs_ultralytics

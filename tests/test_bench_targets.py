@@ -109,6 +109,25 @@ def test_the_peak_while_inferring_is_measured_apart_from_the_build():
     assert _peak_rss_mb() < high - 150
 
 
+def test_a_pomona_memory_row_runs_its_whole_pipeline_on_the_benchmark_frame(monkeypatch):
+    from pomona.bench.memory import _memory_child
+    from pomona.inference.runner import SOLOv2Inference
+
+    calls = []
+    real = SOLOv2Inference.postprocess
+
+    def counting(self, *args, **kwargs):
+        calls.append(args[-1])  # the original frame sizes
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(SOLOv2Inference, "postprocess", counting)
+    memory = _memory_child(EDGE_DESIGN, 128, 96, 5, "eager", "random")
+    assert calls == [[(96, 128)]] * 4  # the first frame and the three measured ones, post-processed
+    assert memory["peak_mb"] >= memory["after_build_mb"] > memory["after_import_mb"] > 0
+    if "inference_peak_mb" in memory:
+        assert 0 < memory["inference_peak_mb"] <= memory["peak_mb"] + 1
+
+
 def test_bench_ratios_reads_runs_and_gives_the_medians(tmp_path, capsys):
     import json
     import sys
