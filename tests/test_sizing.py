@@ -300,3 +300,17 @@ def test_real_reference_spheres_and_calipered_apples(shared_data):
     for tag, apple in by_tag.items():
         assert apple.size_estimator == "silhouette" and apple.reason != "merged"
         assert apple.diameter_m == pytest.approx(scene.caliper_m[tag], rel=0.2)
+
+
+def test_closed_form_3x3_solve_matches_lapack_and_refuses_singular_systems():
+    from pomona.ops.sizing import _solve3
+
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        a = rng.normal(size=(6, 3))
+        m = a.T @ a  # symmetric, as the normal equations of the circle fits
+        v = rng.normal(size=3)
+        np.testing.assert_allclose(_solve3(m, v), np.linalg.solve(m, v), rtol=1e-9, atol=1e-12)
+    singular = np.outer([1.0, 2.0, 3.0], [1.0, 2.0, 3.0])
+    assert _solve3(singular, np.ones(3)) is None
+    assert _solve3(np.full((3, 3), np.nan), np.ones(3)) is None

@@ -186,8 +186,25 @@ def rectify(rays: np.ndarray, axis: np.ndarray) -> Tuple[np.ndarray, np.ndarray,
     half-angle ``theta`` around ``axis`` maps to the circle of radius ``tan(theta)`` at the origin.
     """
     e1, e2 = _basis(axis)
-    scaled = rays / (rays @ axis)[:, None]
-    return np.stack([scaled @ e1, scaled @ e2], axis=1), e1, e2
+    return (rays @ np.stack([e1, e2], axis=1)) / (rays @ axis)[:, None], e1, e2
+
+
+def _solve3(m: np.ndarray, v: np.ndarray) -> Optional[np.ndarray]:
+    """``m^-1 v`` for one symmetric 3x3 system by Cramer's rule (``None`` when singular).
+
+    The fits below solve hundreds of these per frame; ``np.linalg.solve``'s per-call overhead was
+    a tenth of the localization time.
+    """
+    (a, b, c), (_, e, f), (_, _, i) = m.tolist()
+    d0, d1, d2 = v.tolist()
+    c0, c1, c2 = e * i - f * f, c * f - b * i, b * f - c * e  # first column of the adjugate
+    det = a * c0 + b * c1 + c * c2
+    if not det or not np.isfinite(det):
+        return None
+    x = (d0 * c0 + d1 * c1 + d2 * c2) / det
+    y = (d0 * c1 + d1 * (a * i - c * c) + d2 * (b * c - a * f)) / det
+    z = (d0 * c2 + d1 * (b * c - a * f) + d2 * (a * e - b * b)) / det
+    return np.array([x, y, z])
 
 
 def _kasa(points: np.ndarray) -> Optional[Tuple[np.ndarray, float]]:
@@ -196,9 +213,8 @@ def _kasa(points: np.ndarray) -> Optional[Tuple[np.ndarray, float]]:
     a[:, :2] = 2.0 * points
     a[:, 2] = 1.0
     b = (points * points).sum(1)
-    try:
-        sol = np.linalg.solve(a.T @ a, a.T @ b)
-    except np.linalg.LinAlgError:
+    sol = _solve3(a.T @ a, a.T @ b)
+    if sol is None:
         return None
     centre = sol[:2]
     r2 = sol[2] + centre @ centre
@@ -217,9 +233,8 @@ def _geometric_circle(points: np.ndarray, centre: np.ndarray, radius: float, ste
         dist = np.maximum(np.sqrt((diff * diff).sum(1)), 1e-12)
         residual = dist - params[2]
         jac[:, :2] = -diff / dist[:, None]
-        try:
-            step = np.linalg.solve(jac.T @ jac, -(jac.T @ residual))
-        except np.linalg.LinAlgError:
+        step = _solve3(jac.T @ jac, -(jac.T @ residual))
+        if step is None:
             break
         params = params + step
         if np.abs(step).max() < 1e-4:
@@ -348,7 +363,6 @@ def fit_silhouette(
         axis = axis + (centre[0] * e1 + centre[1] * e2) / focal
         axis /= np.linalg.norm(axis)
     xy, e1, e2 = rectify(rays, axis)
-    points = focal * xy[inliers]
     centre = np.zeros(2)  # the axis now goes through the circle's centre
     points = focal * xy[inliers]
     coverage = _coverage(points, centre)
