@@ -67,7 +67,7 @@ def matrix_nms(
         order, scores = order[:nms_pre], scores[:nms_pre]
     area, sorted_labels = area[order], labels[order]
 
-    inter = _pairwise_intersections(masks, order)
+    inter = _pairwise_intersections(masks, order, area)  # (its diagonal is not used below)
     union = area[:, None] + area[None, :] - inter
     # iou[i, j] for i ranked above j only; empty-vs-empty union is 0 and counts as no overlap.
     iou = torch.where(union > 0, inter / union.clamp(min=1e-6), torch.zeros_like(inter)).triu(diagonal=1)
@@ -117,14 +117,15 @@ def _overlap_clusters(masks: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor, Te
         label = new
 
 
-def _pairwise_intersections(masks: Tensor, order: Tensor) -> Tensor:
+def _pairwise_intersections(masks: Tensor, order: Tensor, area: Optional[Tensor] = None) -> Tensor:
     """``float32[n, n]``: ``flat @ flat.T`` for the binary masks ``masks[order]`` (``[N, H, W]``)
     flattened, computed only where it can be non-zero: per cluster of masks whose bounding boxes
     overlap (:func:`_overlap_clusters`), over the cluster's box, a band of rows at a time (one
     small float block of the masks exists at a time; a float copy of 120 masks at 1/4 scale of
     1280x720 would be 28 MB). Duplicates of one fruit form a cluster, separate fruit do not, so
     this is a fraction of the full product; masks spread over the whole frame make it the full
-    product. Exact: integer counts in float32 below 2^24 pixels, as in a single matmul."""
+    product. Exact: integer counts in float32 below 2^24 pixels, as in a single matmul.
+    ``area``: the ranked masks' pixel counts when the caller has them (the diagonal), else counted."""
     if masks.dim() == 2:
         masks = masks[:, None, :]
     ranked = masks[order]
@@ -133,8 +134,7 @@ def _pairwise_intersections(masks: Tensor, order: Tensor) -> Tensor:
     if n == 0:
         return inter
     y0, y1, x0, x1, label = _overlap_clusters(ranked)
-    area = count_on(ranked)
-    inter[torch.arange(n), torch.arange(n)] = area
+    inter[torch.arange(n), torch.arange(n)] = count_on(ranked) if area is None else area.float()
     sizes = torch.bincount(label, minlength=n)
     for root in (sizes > 1).nonzero().flatten().tolist():
         members = (label == root).nonzero().flatten()
