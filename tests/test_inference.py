@@ -199,6 +199,49 @@ def test_openvino_paths_match_reference(demo_model, scenes, reference_outputs):
     assert np.mean(diffs <= 0.06) >= 0.9 and np.median(diffs) <= 0.02, diffs
 
 
+def test_candidate_masks_in_chunks_give_the_same_detections(demo_model, scenes, monkeypatch):
+    """Large frames make the candidates' soft masks a chunk at a time and remake the kept ones:
+    forced here at 320x240, the same detections as keeping them all, pasted either way (a matmul
+    over fewer rows may round differently in the last bit: scores to 1e-6, masks to a pixel)."""
+    import pomona.models.solov2.postprocess as post
+
+    for fast in (True, False):
+        runner = prepare_inference(demo_model, InferenceConfig(fast_postprocess=fast))
+        whole = [runner([img])[0] for img in scenes]
+        monkeypatch.setattr(post, "CANDIDATE_BYTES", 0)
+        chunked = [runner([img])[0] for img in scenes]
+        monkeypatch.undo()
+        assert sum(len(w["scores"]) for w in whole) > 0
+        for a, b in zip(whole, chunked):
+            torch.testing.assert_close(b["scores"], a["scores"], rtol=0, atol=1e-6)
+            assert torch.equal(a["labels"], b["labels"])
+            assert (a["boxes"] - b["boxes"]).abs().max() <= 1
+            differing = (a["masks"] > 0.5) != (b["masks"] > 0.5)
+            assert int(differing.flatten(1).sum(1).max()) <= 1
+
+
+@pytest.mark.parametrize("backend", ["onnxruntime", "openvino"])
+def test_exported_outputs_from_run_network_outlive_the_next_call(demo_model, scenes, backend):
+    """forward() reads the runtime's own output buffers; run_network() hands out copies that a
+    caller may keep while the next frame runs."""
+    pytest.importorskip(backend)
+    runner = prepare_inference(demo_model, InferenceConfig(backend=backend))
+    x0, sizes, originals = runner.preprocess([scenes[0]])
+    x1, _, _ = runner.preprocess([scenes[1]])
+    first = runner.run_network(x0)
+    kept = [t.clone() for group in first[:2] for t in group] + [first[2].clone()]
+    second = runner.run_network(x1)
+    again = [t for group in first[:2] for t in group] + [first[2]]
+    assert all(torch.equal(a, b) for a, b in zip(again, kept))
+    assert not torch.equal(second[2], first[2])
+    staged = runner.postprocess(runner.run_network(x0), tuple(x0.shape[-2:]), sizes, originals)[0]
+    direct = runner([scenes[0]])[0]
+    assert len(direct["scores"]) > 0
+    assert torch.equal(direct["scores"], staged["scores"]) and torch.equal(direct["masks"], staged["masks"])
+    runner([scenes[1]])  # the next frame reuses the buffers: the results already returned stay
+    assert torch.equal(direct["scores"], staged["scores"]) and torch.equal(direct["masks"], staged["masks"])
+
+
 def test_score_floor_drops_only_low_scores(demo_model, scenes, reference_outputs):
     floor = 0.3
     runner = prepare_inference(demo_model, InferenceConfig(precision="fp32", score_floor=floor))

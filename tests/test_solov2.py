@@ -327,3 +327,37 @@ def test_maskness_sums_a_few_masks_at_a_time_as_one_product_does():
     for chunk in (1, 16, 64):  # several chunks with a short last one, and one chunk
         torch.testing.assert_close(_sum_where(probs, binary, chunk), expected)
     assert _sum_where(probs[:0], binary[:0]).shape == (0,)
+
+
+@pytest.mark.parametrize("dtype", [torch.bool, torch.float32])
+def test_count_on_counts_in_slices_as_one_sum_does(monkeypatch, dtype):
+    import pomona.ops.bool_reductions as reductions
+
+    gen = torch.Generator().manual_seed(0)
+    masks = (torch.rand(37, 19, 23, generator=gen) > 0.6).to(dtype)
+    expected = (masks != 0).flatten(1).sum(1).float()
+    for chunk in (19 * 23 * 5, 19 * 23 * 36, 1, 1 << 19):  # short last slice, 2 slices, 1 row each, one sum
+        monkeypatch.setattr(reductions, "COUNT_CHUNK", chunk)
+        got = reductions.count_on(masks)
+        assert got.dtype == torch.float32 and torch.equal(got, expected), chunk
+    assert reductions.count_on(masks[:0]).shape == (0,)
+
+
+@pytest.mark.parametrize("prior", [False, True])
+def test_candidate_masks_made_a_chunk_at_a_time_equal_the_whole_batch(prior):
+    from pomona.models.solov2.losses import PRIOR_TERMS
+    from pomona.models.solov2.postprocess import _candidate_masks
+
+    gen = torch.Generator().manual_seed(1)
+    feats = torch.randn(8, 24, 40, generator=gen)
+    kernels = torch.randn(37, 8 + (PRIOR_TERMS if prior else 0), generator=gen) * 0.5
+    centres = torch.rand(37, 4, generator=gen) * 20 + 1 if prior else None
+    probs, binary, area, sums = _candidate_masks(kernels, feats, centres, 0.5)
+    assert probs is not None and binary.dtype == torch.bool and 0 < int(binary.sum()) < binary.numel()
+    torch.testing.assert_close(area, binary.flatten(1).sum(1).float(), rtol=0, atol=0)
+    torch.testing.assert_close(sums, (probs * binary).flatten(1).sum(1))
+    for chunk in (5, 16, 64):
+        none, binary2, area2, sums2 = _candidate_masks(kernels, feats, centres, 0.5, chunk=chunk, max_bytes=0)
+        assert none is None  # not kept: the caller remakes the few it keeps
+        assert torch.equal(binary2, binary) and torch.equal(area2, area)
+        torch.testing.assert_close(sums2, sums)

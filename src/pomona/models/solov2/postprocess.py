@@ -7,7 +7,7 @@ data-dependent steps never enter an exported graph.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, List, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -120,17 +120,17 @@ def predict_image(
                                           scores.device) for lvl, s in zip(kernels, strides)])[cells]
     else:
         centres = None
-    mask_probs = dynamic_masks(flat_kernels[cells], mask_feats, centres).sigmoid_()
-    binary = mask_probs > cfg.mask_thr
-    area = count_on(binary)
+    cell_kernels = flat_kernels[cells]
+    mask_probs, binary, area, prob_sums = _candidate_masks(cell_kernels, mask_feats, centres, cfg.mask_thr)
     keep = area > cell_strides[cells]
     if not bool(keep.any()):
         return empty_result(original_size, mask_feats.device)
     if not bool(keep.all()):  # (indexing copies every mask: skip it when nothing is dropped)
-        mask_probs, binary, area = mask_probs[keep], binary[keep], area[keep]
+        binary, area, prob_sums = binary[keep], area[keep], prob_sums[keep]
+        mask_probs = mask_probs[keep] if mask_probs is not None else None
+        cell_kernels, centres = cell_kernels[keep], centres[keep] if centres is not None else None
         classes, cell_scores = classes[keep], cell_scores[keep]
-    maskness = _sum_where(mask_probs, binary) / area
-    cell_scores = cell_scores * maskness
+    cell_scores = cell_scores * (prob_sums / area)  # maskness
 
     scores_out, labels_out, _, keep_inds = matrix_nms(
         binary, classes, cell_scores, kernel=cfg.kernel, sigma=cfg.sigma, filter_thr=cfg.update_thr,
@@ -142,8 +142,14 @@ def predict_image(
         scores_out, labels_out, keep_inds = scores_out[above], labels_out[above], keep_inds[above]
     if len(keep_inds) == 0:
         return empty_result(original_size, mask_feats.device)
+    if mask_probs is not None:
+        kept_probs, kept_binary = mask_probs[keep_inds], binary[keep_inds]
+    else:  # the kept candidates' soft masks again (a few of them), as _candidate_masks made them
+        kept_probs = dynamic_masks(cell_kernels[keep_inds], mask_feats,
+                                   centres[keep_inds] if centres is not None else None).sigmoid_()
+        kept_binary = kept_probs > cfg.mask_thr
     if paste == "box":
-        final_binary, boxes = paste_masks_in_boxes(mask_probs[keep_inds], binary[keep_inds], input_size, image_size,
+        final_binary, boxes = paste_masks_in_boxes(kept_probs, kept_binary, input_size, image_size,
                                                    original_size, cfg.mask_thr)
         present = (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
         if not bool(present.all()):  # (indexing copies every full-size mask: only when some vanished)
@@ -151,7 +157,7 @@ def predict_image(
                                                            scores_out[present])
         return {"boxes": boxes, "labels": labels_out.long() + 1, "scores": scores_out.float(),
                 "masks": final_binary[:, None]}
-    masks = paste_masks(mask_probs[keep_inds], input_size, image_size, original_size)
+    masks = paste_masks(kept_probs, input_size, image_size, original_size)
     final_binary = masks[:, 0] > cfg.mask_thr
     # A mask that vanishes when resized to the original size has no box: drop it.
     present = any_along(final_binary.flatten(1), 1)
@@ -167,6 +173,10 @@ def predict_image(
     }
 
 
+#: candidates' soft masks above this many bytes are made a chunk at a time (:func:`_candidate_masks`)
+CANDIDATE_BYTES = 16 << 20
+
+
 def _sum_where(probs: Tensor, binary: Tensor, chunk: int = 16) -> Tensor:
     """``(probs * binary).flatten(1).sum(1)`` a few masks at a time: no full-size product
     (28 MB for 120 candidates at 1280x720)."""
@@ -174,6 +184,34 @@ def _sum_where(probs: Tensor, binary: Tensor, chunk: int = 16) -> Tensor:
     for start in range(0, len(probs), chunk):
         out[start : start + chunk] = (probs[start : start + chunk] * binary[start : start + chunk]).flatten(1).sum(1)
     return out
+
+
+def _candidate_masks(kernels: Tensor, mask_feats: Tensor, centres, mask_thr: float, chunk: int = 16,
+                     max_bytes: Optional[int] = None):
+    """The candidates' soft masks ``sigmoid(dynamic_masks)``, their binary masks (``> mask_thr``),
+    pixel counts and the sums of their probabilities over those pixels (maskness' numerator):
+    ``(probs or None, bool[N, h, w], float[N], float[N])``.
+
+    Where the soft masks of all candidates together would exceed ``max_bytes`` (120 candidates at
+    1/4 of 1280x720 are 28 MB of fp32) they are made ``chunk`` candidates at a time and not kept
+    (``probs`` is ``None``): post-processing remakes the soft masks of the few it keeps, which costs
+    a fraction of the matmul and holds only their share of the memory. ``max_bytes``: default
+    :data:`CANDIDATE_BYTES`."""
+    count, (height, width) = len(kernels), mask_feats.shape[-2:]
+    if count * height * width * 4 <= (CANDIDATE_BYTES if max_bytes is None else max_bytes):
+        probs = dynamic_masks(kernels, mask_feats, centres).sigmoid_()
+        binary = probs > mask_thr
+        return probs, binary, count_on(binary), _sum_where(probs, binary)
+    binary = torch.empty((count, height, width), dtype=torch.bool, device=mask_feats.device)
+    area = torch.empty(count, dtype=torch.float32, device=mask_feats.device)
+    sums = torch.empty(count, dtype=torch.float32, device=mask_feats.device)
+    for start in range(0, count, chunk):
+        part = slice(start, start + chunk)
+        probs = dynamic_masks(kernels[part], mask_feats, centres[part] if centres is not None else None).sigmoid_()
+        on = torch.gt(probs, mask_thr, out=binary[part])
+        area[part] = count_on(on)
+        sums[part] = probs.mul_(on).flatten(1).sum(1)
+    return None, binary, area, sums
 
 
 def bilinear_matrix(in_size: int, out_size: int) -> Tensor:
