@@ -156,3 +156,43 @@ def test_bench_ratios_reads_runs_and_gives_the_medians(tmp_path, capsys):
     bad.write_text("{}")
     with pytest.raises(SystemExit, match="bad.json: not a `pomona bench --out` file"):
         bench_ratios.main([str(bad)])
+
+
+def test_interleaved_timing_takes_turns_and_keeps_the_back_to_back_medians(monkeypatch):
+    import types
+
+    from pomona.bench import common
+    from pomona.bench.common import ModelRow, interleaved_stage_times
+
+    clock, calls = [0.0], []
+    monkeypatch.setattr(common, "time", types.SimpleNamespace(perf_counter=lambda: clock[0]))
+
+    def stage(row, name, durations):
+        it = iter(durations)
+
+        def run():
+            calls.append((row, name))
+            clock[0] += next(it)
+        return run
+
+    rows = [ModelRow(n, "pomona", stages_ms={"preprocess": 9.0, "model": 9.0, "postprocess": 9.0, "localize": 4.0})
+            for n in ("a", "b", "c")]
+    # one warm-up call, then 5 rounds: row a's forward takes 10, 30, 20, 50, 40 ms (median 30)
+    for i, row in enumerate(rows):
+        row.keep_stages(stage(row.name, "pre", [0.0] + [0.001] * 5),
+                        stage(row.name, "model", [0.0] + [0.010 * (i + 1) * k for k in (1, 3, 2, 5, 4)]),
+                        stage(row.name, "post", [0.0] + [0.002] * 5))
+    skipped = ModelRow("d", "peer", skipped="not installed")
+    assert interleaved_stage_times(rows + [skipped], repeats=5, warmup=1) == 3
+    for i, row in enumerate(rows):
+        assert row.timing == "interleaved"
+        assert row.stages_ms["model"] == pytest.approx(30.0 * (i + 1))
+        assert row.stages_ms["preprocess"] == pytest.approx(1.0) and row.stages_ms["postprocess"] == pytest.approx(2.0)
+        assert row.stages_ms["localize"] == 4.0  # (model-independent: timed once for all rows)
+        assert row.sequential_stages_ms == {"preprocess": 9.0, "model": 9.0, "postprocess": 9.0, "localize": 4.0}
+    timed = [r for r, name in calls[9:] if name == "model"]  # after the warm-up: one row at a time, rotating
+    assert timed == ["a", "b", "c", "b", "c", "a", "c", "a", "b", "a", "b", "c", "b", "c", "a"]
+    assert all(calls[k][1] == ("pre", "model", "post")[k % 3] for k in range(len(calls)))
+    lone = ModelRow("e", "pomona", stages_ms={"model": 1.0})
+    lone.keep_stages(lambda: None, lambda: None, lambda: None)
+    assert interleaved_stage_times([lone], 3, 1) == 0 and lone.timing == "sequential"
