@@ -11,8 +11,9 @@ the same command several times and read the medians:
 
 For every target of ``pomona.bench`` (``TARGETS``, ``MEMORY_TARGETS``) whose two rows are in every run: the
 per-run values and their median of peer / ours end to end, forward alone and end to end without the
-model-independent localization stage (which every row includes), and for memory peer / ours of the peak while
-inferring. Ratios > 1: ours is faster (smaller).
+model-independent localization stage (which every row includes), for runs that timed the rows taking turns
+also the ratios of the rows' back-to-back medians, and for memory peer / ours of the peak while inferring.
+Ratios > 1: ours is faster (smaller).
 """
 
 from __future__ import annotations
@@ -48,6 +49,13 @@ def ratios(runs: List[Dict[str, Dict[str, Any]]]) -> List[Dict[str, Any]]:
             values["forward"].append(p["stages_ms"]["model"] / o["stages_ms"]["model"])
             values["end to end without localization"].append(
                 (p["total_ms"] - p["stages_ms"]["localize"]) / (o["total_ms"] - o["stages_ms"]["localize"]))
+        if all(r[n].get("sequential_stages_ms") for r in runs for n in (ours, peer)):
+            # runs that also timed the rows taking turns: the rows' own back-to-back medians, for comparison
+            total = lambda stages: sum(stages.get(k, 0.0) for k in ("preprocess", "model", "postprocess", "localize"))  # noqa: E731
+            values["forward, rows back to back"] = [r[peer]["sequential_stages_ms"]["model"]
+                                                    / r[ours]["sequential_stages_ms"]["model"] for r in runs]
+            values["end to end, rows back to back"] = [total(r[peer]["sequential_stages_ms"])
+                                                       / total(r[ours]["sequential_stages_ms"]) for r in runs]
         out.append({"ours": ours, "peer": peer, "required": {"end to end": required, "forward": forward_required},
                     "values": values, "median": {k: statistics.median(v) for k, v in values.items()}})
     for ours, peer, size in MEMORY_TARGETS:

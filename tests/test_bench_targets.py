@@ -152,6 +152,17 @@ def test_bench_ratios_reads_runs_and_gives_the_medians(tmp_path, capsys):
     assert speed["median"]["forward"] == pytest.approx(1.1)
     assert speed["median"]["end to end without localization"] == pytest.approx(90 / 70)  # 1.29, 1.11, 2.25
     assert memory["median"]["peak memory at 1280x720"] == pytest.approx(1000 / 1200)
+    assert "forward, rows back to back" not in speed["values"]  # runs of a bench without interleaved timing
+    for path in paths:  # the same runs as interleaved ones: their back-to-back medians are compared too
+        result = json.loads(path.read_text())
+        for r in result["rows"]:
+            r["sequential_stages_ms"] = {**r["stages_ms"], "model": 20.0 if r["family"] == "pomona" else 30.0}
+        path.write_text(json.dumps(result))
+    assert bench_ratios.main([*map(str, paths), "--json"]) == 0
+    speed = json.loads(capsys.readouterr().out)[0]
+    assert speed["median"]["forward"] == pytest.approx(1.1)  # the reported (interleaved) figures stay
+    assert speed["values"]["forward, rows back to back"] == pytest.approx([1.5, 1.5, 1.5])
+    assert speed["values"]["end to end, rows back to back"][0] == pytest.approx((110 - 14) / (90 - 20))  # + localize 10
     bad = tmp_path / "bad.json"
     bad.write_text("{}")
     with pytest.raises(SystemExit, match="bad.json: not a `pomona bench --out` file"):
