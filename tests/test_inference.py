@@ -222,8 +222,8 @@ def test_candidate_masks_in_chunks_give_the_same_detections(demo_model, scenes, 
 
 @pytest.mark.parametrize("backend", ["onnxruntime", "openvino"])
 def test_exported_outputs_from_run_network_outlive_the_next_call(demo_model, scenes, backend):
-    """forward() reads the runtime's own output buffers; run_network() hands out copies that a
-    caller may keep while the next frame runs."""
+    """run_network() hands out outputs that a caller may keep while the next frame runs, and
+    forward() gives what the stages give one by one."""
     pytest.importorskip(backend)
     runner = prepare_inference(demo_model, InferenceConfig(backend=backend))
     x0, sizes, originals = runner.preprocess([scenes[0]])

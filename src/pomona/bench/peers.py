@@ -166,8 +166,7 @@ def _openvino_network(module: torch.nn.Module, example: torch.Tensor, bf16: bool
     outputs = list(compiled.outputs)
 
     def run(x: torch.Tensor):
-        # the input read in place, outputs copied: what Ultralytics' OpenVINO backend does (compiled_model(im))
-        result = request.infer({"images": x.detach().float().contiguous().numpy()}, share_inputs=True)
+        result = request.infer({"images": x.detach().float().contiguous().numpy()})
         return tuple(torch.from_numpy(result[o]) for o in outputs)
 
     return run

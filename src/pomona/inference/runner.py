@@ -165,8 +165,7 @@ class SOLOv2Inference(nn.Module):
         _sync(self.device)
         t1 = time.perf_counter()
         input_size = tuple(x.shape[-2:])
-        # exported paths: the runtime's own output buffers, read by post-processing before the next call
-        outputs = self._run_exported(x, share=True) if self.config.backend in _EXPORTED else self.run_network(x)
+        outputs = self.run_network(x)
         del x  # the padded batch (11 MB at 1280x720) is not needed by post-processing
         _sync(self.device)
         t2 = time.perf_counter()
@@ -178,15 +177,13 @@ class SOLOv2Inference(nn.Module):
         return results
 
     # ------------------------------------------------------------------ onnxruntime / openvino
-    def _run_exported(self, x: Tensor, share: bool = False):
-        """``share``: the outputs may be views of the runtime's buffers, valid until the next call
-        (:func:`pomona.models.export.open_session`); :meth:`run_network` returns copies."""
+    def _run_exported(self, x: Tensor):
         key = tuple(x.shape)
         run = self._sessions.get(key)
         if run is None:
             run = self._sessions[key] = self._export_session(key)
             release_free_heap()  # the export's garbage: a robot process should not carry it
-        outs = [torch.from_numpy(o) for o in run(x.detach().cpu().float().contiguous().numpy(), share=share)]
+        outs = [torch.from_numpy(o) for o in run(x.detach().cpu().float().contiguous().numpy())]
         n = self.num_levels
         return outs[:n], outs[n : 2 * n], outs[2 * n]
 

@@ -196,11 +196,7 @@ def open_session(model: Union[bytes, PathLike], backend: str = "onnxruntime", pr
                  threads: Optional[int] = None, output_names: Optional[Sequence[str]] = None,
                  providers: Optional[Sequence[str]] = None) -> Callable[[np.ndarray], List[np.ndarray]]:
     """One reader for ONNX graphs: ``model`` (the bytes or a file) on onnxruntime or OpenVINO
-    -> ``run(float32[1, 3, H, W], share=False) -> [output arrays]`` with the graph's input named
-    ``images``. ``share=True`` (OpenVINO) returns views of the runtime's output buffers instead of
-    copies: they hold until the next call, so only a caller that is done with them by then (the
-    inference runner's own post-processing) may ask for it; onnxruntime's arrays are its own anyway.
-    The input array is read in place, never copied (it must stay unchanged during the call).
+    -> ``run(float32[1, 3, H, W]) -> [output arrays]`` with the graph's input named ``images``.
 
     Serves both the files :func:`export_onnx` writes (:func:`load_onnx_runner`) and the graphs the
     exported inference paths build in memory (:class:`pomona.inference.SOLOv2Inference`).
@@ -227,11 +223,7 @@ def open_session(model: Union[bytes, PathLike], backend: str = "onnxruntime", pr
     source = model if isinstance(model, bytes) else os.fspath(model)
     session = ort.InferenceSession(source, options, providers=list(providers or ["CPUExecutionProvider"]))
     names = list(output_names) if output_names else None
-
-    def run(x: np.ndarray, share: bool = False) -> List[np.ndarray]:
-        return session.run(names, {"images": x})
-
-    return run
+    return lambda x: session.run(names, {"images": x})
 
 
 def _openvino_session(model: Union[bytes, PathLike], precision: str, threads: int,
@@ -259,11 +251,8 @@ def _openvino_session(model: Union[bytes, PathLike], precision: str, threads: in
         by_name = {name: o for o in outputs for name in o.get_names()}
         outputs = [by_name[name] for name in output_names]
 
-    def run(x: np.ndarray, share: bool = False) -> List[np.ndarray]:
-        # the input is read where it lies (as Ultralytics' OpenVINO backend does); copying it into
-        # the request would keep a second frame-sized buffer alive for the process's lifetime
-        result = request.infer({"images": np.ascontiguousarray(x, dtype=np.float32)}, share_inputs=True,
-                               share_outputs=share)
+    def run(x: np.ndarray) -> List[np.ndarray]:
+        result = request.infer({"images": x})
         return [result[o] for o in outputs]
 
     return run
