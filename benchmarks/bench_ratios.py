@@ -1,8 +1,7 @@
 """Medians over several `pomona bench --out` runs: the target ratios, forward alone, without localization, memory.
 
-`pomona bench` times every row on its own and then again with the rows taking turns (the figures it
-reports); on a noisy machine a single run's ratios can still be off by more than the effect measured, so run
-the same command several times and read the medians:
+One `pomona bench` run times its rows one after the other, so on a noisy machine a single run's ratios can
+be off by more than the effect measured; run the same command several times and read the medians:
 
     for k in 1 2 3; do pomona bench --models solov2_edge_p34_slim solov2_edge_p34_slim@320x240 \\
         --peers yolov8n-seg yolov8n-seg@320x240 --checkpoint solov2_edge_p34_slim=CKPT \\

@@ -328,10 +328,7 @@ def test_bench_cli_measures_every_stage(tmp_path, capsys, monkeypatch):
         assert all(v > 0 for v in row["stages_ms"].values())
         assert row["total_ms"] == pytest.approx(sum(row["stages_ms"].values()))
         assert 0 < row["detections"] <= 5 and row["gflops"] > 0
-        assert "fp32 eager" in row["forward_ms"]
-        # picked on back-to-back timing, then timed again with the other row taking turns
-        assert row["timing"] == "interleaved" and row["sequential_stages_ms"]["model"] == min(row["forward_ms"].values())
-        assert set(row["sequential_stages_ms"]) == set(row["stages_ms"])
+        assert "fp32 eager" in row["forward_ms"] and row["stages_ms"]["model"] == min(row["forward_ms"].values())
         memory = row["memory_mb"]["160x128"]
         assert memory["peak_mb"] >= memory["after_build_mb"] > memory["after_import_mb"] > 50
         if "inference_peak_mb" in memory:  # (Linux) the high-water mark reset after building

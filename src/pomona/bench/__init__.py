@@ -2,10 +2,7 @@
 
 Used by ``pomona bench`` and ``benchmarks/latency.py``. For every model, in one process and run:
 
-* **stages**, each the median of ``repeats`` runs after ``warmup`` runs, first row by row (which also
-  picks each row's fastest path), then again with all rows taking turns, one run of each row's stages
-  per round (:func:`~pomona.bench.common.interleaved_stage_times`; ``--sequential`` skips it): on a
-  machine whose speed drifts, the two rows of a ratio then see the same conditions. ``preprocess`` (uint8
+* **stages**, each the median of ``repeats`` runs after ``warmup`` runs: ``preprocess`` (uint8
   frame -> normalised padded tensor), ``model`` (the network forward; for Mask R-CNN everything
   up to its mask head, RPN and box NMS included), ``postprocess`` (SOLOv2: Matrix NMS, mask
   paste-back, boxes; Mask R-CNN: pasting masks into the image; YOLACT: box decoding, Fast NMS,
@@ -53,8 +50,7 @@ from pomona.errors import ConfigError
 from pomona.bench.common import (
     DEFAULT_MODELS, DEFAULT_PEERS, EDGE_DESIGN, EDGE_MODEL, EDGE_SHIPPED, MEMORY_TARGETS, PAPER_MODEL, TARGETS,
     BenchConfig, ModelRow,
-    _bench_frame, _bf16_fast, _median_ms, cpu_description, cpu_flags, interleaved_stage_times, matmul_peak,
-    parse_spec,
+    _bench_frame, _bf16_fast, _median_ms, cpu_description, cpu_flags, matmul_peak, parse_spec,
 )
 from pomona.bench.memory import measure_memory
 from pomona.bench.ours import bench_pomona, bench_trained_edge, build_pomona_model, checked_checkpoint
@@ -111,11 +107,6 @@ def run_benchmark(cfg: BenchConfig, log: Callable[[str], None] = lambda s: None)
         log(f"timing peer {name} ...")
         torch.manual_seed(cfg.seed)
         rows.append(bench_peer(name, cfg, frame, localize_ms, log))
-    if cfg.interleave and sum(1 for r in rows if getattr(r, "stage_fns", None)) > 1:
-        log(f"timing the stages of every row again, the rows taking turns ({cfg.repeats} rounds) ...")
-        interleaved_stage_times(rows, cfg.repeats, cfg.warmup)
-    for row in rows:
-        row.__dict__.pop("stage_fns", None)  # the models they hold are not needed any more
     for row in rows:
         if row.skipped:
             continue

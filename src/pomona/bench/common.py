@@ -68,9 +68,6 @@ class BenchConfig:
     peer_cache: Optional[str] = None  # folder of the trained peer weights; None: peer_weights.cache_dir()
     #: model name (without @WxH) -> a trained checkpoint of it, for pomona rows (``--checkpoint``)
     checkpoints: Optional[Dict[str, str]] = None
-    #: time the rows' stages again with the rows taking turns (:func:`interleaved_stage_times`);
-    #: False (``--sequential``): each row's back-to-back medians only
-    interleave: bool = True
 
 
 @dataclasses.dataclass
@@ -94,20 +91,10 @@ class ModelRow:
     #: "trained: Ultralytics <version> on <recipe>, val mask AP50 <x>" (with weights_file)
     weights: str = "random"
     weights_file: Optional[str] = None
-    #: "interleaved": ``stages_ms`` (localization aside) timed with the other rows taking turns
-    #: (:func:`interleaved_stage_times`), the row's own back-to-back medians in ``sequential_stages_ms``;
-    #: "sequential": only those
-    timing: str = "sequential"
-    sequential_stages_ms: Dict[str, float] = dataclasses.field(default_factory=dict)
 
     @property
     def total_ms(self) -> float:
         return float(sum(self.stages_ms.get(s, 0.0) for s in STAGES))
-
-    def keep_stages(self, preprocess: Callable[[], Any], model: Callable[[], Any],
-                    postprocess: Callable[[], Any]) -> None:
-        """Keep the row's timed stages on its best path (not serialised) for :func:`interleaved_stage_times`."""
-        self.stage_fns = {"preprocess": preprocess, "model": model, "postprocess": postprocess}
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -136,38 +123,6 @@ def _median_ms(fn: Callable[[], Any], repeats: int, warmup: int) -> Tuple[float,
         out = fn()
         times.append(time.perf_counter() - t)
     return statistics.median(times) * 1e3, out
-
-
-def interleaved_stage_times(rows: Sequence[ModelRow], repeats: int, warmup: int) -> int:
-    """Time the stages of every row that kept them (:meth:`ModelRow.keep_stages`) again, the rows
-    taking turns: each round runs every row's pre-processing, forward and post-processing once, the
-    rows in an order rotated by one each round, and ``stages_ms`` becomes the median over
-    ``repeats`` rounds. On a machine whose speed drifts (a shared VM: 1.7x between runs of one row)
-    the rows of a ratio then see the same conditions, where back-to-back timing gives each row its
-    own stretch of time. The back-to-back medians stay in ``sequential_stages_ms``. Needs two rows
-    or more; returns how many were re-timed."""
-    timed = [r for r in rows if not r.skipped and getattr(r, "stage_fns", None)]
-    if len(timed) < 2:
-        return 0
-    for row in timed:
-        for fn in row.stage_fns.values():
-            for _ in range(max(warmup, 0)):
-                fn()
-    samples: List[Dict[str, List[float]]] = [{stage: [] for stage in r.stage_fns} for r in timed]
-    order = list(range(len(timed)))
-    for round_ in range(max(repeats, 1)):
-        shift = round_ % len(timed)
-        for i in order[shift:] + order[:shift]:
-            for stage, fn in timed[i].stage_fns.items():
-                t = time.perf_counter()
-                fn()
-                samples[i][stage].append(time.perf_counter() - t)
-    for row, row_samples in zip(timed, samples):
-        row.sequential_stages_ms = dict(row.stages_ms)
-        for stage, values in row_samples.items():
-            row.stages_ms[stage] = statistics.median(values) * 1e3
-        row.timing = "interleaved"
-    return len(timed)
 
 
 def matmul_peak(dtype: torch.dtype, n: int = 2048, repeats: int = 5) -> float:

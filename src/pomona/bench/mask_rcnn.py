@@ -204,7 +204,5 @@ def peer_mask_rcnn(spec: str, cfg: BenchConfig, frame, localize_ms: float,
     post_ms, masks = _median_ms(post, cfg.repeats, cfg.warmup)
     row.detections = len(masks)
     row.stages_ms = {"preprocess": pre_ms, "model": row.forward_ms[best], "postprocess": post_ms, "localize": localize_ms}
-    run_best, x_best = runs[best][0], pre(channels_last).tensors
-    row.keep_stages(lambda: pre(channels_last), lambda: run_best(x_best), post)
     return row
 

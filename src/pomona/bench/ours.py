@@ -174,7 +174,6 @@ def bench_pomona(name: str, cfg: BenchConfig, frame, gt_masks: np.ndarray, local
     row.detections = len(masks)
     row.stages_ms = {"preprocess": pre_ms, "model": row.forward_ms[best], "postprocess": post_ms,
                      "localize": localize_ms}
-    row.keep_stages(lambda: runner.preprocess([image]), lambda: runner.run_network(x), post)
     eager = runner if runner.config.backend == "eager" else runners.get(fast.label(), (None,))[0]
     if eager is not None:  # (hooks cannot time the parts of a compiled graph: profile the eager fast path)
         row.profile = _profile_solov2(eager, runners[fast.label()][1], cfg.repeats, reference_net, x_reference)

@@ -95,15 +95,6 @@ def _peer_yolo(spec: str, cfg: BenchConfig, frame, localize_ms: float,
     post_ms, masks = _median_ms(lambda: post(pred, protos), cfg.repeats, cfg.warmup)
     row.detections = len(masks)
     row.stages_ms = {"preprocess": pre_ms, "model": row.forward_ms[best], "postprocess": post_ms, "localize": localize_ms}
-    if best in pre_for:
-        x_best = pre(False, False)
-        forward = lambda: run(x_best)  # noqa: E731
-    else:  # the eager model back in the best path's dtype and layout
-        model.to(dtype=torch.bfloat16 if bf16 else torch.float32,
-                 memory_format=torch.channels_last if channels_last else torch.contiguous_format)
-        x_best = pre(channels_last, bf16)
-        forward = lambda: network(x_best, bf16)  # noqa: E731
-    row.keep_stages(lambda: pre(channels_last, bf16), forward, lambda: post(pred, protos))
     return row
 
 
@@ -231,8 +222,6 @@ def _peer_yolact(spec: str, cfg: BenchConfig, frame, localize_ms: float) -> Mode
     post_ms, masks = _median_ms(post, cfg.repeats, cfg.warmup)
     row.detections = len(masks)
     row.stages_ms = {"preprocess": pre_ms, "model": row.forward_ms[best], "postprocess": post_ms, "localize": localize_ms}
-    x_best = pre(channels_last).tensors
-    row.keep_stages(lambda: pre(channels_last), lambda: network(x_best, bf16), post)
     return row
 
 

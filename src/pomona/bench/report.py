@@ -66,9 +66,6 @@ def format_report(result: Dict[str, Any]) -> str:
         f"that native size unless the name says @WxH; torch {result['torch']}, {result['threads']} threads; medians of {result['repeats']} "
         f"runs after {result['warmup']} warm-up; every model returns its top {result['detections']} instances",
         *([f"CPU: {result['cpu']}"] if result.get("cpu") else []),
-        *(["stages timed with the rows taking turns (one run of each row per round; each row's back-to-back "
-           "medians are in the JSON's sequential_stages_ms)"]
-          if any(r.get("timing") == "interleaved" for r in result["rows"]) else []),
         "matmul peak (2048^3): " + ", ".join(f"{k} {v:.0f} GFLOP/s" for k, v in peaks.items()),
         "",
         f"{'model':<26} {'path':<26} {'pre':>6} {'model':>8} {'post':>7} {'local':>6} {'total':>8} "

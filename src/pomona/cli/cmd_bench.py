@@ -55,9 +55,6 @@ def register(subparsers) -> None:
                         help="sizes for peak resident memory, each in a fresh process (none: --memory)")
     parser.add_argument("--compile", action="store_true", help="also time torch.compile (slow to compile)")
     parser.add_argument("--fast-only", action="store_true", help="skip the fp32 eager reference timings")
-    parser.add_argument("--sequential", action="store_true",
-                        help="time each row only on its own, back to back (default: then again with the rows "
-                             "taking turns, so drifting machine speed affects every row alike)")
     parser.add_argument("--weights", "--peer-weights", dest="weights", choices=("trained", "random"), default="trained",
                         help="trained (default): YOLO peers with weights Ultralytics trains on synthetic scenes "
                              "(cached in $POMONA_CACHE/bench or ~/.cache/pomona/bench; trained once when absent, "
@@ -104,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
         peers=list(DEFAULT_PEERS) if args.peers is None else args.peers, size=_size(args.size, "--size"), repeats=args.repeats,
         warmup=args.warmup, threads=args.threads, detections=args.detections, fast_only=args.fast_only,
         compile=args.compile, memory_sizes=[_size(s, "--memory") for s in args.memory], weights=args.weights,
-        checkpoints=checkpoints, interleave=not args.sequential,
+        checkpoints=checkpoints,
     )
     quiet = bool(args.json)
     result = run_benchmark(cfg, log=(lambda s: None) if quiet else (lambda s: print(s, file=sys.stderr, flush=True)))
