@@ -170,7 +170,6 @@ class SOLOv2Inference(nn.Module):
         _sync(self.device)
         t2 = time.perf_counter()
         results = self.postprocess(outputs, input_size, image_sizes, original_sizes)
-        del outputs
         _sync(self.device)
         t3 = time.perf_counter()
         self.last_timing = {"preprocess_s": t1 - t0, "model_s": t2 - t1, "postprocess_s": t3 - t2}
