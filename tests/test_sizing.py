@@ -24,6 +24,7 @@ from pomona.ops.sizing import (
     consistent_median,
     fit_circle,
     fit_silhouette,
+    fit_silhouettes,
     outline_points,
     rectify,
 )
@@ -302,15 +303,84 @@ def test_real_reference_spheres_and_calipered_apples(shared_data):
         assert apple.diameter_m == pytest.approx(scene.caliper_m[tag], rel=0.2)
 
 
-def test_closed_form_3x3_solve_matches_lapack_and_refuses_singular_systems():
-    from pomona.ops.sizing import _solve3
+def test_closed_form_3x3_solves_match_lapack_and_refuse_singular_systems():
+    from pomona.ops.sizing import _solve3s
 
     rng = np.random.default_rng(3)
-    for _ in range(50):
-        a = rng.normal(size=(6, 3))
-        m = a.T @ a  # symmetric, as the normal equations of the circle fits
-        v = rng.normal(size=3)
-        np.testing.assert_allclose(_solve3(m, v), np.linalg.solve(m, v), rtol=1e-9, atol=1e-12)
+    a = rng.normal(size=(50, 6, 3))
+    m = np.einsum("nki,nkj->nij", a, a)  # symmetric, as the normal equations of the circle fits
+    v = rng.normal(size=(50, 3))
     singular = np.outer([1.0, 2.0, 3.0], [1.0, 2.0, 3.0])
-    assert _solve3(singular, np.ones(3)) is None
-    assert _solve3(np.full((3, 3), np.nan), np.ones(3)) is None
+    m = np.concatenate([m, singular[None], np.full((1, 3, 3), np.nan)])
+    v = np.concatenate([v, np.ones((2, 3))])
+    upper = [m[:, 0, 0], m[:, 0, 1], m[:, 0, 2], m[:, 1, 1], m[:, 1, 2], m[:, 2, 2]]
+    solution, ok = _solve3s(*upper, v[:, 0], v[:, 1], v[:, 2])
+    assert ok.tolist() == [True] * 50 + [False, False]
+    np.testing.assert_allclose(solution[:50], np.linalg.solve(m[:50], v[:50, :, None])[..., 0], rtol=1e-9, atol=1e-12)
+
+
+def _silhouette_fields(cone):
+    return None if cone is None else (cone.axis, cone.tan_radius, cone.tan_axes, cone.orientation_deg, cone.coverage,
+                                      cone.num_points, cone.rms_px)
+
+
+def test_the_silhouettes_of_a_frame_fitted_together_equal_one_fit_each():
+    """Fitting a frame's outlines in one batch must not mix them up: fruit that converge in different
+    rounds, a half-hidden one, one cut by the border, an ellipsoid, edge noise, and masks too small
+    for a fit (None, in their place) give each the cone it gets alone."""
+    objects = [SPHERE_CENTRE, SPHERE_CORNER, ELLIPSOID, ELLIPSOID_CORNER, ((-0.37, 0.0, 0.7), (0.035,) * 3, None),
+               ((0.2, -0.15, 0.9), (0.03,) * 3, None)]
+    depth, masks = cast(objects, occluders=[(200, 120, 236, 175, 0.5)])
+    _, noisy = degrade(depth, masks, seed=5)
+    tiny = np.zeros_like(masks[0])
+    tiny[10:12, 10:12] = True
+    masks = list(masks) + [noisy[0], tiny, np.zeros_like(tiny)]
+    windows, offsets = [], []
+    for mask in masks:  # each in its own window of the frame, as localize passes them
+        vs, us = np.nonzero(mask) if mask.any() else (np.array([0]), np.array([0]))
+        y0, x0 = max(vs.min() - 3, 0), max(us.min() - 3, 0)
+        windows.append(mask[y0: vs.max() + 4, x0: us.max() + 4])
+        offsets.append((x0, y0))
+    together = fit_silhouettes(windows, INTR, offsets, (640, 480))
+    alone = [fit_silhouette(w, INTR, o, (640, 480)) for w, o in zip(windows, offsets)]
+    assert [c is None for c in together] == [c is None for c in alone] == [False] * 7 + [True, True]
+    for a, b in zip(together, alone):
+        if a is None:
+            continue
+        for x, y in zip(_silhouette_fields(a), _silhouette_fields(b)):
+            if x is None or y is None:
+                assert x is None and y is None
+            else:
+                np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-12)
+    # and the half-hidden, cut and noisy fruit converged in other rounds than the whole ones
+    assert len({c.num_points for c in together if c is not None}) > 3
+
+
+def test_localize_sizes_a_frame_in_one_batch_with_the_results_of_one_call_per_apple(monkeypatch):
+    from pomona import sizing
+
+    objects = [SPHERE_CENTRE, SPHERE_CORNER, ELLIPSOID, ((0.2, -0.15, 0.9), (0.03,) * 3, None)]
+    depth, masks = degrade(*cast(objects), seed=6)
+    batched = localize(masks, frame_of(depth))
+    calls = []
+    single = sizing.SIZE_ESTIMATORS["silhouette"]
+    monkeypatch.delitem(sizing.BATCH_ESTIMATORS, "silhouette")  # every apple on its own
+    monkeypatch.setitem(sizing.SIZE_ESTIMATORS, "silhouette", lambda ctx: calls.append(ctx) or single(ctx))
+    alone = localize(masks, frame_of(depth))
+    assert len(calls) == len(objects)
+    assert [a.size_estimator for a in batched] == ["silhouette"] * len(objects)
+    for a, b in zip(batched, alone):
+        assert a.size_estimator == b.size_estimator and a.reason == b.reason
+        np.testing.assert_allclose(a.fruit_centre, b.fruit_centre, rtol=1e-9, atol=1e-12)
+        assert a.diameter_m == pytest.approx(b.diameter_m, rel=1e-9)
+
+
+def test_an_estimator_registered_again_replaces_its_batch_form(monkeypatch):
+    from pomona import sizing
+
+    monkeypatch.setitem(sizing.SIZE_ESTIMATORS, "silhouette", sizing.SIZE_ESTIMATORS["silhouette"])
+    monkeypatch.setitem(sizing.BATCH_ESTIMATORS, "silhouette", sizing.BATCH_ESTIMATORS["silhouette"])
+    depth, masks = cast([SPHERE_CENTRE])
+    sizing.register_size_estimator("silhouette")(lambda ctx: sizing.SizeEstimate(np.array([0.0, 0.0, 0.7]), 0.05))
+    assert "silhouette" not in sizing.BATCH_ESTIMATORS
+    assert run("silhouette", depth, masks).diameter_m == pytest.approx(0.05)

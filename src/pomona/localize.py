@@ -82,7 +82,7 @@ from pomona.ops.geometry import (
     squared_distance_grid,
 )
 from pomona.ops.merge import split_by_depth, split_by_shape
-from pomona.sizing import SIZE_ESTIMATORS, SizeContext, estimate_size
+from pomona.sizing import SIZE_ESTIMATORS, SizeContext, estimate_sizes
 
 __all__ = [
     "LocalizeConfig", "Apple", "localize", "resize_masks", "picking_order", "depth_unit_warning",
@@ -736,17 +736,20 @@ def _add_3d(apples: List[Apple], windows, masks: Sequence[np.ndarray], frame: RG
     with np.errstate(all="ignore"):  # non-finite results are caught per apple by _check_3d
         points = intr.deproject(us, vs, zs)  # [M, 3]
         rays = points / np.linalg.norm(points, axis=1, keepdims=True)
+    contexts = []
+    for k, i in enumerate(with_depth):
+        x0, y0, x1, y1 = windows[i]
+        contexts.append(SizeContext(
+            mask=masks[i][y0:y1, x0:x1], depth=frame.depth[y0:y1, x0:x1], offset=(x0, y0), intrinsics=intr,
+            image_size=(frame.width, frame.height), centre_px=apples[i].centre_px, radius_px=apples[i].radius_px,
+            surface_depth=apples[i].depth_m, picking_point=points[k], config=cfg,
+        ))
+    with np.errstate(all="ignore"):  # as above
+        sized = estimate_sizes(estimator, contexts)  # (all apples at once: one batch fit for the silhouettes)
     for k, i in enumerate(with_depth):
         apple = apples[i]
         apple.picking_point = _vec(points[k])
-        x0, y0, x1, y1 = windows[i]
-        context = SizeContext(
-            mask=masks[i][y0:y1, x0:x1], depth=frame.depth[y0:y1, x0:x1], offset=(x0, y0), intrinsics=intr,
-            image_size=(frame.width, frame.height), centre_px=apple.centre_px, radius_px=apple.radius_px,
-            surface_depth=apple.depth_m, picking_point=points[k], config=cfg,
-        )
-        with np.errstate(all="ignore"):  # as above
-            estimate, apple.size_estimator, apple.size_note = estimate_size(estimator, context)
+        estimate, apple.size_estimator, apple.size_note = sized[k]
         apple.size_source = SIZE_SOURCE.get(apple.size_estimator, apple.size_estimator)
         centre = np.asarray(estimate.centre, np.float64)
         apple.fruit_centre = _vec(centre)

@@ -39,16 +39,17 @@ spheres of known diameter in the frame (see there for how many constraints they 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Dict, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
 
 from pomona.errors import CameraError, DataError
 from pomona.ops.geometry import fit_sphere_in_cone, fit_sphere_ransac
-from pomona.ops.sizing import Silhouette, centre_distance, fit_silhouette
+from pomona.ops.sizing import Silhouette, centre_distance, fit_silhouettes
 
-__all__ = ["SizeContext", "SizeEstimate", "SIZE_ESTIMATORS", "register_size_estimator", "estimate_size",
+__all__ = ["SizeContext", "SizeEstimate", "SIZE_ESTIMATORS", "BATCH_ESTIMATORS", "register_size_estimator",
+           "estimate_size", "estimate_sizes",
            "SphereCalibration", "radial_elongation", "calibrate_from_spheres"]
 
 
@@ -104,9 +105,16 @@ PRIOR_GATED = ("silhouette", "cone", "free")
 def register_size_estimator(name: str) -> Callable[[Estimator], Estimator]:
     def decorator(fn: Estimator) -> Estimator:
         SIZE_ESTIMATORS[name] = fn
+        BATCH_ESTIMATORS.pop(name, None)  # a batch form of the estimator this one replaces is not its
         return fn
 
     return decorator
+
+
+BatchEstimator = Callable[[Sequence[SizeContext]], List[Optional[SizeEstimate]]]
+#: name -> an estimator of the same name that sizes several apples of a frame in one call (same
+#: estimates as one call each, faster); :func:`estimate_sizes` uses it where there is one.
+BATCH_ESTIMATORS: Dict[str, BatchEstimator] = {}
 
 
 def estimate_size(name: str, context: SizeContext) -> Tuple[SizeEstimate, str, Optional[str]]:
@@ -115,7 +123,20 @@ def estimate_size(name: str, context: SizeContext) -> Tuple[SizeEstimate, str, O
     ``source`` is the estimator that produced the estimate: ``name``, or ``"circle"`` when ``name``
     gave none or one outside the prior (``note`` then says which and why; else ``None``).
     """
-    estimate = SIZE_ESTIMATORS[name](context)
+    return estimate_sizes(name, [context])[0]
+
+
+def estimate_sizes(name: str, contexts: Sequence[SizeContext]) -> List[Tuple[SizeEstimate, str, Optional[str]]]:
+    """:func:`estimate_size` of every context (the apples of one frame), in one call of the
+    estimator's batch form where :data:`BATCH_ESTIMATORS` has one."""
+    if name in BATCH_ESTIMATORS:
+        estimates = BATCH_ESTIMATORS[name](contexts)
+    else:
+        estimates = [SIZE_ESTIMATORS[name](context) for context in contexts]
+    return [_checked(name, estimate, context) for estimate, context in zip(estimates, contexts)]
+
+
+def _checked(name: str, estimate: Optional[SizeEstimate], context: SizeContext):
     note = None
     if estimate is None:
         note = f"{name}: no estimate (too little outline or depth); circle model used"
@@ -186,9 +207,26 @@ def _free(ctx: SizeContext) -> Optional[SizeEstimate]:
 
 @register_size_estimator("silhouette")
 def _silhouette(ctx: SizeContext) -> Optional[SizeEstimate]:
-    cone = fit_silhouette(ctx.mask, ctx.intrinsics, ctx.offset, ctx.image_size, edge_px=ctx.config.edge_px)
-    if cone is None:
-        return None
+    return _silhouettes([ctx])[0]
+
+
+def _silhouettes(contexts: Sequence[SizeContext]) -> List[Optional[SizeEstimate]]:
+    """The silhouette estimate of every context; the outlines of the contexts that share a frame
+    (intrinsics, image size, ``edge_px``) are fitted together (:func:`fit_silhouettes`)."""
+    groups: Dict[Tuple[int, Tuple[int, int], float], List[int]] = {}
+    for k, ctx in enumerate(contexts):
+        groups.setdefault((id(ctx.intrinsics), tuple(ctx.image_size), float(ctx.config.edge_px)), []).append(k)
+    cones: List[Optional[Silhouette]] = [None] * len(contexts)
+    for members in groups.values():
+        first = contexts[members[0]]
+        fitted = fit_silhouettes([contexts[k].mask for k in members], first.intrinsics,
+                                 [contexts[k].offset for k in members], first.image_size, edge_px=first.config.edge_px)
+        for k, cone in zip(members, fitted):
+            cones[k] = cone
+    return [None if cone is None else _silhouette_estimate(ctx, cone) for ctx, cone in zip(contexts, cones)]
+
+
+def _silhouette_estimate(ctx: SizeContext, cone: Silhouette) -> Optional[SizeEstimate]:
     sin_half = cone.sin_half_angle
     distance, used, _ = centre_distance(ctx.mask, ctx.depth, ctx.offset, ctx.intrinsics, cone.axis, sin_half,
                                         erode_px=ctx.config.sphere_erode_px)
@@ -198,6 +236,9 @@ def _silhouette(ctx: SizeContext) -> Optional[SizeEstimate]:
     if cone.tan_axes is not None:
         axes = tuple(float(2.0 * distance * np.sin(np.arctan(t))) for t in cone.tan_axes)
     return SizeEstimate(distance * cone.axis, float(2.0 * distance * sin_half), axes, used)
+
+
+BATCH_ESTIMATORS["silhouette"] = _silhouettes
 
 
 def _enclosing_cone(intr, centre_px, radius_px) -> Tuple[np.ndarray, float]:
@@ -270,8 +311,8 @@ def _sphere_fits(masks: Sequence[np.ndarray], depth: np.ndarray, intrinsics: Any
     """Silhouette diameters (m) and radial elongations of full-frame ``masks`` (NaN where no fit)."""
     size = (int(intrinsics.width), int(intrinsics.height))
     diameters, elongations = np.full(len(masks), np.nan), np.full(len(masks), np.nan)
-    for i, mask in enumerate(masks):
-        cone = fit_silhouette(mask, intrinsics, (0, 0), size, edge_px=edge_px)
+    cones = fit_silhouettes(masks, intrinsics, None, size, edge_px=edge_px)
+    for i, (mask, cone) in enumerate(zip(masks, cones)):
         if cone is None:
             continue
         distance, _, _ = centre_distance(mask, depth, (0, 0), intrinsics, cone.axis, cone.sin_half_angle,

@@ -32,7 +32,7 @@ Pixel convention as in :mod:`pomona.camera`: the centre of the top-left pixel is
 from __future__ import annotations
 
 import dataclasses
-from typing import Optional, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
@@ -43,6 +43,7 @@ __all__ = [
     "rectify",
     "fit_circle",
     "fit_silhouette",
+    "fit_silhouettes",
     "cone_distances",
     "consistent_median",
     "centre_distance",
@@ -167,16 +168,139 @@ def _distance_to_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
     return np.sqrt(((points[:, None, :] - closest) ** 2).sum(-1)).min(axis=1)
 
 
+# ---------------------------------------------------------------------------- several fits at once
+class _Segments:
+    """The points of several fits concatenated, fit ``k`` owning ``counts[k]`` (> 0) consecutive
+    points: per-fit sums, counts and medians in one numpy call each, whatever the number of fits
+    (a frame's 30 apples cost about what one does: the fits below are a few hundred small array
+    operations each, so their time was numpy's per-call overhead)."""
+
+    def __init__(self, counts) -> None:
+        self.counts = np.asarray(counts, np.int64)
+        self.n = len(self.counts)
+        self.starts = np.concatenate([[0], np.cumsum(self.counts)[:-1]]).astype(np.int64)
+        self.seg = np.repeat(np.arange(self.n), self.counts)
+
+    def sums(self, columns: np.ndarray, where: np.ndarray) -> np.ndarray:
+        """``[n, k]``: per fit, the sums of ``columns`` ``[P, k]`` over its points where ``where``."""
+        return np.add.reduceat(np.where(where[:, None], columns, 0.0), self.starts, axis=0)
+
+    def count(self, where: np.ndarray) -> np.ndarray:
+        return np.bincount(self.seg[where], minlength=self.n)
+
+    def median(self, values: np.ndarray, where: np.ndarray) -> np.ndarray:
+        """Per fit, the median of ``values`` over its points where ``where`` (NaN where none)."""
+        keyed = np.where(where, values, np.inf)
+        ordered = keyed[np.lexsort((keyed, self.seg))]  # by fit, then by value; the others last
+        count = self.count(where)
+        lo = self.starts + np.maximum(count - 1, 0) // 2
+        hi = np.minimum(self.starts + count // 2, len(ordered) - 1)
+        return np.where(count > 0, 0.5 * (ordered[lo] + ordered[hi]), np.nan)
+
+
+def _solve3s(a, b, c, e, f, i, d0, d1, d2) -> Tuple[np.ndarray, np.ndarray]:
+    """Per fit, the solution of the symmetric system ``[[a b c] [b e f] [c f i]] x = d`` by Cramer's
+    rule, and whether it has one (a non-zero finite determinant)."""
+    c0, c1, c2 = e * i - f * f, c * f - b * i, b * f - c * e  # first column of the adjugate
+    det = a * c0 + b * c1 + c * c2
+    ok = (det != 0) & np.isfinite(det)
+    det = np.where(ok, det, 1.0)
+    m12 = b * c - a * f
+    x = (d0 * c0 + d1 * c1 + d2 * c2) / det
+    y = (d0 * c1 + d1 * (a * i - c * c) + d2 * m12) / det
+    z = (d0 * c2 + d1 * m12 + d2 * (a * e - b * b)) / det
+    return np.stack([x, y, z], axis=1), ok
+
+
+def _kasas(points: np.ndarray, segs: _Segments, where: np.ndarray):
+    """Algebraic circle fit ``|p|^2 = 2 c.p + k`` of every fit's points ``where``, by its 3x3 normal
+    equations -> ``(centres [n, 2], radii [n], ok [n])``."""
+    x, y = points[:, 0], points[:, 1]
+    b = x * x + y * y
+    s = segs.sums(np.stack([x * x, x * y, x, y * y, y, np.ones_like(x), x * b, y * b, b], axis=1), where)
+    sol, ok = _solve3s(4 * s[:, 0], 4 * s[:, 1], 2 * s[:, 2], 4 * s[:, 3], 2 * s[:, 4], s[:, 5],
+                       2 * s[:, 6], 2 * s[:, 7], s[:, 8])
+    centres = sol[:, :2]
+    r2 = sol[:, 2] + (centres * centres).sum(1)
+    ok &= np.isfinite(r2) & (r2 > 0)
+    return centres, np.sqrt(np.where(ok, r2, 1.0)), ok
+
+
+def _geometric_circles(points: np.ndarray, segs: _Segments, where: np.ndarray, centres: np.ndarray,
+                       radii: np.ndarray, active: np.ndarray, steps: int = 3):
+    """A few Gauss-Newton steps on ``| |p - c| - r |`` for the ``active`` fits (the algebraic fit is
+    biased on arcs); a fit stops when its step is below 1e-4 or its system is singular."""
+    params = np.concatenate([centres, radii[:, None]], axis=1)
+    active = active.copy()
+    seg = segs.seg
+    for _ in range(steps):
+        if not active.any():
+            break
+        diff = points - params[seg, :2]
+        dist = np.maximum(np.sqrt((diff * diff).sum(1)), 1e-12)
+        residual = dist - params[seg, 2]
+        jx, jy = -diff[:, 0] / dist, -diff[:, 1] / dist  # the Jacobian's third column is -1
+        s = segs.sums(np.stack([jx * jx, jx * jy, jx, jy * jy, jy, np.ones_like(jx), jx * residual, jy * residual,
+                                residual], axis=1), where)
+        step, ok = _solve3s(s[:, 0], s[:, 1], -s[:, 2], s[:, 3], -s[:, 4], s[:, 5], -s[:, 6], -s[:, 7], s[:, 8])
+        active &= ok
+        params = np.where(active[:, None], params + step, params)
+        active &= ~(np.abs(step).max(1) < 1e-4)
+    return params[:, :2], params[:, 2]
+
+
+def _fit_circles(points: np.ndarray, segs: _Segments, where: np.ndarray, active: np.ndarray,
+                 min_threshold: float = 1.0, rounds: int = 3, geometric: bool = True):
+    """:func:`fit_circle` of every ``active`` fit's points ``where`` -> ``(centres [n, 2], radii [n],
+    inliers [P] (within ``where``), ok [n])``."""
+    seg = segs.seg
+    total = segs.count(where)
+    ok = active & (total >= 5)
+    centres, radii, seeded = _kasas(points, segs, where)
+    ok &= seeded
+    if geometric:
+        centres, radii = _geometric_circles(points, segs, where, centres, radii, ok)
+    inliers = where & ok[seg]
+    trimming = ok.copy()
+    for _ in range(rounds):
+        if not trimming.any():
+            break
+        diff = points - centres[seg]
+        residual = np.abs(np.sqrt((diff * diff).sum(1)) - radii[seg])
+        threshold = np.maximum(min_threshold, 2.5 * 1.4826 * segs.median(residual, where))
+        keep = where & (residual <= threshold[seg])
+        kept = segs.count(keep)
+        # nothing to trim (every point kept, and every point was an inlier): the fit stands
+        trimming &= (kept >= 5) & ~((kept == total) & (segs.count(inliers) == total))
+        inliers = np.where(trimming[seg], keep, inliers)
+        if geometric:
+            refit_c, refit_r = _geometric_circles(points, segs, keep, centres, radii, trimming)
+        else:
+            refit_c, refit_r, refit = _kasas(points, segs, keep)
+            trimming &= refit  # a failed refit keeps the last circle (and the trimmed inliers)
+        centres = np.where(trimming[:, None], refit_c, centres)
+        radii = np.where(trimming, refit_r, radii)
+    ok &= np.isfinite(centres).all(1) & np.isfinite(radii) & (radii > 0)
+    return centres, radii, inliers & ok[seg], ok
+
+
 # ---------------------------------------------------------------------------- rectified plane
+def _bases(axes: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Per unit axis ``[n, 3]``, two unit vectors perpendicular to it and to each other; ``e1``
+    close to the image ``u``."""
+    x, y, z = axes[:, 0], axes[:, 1], axes[:, 2]
+    first = np.abs(y) < 0.9  # e1 = (0, 1, 0) x axis, normalised; else e1 = (1, 0, 0) x axis
+    with np.errstate(divide="ignore", invalid="ignore"):  # (the branch not taken may divide by 0)
+        e1 = np.where(first[:, None], np.stack([z, np.zeros_like(z), -x], 1) / np.hypot(x, z)[:, None],
+                      np.stack([np.zeros_like(z), -z, y], 1) / np.hypot(y, z)[:, None])
+    e2 = np.stack([y * e1[:, 2] - z * e1[:, 1], z * e1[:, 0] - x * e1[:, 2], x * e1[:, 1] - y * e1[:, 0]], 1)
+    return e1, e2  # e2 = axis x e1
+
+
 def _basis(axis: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     """Two unit vectors perpendicular to ``axis`` and to each other; ``e1`` close to the image ``u``."""
-    x, y, z = (float(c) for c in axis)
-    if abs(y) < 0.9:  # e1 = (0, 1, 0) x axis, normalised
-        e1 = np.array([z, 0.0, -x]) / np.hypot(x, z)
-    else:  # e1 = (1, 0, 0) x axis
-        e1 = np.array([0.0, -z, y]) / np.hypot(y, z)
-    e2 = np.array([y * e1[2] - z * e1[1], z * e1[0] - x * e1[2], x * e1[1] - y * e1[0]])  # axis x e1
-    return e1, e2
+    e1, e2 = _bases(np.asarray(axis, np.float64).reshape(1, 3))
+    return e1[0], e2[0]
 
 
 def rectify(rays: np.ndarray, axis: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -189,57 +313,12 @@ def rectify(rays: np.ndarray, axis: np.ndarray) -> Tuple[np.ndarray, np.ndarray,
     return (rays @ np.stack([e1, e2], axis=1)) / (rays @ axis)[:, None], e1, e2
 
 
-def _solve3(m: np.ndarray, v: np.ndarray) -> Optional[np.ndarray]:
-    """``m^-1 v`` for one symmetric 3x3 system by Cramer's rule (``None`` when singular).
-
-    The fits below solve hundreds of these per frame; ``np.linalg.solve``'s per-call overhead was
-    a tenth of the localization time.
-    """
-    (a, b, c), (_, e, f), (_, _, i) = m.tolist()
-    d0, d1, d2 = v.tolist()
-    c0, c1, c2 = e * i - f * f, c * f - b * i, b * f - c * e  # first column of the adjugate
-    det = a * c0 + b * c1 + c * c2
-    if not det or not np.isfinite(det):
-        return None
-    x = (d0 * c0 + d1 * c1 + d2 * c2) / det
-    y = (d0 * c1 + d1 * (a * i - c * c) + d2 * (b * c - a * f)) / det
-    z = (d0 * c2 + d1 * (b * c - a * f) + d2 * (a * e - b * b)) / det
-    return np.array([x, y, z])
-
-
-def _kasa(points: np.ndarray) -> Optional[Tuple[np.ndarray, float]]:
-    """Algebraic circle fit ``|p|^2 = 2 c.p + k`` by its 3x3 normal equations."""
-    a = np.empty((len(points), 3))
-    a[:, :2] = 2.0 * points
-    a[:, 2] = 1.0
-    b = (points * points).sum(1)
-    sol = _solve3(a.T @ a, a.T @ b)
-    if sol is None:
-        return None
-    centre = sol[:2]
-    r2 = sol[2] + centre @ centre
-    if not np.isfinite(r2) or r2 <= 0:
-        return None
-    return centre, float(np.sqrt(r2))
-
-
-def _geometric_circle(points: np.ndarray, centre: np.ndarray, radius: float, steps: int = 3):
-    """A few Gauss-Newton steps on ``| |p - c| - r |`` (the algebraic fit is biased on arcs)."""
-    params = np.array([centre[0], centre[1], radius])
-    jac = np.empty((len(points), 3))
-    jac[:, 2] = -1.0
-    for _ in range(steps):
-        diff = points - params[:2]
-        dist = np.maximum(np.sqrt((diff * diff).sum(1)), 1e-12)
-        residual = dist - params[2]
-        jac[:, :2] = -diff / dist[:, None]
-        step = _solve3(jac.T @ jac, -(jac.T @ residual))
-        if step is None:
-            break
-        params = params + step
-        if np.abs(step).max() < 1e-4:
-            break
-    return params[:2], float(params[2])
+def _rectify_segments(rays: np.ndarray, axes: np.ndarray, seg: np.ndarray):
+    """:func:`rectify` of each fit's rays on the plane of its own axis -> ``(xy [P, 2], e1 [n, 3], e2 [n, 3])``."""
+    e1, e2 = _bases(axes)
+    along = np.einsum("pi,pi->p", rays, axes[seg])
+    xy = np.stack([np.einsum("pi,pi->p", rays, e1[seg]), np.einsum("pi,pi->p", rays, e2[seg])], 1) / along[:, None]
+    return xy, e1, e2
 
 
 def _median(values: np.ndarray) -> float:
@@ -262,36 +341,16 @@ def fit_circle(
     points = np.asarray(points, np.float64).reshape(-1, 2)
     if len(points) < 5:
         return None
-    seed = _kasa(points)
-    if seed is None:
-        return None
-    centre, radius = _geometric_circle(points, *seed) if geometric else seed
-    inliers = np.ones(len(points), bool)
-    for _ in range(rounds):
-        diff = points - centre
-        residual = np.abs(np.sqrt((diff * diff).sum(1)) - radius)
-        keep = residual <= max(min_threshold, 2.5 * 1.4826 * _median(residual))
-        if keep.sum() < 5:
-            break
-        if keep.all() and inliers.all():
-            break  # nothing to trim: the fit stands
-        inliers = keep
-        if geometric:
-            centre, radius = _geometric_circle(points[inliers], centre, radius)
-        else:
-            refit = _kasa(points[inliers])
-            if refit is None:
-                break
-            centre, radius = refit
-    if not (np.all(np.isfinite(centre)) and np.isfinite(radius) and radius > 0):
-        return None
-    return centre, radius, inliers
+    every = np.ones(len(points), bool)
+    centres, radii, inliers, ok = _fit_circles(points, _Segments([len(points)]), every, np.ones(1, bool),
+                                               min_threshold, rounds, geometric)
+    return (centres[0], float(radii[0]), inliers) if ok[0] else None
 
 
-def _coverage(points: np.ndarray, centre: np.ndarray) -> float:
-    angles = np.arctan2(points[:, 1] - centre[1], points[:, 0] - centre[0])
-    sectors = np.floor((angles + np.pi) / (2 * np.pi) * COVERAGE_SECTORS).astype(np.int64) % COVERAGE_SECTORS
-    return float(np.count_nonzero(np.bincount(sectors, minlength=COVERAGE_SECTORS))) / COVERAGE_SECTORS
+def _recentre(axes: np.ndarray, centres: np.ndarray, e1: np.ndarray, e2: np.ndarray, focal: float) -> np.ndarray:
+    """The axes moved through the circle centres (rectified pixels), normalised."""
+    moved = axes + (centres[:, :1] * e1 + centres[:, 1:] * e2) / focal
+    return moved / np.linalg.norm(moved, axis=1, keepdims=True)
 
 
 def fit_silhouette(
@@ -316,76 +375,110 @@ def fit_silhouette(
     Returns:
         A :class:`Silhouette`, or ``None`` when fewer than 8 outline points support a circle.
     """
-    outline, on_hull = outline_points(mask, offset, image_size)
-    if np.count_nonzero(on_hull) < 8:
-        return None
+    return fit_silhouettes([mask], intrinsics, [offset], image_size, edge_px, iterations, min_coverage)[0]
+
+
+def fit_silhouettes(
+    masks: Sequence[np.ndarray],
+    intrinsics,
+    offsets: Optional[Sequence[Tuple[float, float]]] = None,
+    image_size: Optional[Tuple[int, int]] = None,
+    edge_px: float = 0.5,
+    iterations: int = 4,
+    min_coverage: float = 0.75,
+) -> List[Optional[Silhouette]]:
+    """:func:`fit_silhouette` of several fruit of one frame at once (``offsets[k]`` of ``masks[k]``;
+    ``None``: all ``(0, 0)``): the same cones, each fit on its own outline, in a fraction of the
+    time of one call per fruit."""
+    results: List[Optional[Silhouette]] = [None] * len(masks)
+    outlines, hulls, index = [], [], []
+    for k, mask in enumerate(masks):
+        outline, on_hull = outline_points(mask, (0.0, 0.0) if offsets is None else offsets[k], image_size)
+        if np.count_nonzero(on_hull) >= 8:
+            outlines.append(outline)
+            hulls.append(on_hull)
+            index.append(k)
+    if not index:
+        return results
+    segs = _Segments([len(o) for o in outlines])
+    seg = segs.seg
+    outline, on_hull = np.concatenate(outlines), np.concatenate(hulls)
+    hull_count = segs.count(on_hull)[:, None]
     # move the points out to the silhouette edge, along the direction from the hull points' middle
-    middle = outline[on_hull].mean(axis=0)
-    outward = outline - middle
+    outward = outline - (segs.sums(outline, on_hull) / hull_count)[seg]
     outward /= np.maximum(np.linalg.norm(outward, axis=1, keepdims=True), 1e-9)
     edge = outline + edge_px * outward
     rays = intrinsics.deproject(edge[:, 0], edge[:, 1], 1.0)
     rays /= np.linalg.norm(rays, axis=1, keepdims=True)
     focal = 0.5 * (float(intrinsics.fx) + float(intrinsics.fy))  # rectified units -> pixels
-    axis = rays[on_hull].mean(axis=0)
-    axis /= np.linalg.norm(axis)
+    axes = segs.sums(rays, on_hull) / hull_count
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
     # 1. the hull points (a leaf's or a neighbour's cut is concave or a chord, not hull) place the
     #    axis and a first circle; re-centre the axis on it (converges in 1-2 rounds)
+    alive = np.ones(segs.n, bool)
     use = on_hull.copy()
-    radius = None
+    radii = np.zeros(segs.n)
+    looping = alive.copy()
     for _ in range(max(1, iterations)):
-        xy, e1, e2 = rectify(rays, axis)
-        fit = fit_circle(focal * xy[use], rounds=1, geometric=False)
-        if fit is None:
-            return None
-        centre, radius, keep = fit
-        use[np.flatnonzero(use)[~keep]] = False
-        axis = axis + (centre[0] * e1 + centre[1] * e2) / focal
-        axis /= np.linalg.norm(axis)
-        if np.hypot(*centre) < 0.3:  # pixels: the re-centred axis moves the circle by less than that
+        if not looping.any():
             break
+        xy, e1, e2 = _rectify_segments(rays, axes, seg)
+        centres, fitted, inliers, ok = _fit_circles(focal * xy, segs, use, looping, rounds=1, geometric=False)
+        alive &= ~looping | ok
+        looping &= ok
+        use = np.where(looping[seg], inliers, use)
+        radii = np.where(looping, fitted, radii)
+        axes = np.where(looping[:, None], _recentre(axes, centres, e1, e2, focal), axes)
+        # pixels: the re-centred axis moves the circle by less than that
+        looping &= ~(np.hypot(centres[:, 0], centres[:, 1]) < 0.3)
     # 2. every outline point near that circle, inside or out (the hull alone leans on the outermost
     #    edge noise), in a trimmed geometric fit; the axis follows its centre
     for _ in range(2):  # twice: the band of the second pass is centred on the better circle
-        xy, e1, e2 = rectify(rays, axis)
+        xy, e1, e2 = _rectify_segments(rays, axes, seg)
         scaled = focal * xy
-        residual = np.abs(np.linalg.norm(scaled, axis=1) - radius)
-        band = residual <= max(1.5, 2.5 * 1.4826 * _median(residual[use]))
-        if np.count_nonzero(band) < 8:
-            return None
-        fit = fit_circle(scaled[band], rounds=1)
-        if fit is None:
-            return None
-        centre, radius, keep = fit
-        inliers = np.zeros(len(scaled), bool)
-        inliers[np.flatnonzero(band)[keep]] = True
-        use = inliers
-        axis = axis + (centre[0] * e1 + centre[1] * e2) / focal
-        axis /= np.linalg.norm(axis)
-    xy, e1, e2 = rectify(rays, axis)
-    centre = np.zeros(2)  # the axis now goes through the circle's centre
-    points = focal * xy[inliers]
-    coverage = _coverage(points, centre)
-    residual = np.linalg.norm(points - centre, axis=1) - radius
-    tan_axes, orientation = None, None
-    if coverage >= min_coverage and len(points) >= 10:
-        (_, _), (d1, d2), angle = cv2.fitEllipse(points.astype(np.float32))
-        major, minor = max(d1, d2) / 2.0, min(d1, d2) / 2.0
-        if np.isfinite(major) and 0 < minor <= major < 4 * radius:
-            tan_axes = (float(major / focal), float(minor / focal))
-            # OpenCV's angle is that of the first axis (d1); the major axis is d1 or d1 + 90 degrees
-            major_angle = np.deg2rad(angle if d1 >= d2 else angle + 90.0)
-            direction = np.cos(major_angle) * e1 + np.sin(major_angle) * e2
-            orientation = float(np.rad2deg(np.arctan2(direction[1], direction[0])) % 180.0)
-    return Silhouette(
-        axis=axis,
-        tan_radius=float(radius / focal),
-        tan_axes=tan_axes,
-        orientation_deg=orientation,
-        coverage=coverage,
-        num_points=int(inliers.sum()),
-        rms_px=float(np.sqrt(np.mean(residual**2))),
-    )
+        residual = np.abs(np.sqrt((scaled * scaled).sum(1)) - radii[seg])
+        width = np.maximum(1.5, 2.5 * 1.4826 * segs.median(residual, use & alive[seg]))
+        band = alive[seg] & (residual <= width[seg])
+        alive &= segs.count(band) >= 8
+        centres, fitted, inliers, ok = _fit_circles(scaled, segs, band, alive, rounds=1)
+        alive &= ok
+        use = np.where(alive[seg], inliers, use)
+        radii = np.where(alive, fitted, radii)
+        axes = np.where(alive[:, None], _recentre(axes, centres, e1, e2, focal), axes)
+    xy, e1, e2 = _rectify_segments(rays, axes, seg)  # the axes now go through the circles' centres
+    points = focal * xy
+    inliers = use & alive[seg]
+    angles = np.arctan2(points[:, 1], points[:, 0])
+    sectors = np.floor((angles + np.pi) / (2 * np.pi) * COVERAGE_SECTORS).astype(np.int64) % COVERAGE_SECTORS
+    seen = np.bincount((seg * COVERAGE_SECTORS + sectors)[inliers], minlength=segs.n * COVERAGE_SECTORS)
+    coverage = np.count_nonzero(seen.reshape(segs.n, COVERAGE_SECTORS), axis=1) / COVERAGE_SECTORS
+    residual = np.sqrt((points * points).sum(1)) - radii[seg]
+    num_points = segs.count(inliers)
+    squares = segs.sums((residual * residual)[:, None], inliers)[:, 0]
+    chosen = np.flatnonzero(inliers)
+    per_fit = np.split(chosen, np.cumsum(num_points)[:-1])
+    for j in np.flatnonzero(alive):
+        radius = float(radii[j])
+        tan_axes, orientation = None, None
+        if coverage[j] >= min_coverage and num_points[j] >= 10:
+            (_, _), (d1, d2), angle = cv2.fitEllipse(points[per_fit[j]].astype(np.float32))
+            major, minor = max(d1, d2) / 2.0, min(d1, d2) / 2.0
+            if np.isfinite(major) and 0 < minor <= major < 4 * radius:
+                tan_axes = (float(major / focal), float(minor / focal))
+                # OpenCV's angle is that of the first axis (d1); the major axis is d1 or d1 + 90 degrees
+                major_angle = np.deg2rad(angle if d1 >= d2 else angle + 90.0)
+                direction = np.cos(major_angle) * e1[j] + np.sin(major_angle) * e2[j]
+                orientation = float(np.rad2deg(np.arctan2(direction[1], direction[0])) % 180.0)
+        results[index[j]] = Silhouette(
+            axis=axes[j],
+            tan_radius=float(radius / focal),
+            tan_axes=tan_axes,
+            orientation_deg=orientation,
+            coverage=float(coverage[j]),
+            num_points=int(num_points[j]),
+            rms_px=float(np.sqrt(squares[j] / num_points[j])),
+        )
+    return results
 
 
 # ---------------------------------------------------------------------------- distance from depth
