@@ -444,13 +444,24 @@ def test_cli_predict_runs_and_reports_the_path(tmp_path, capsys, flags, precisio
         assert path["precision"] == precision
 
 
-def test_preprocess_without_resize_is_the_transforms_batch_and_resizing_frames_use_the_transform():
+def test_preprocess_is_the_transforms_batch_and_shrinks_frames_before_normalising(monkeypatch):
     model = build_model("solov2_edge_p34_slim", pretrained=False, min_size=480, max_size=640).eval()
     runner = prepare_inference(model, InferenceConfig(backend="openvino"))
     gen = torch.Generator().manual_seed(0)
-    for shapes in ([(480, 640)], [(480, 640), (480, 600)], [(470, 630)], [(240, 320)]):
+    for shapes in ([(480, 640)], [(480, 640), (480, 600)], [(470, 630)], [(240, 320)]):  # kept or enlarged
         images = [torch.rand(3, h, w, generator=gen) for h, w in shapes]
         expected, _ = model.transform(images)
         x, sizes, originals = runner.preprocess(images)
         assert torch.equal(x, expected.tensors), shapes  # bit for bit, resized or not
         assert sizes == [tuple(s) for s in expected.image_sizes] and originals == shapes
+    for shapes in ([(960, 1280)], [(720, 1280)], [(600, 900), (480, 640)], [(1080, 1920), (700, 1000)]):  # shrunk
+        images = [torch.rand(3, h, w, generator=gen) for h, w in shapes]
+        expected, _ = model.transform(images)
+        with monkeypatch.context() as m:  # resized first, then normalised: not the transform's normalise-then-resize
+            m.setattr(runner.transform, "normalize", lambda image: pytest.fail("the transform ran"))
+            x, sizes, originals = runner.preprocess(images)
+        assert x.shape == expected.tensors.shape and sizes == [tuple(s) for s in expected.image_sizes], shapes
+        assert originals == shapes
+        # the same numbers to float rounding (normalised values span about -2.1..2.6), the padding zero
+        assert float((x - expected.tensors).abs().max()) < 1e-5, shapes
+        assert bool((expected.tensors == 0).eq(x == 0).all())

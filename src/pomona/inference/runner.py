@@ -28,6 +28,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 from torch import Tensor
 from torchvision.models.detection.transform import GeneralizedRCNNTransform
 
@@ -121,7 +122,7 @@ class SOLOv2Inference(nn.Module):
         check_images_fit(images, self.transform)
         original_sizes = [tuple(int(v) for v in img.shape[-2:]) for img in images]
         with torch.inference_mode():
-            batch = _unresized_batch(self.transform, images, self.device)
+            batch = _direct_batch(self.transform, images, self.device)
             if batch is None:
                 image_list, _ = self.transform([img.to(self.device, torch.float32) for img in images])
                 batch = image_list.tensors, [tuple(s) for s in image_list.image_sizes]
@@ -214,27 +215,37 @@ class SOLOv2Inference(nn.Module):
         return open_session(self._onnx_bytes(shape), self.config.backend, self.precision, torch.get_num_threads())
 
 
-def _unresized_batch(transform: nn.Module, images: Sequence[Tensor], device: torch.device
-                     ) -> Optional[Tuple[Tensor, List[Tuple[int, int]]]]:
-    """torchvision's ``GeneralizedRCNNTransform`` at evaluation for images it would not resize
-    (scale exactly 1), normalised straight into the zero-padded batch: the same numbers as the
-    transform (the same subtraction and division per pixel) without its two intermediate copies
-    of every image (22 MB at 1280x720). None where it would resize (the transform then runs)."""
+def _direct_batch(transform: nn.Module, images: Sequence[Tensor], device: torch.device
+                  ) -> Optional[Tuple[Tensor, List[Tuple[int, int]]]]:
+    """torchvision's ``GeneralizedRCNNTransform`` at evaluation for images it keeps or shrinks,
+    normalised straight into the zero-padded batch, without its two intermediate copies of every
+    image (22 MB at 1280x720). An image it would shrink is resized first (the same interpolation
+    call), then normalised: the per-channel affine normalisation commutes with bilinear resizing
+    (its weights sum to one), so the numbers are the transform's to float rounding, and
+    normalising the smaller image is cheaper (a 640x480 frame for a 320x240 input: a quarter of
+    the pixels). Unresized images get exactly the transform's numbers. None where it would enlarge
+    an image (the transform then runs)."""
     if type(transform) is not GeneralizedRCNNTransform or transform.training or transform.fixed_size is not None:
         return None
     size, max_size = float(transform.min_size[-1]), float(transform.max_size)
+    scales = []
     for img in images:
         h, w = (int(v) for v in img.shape[-2:])
-        if min(size / min(h, w), max_size / max(h, w)) != 1.0:
+        scale = min(size / min(h, w), max_size / max(h, w))
+        if scale > 1.0:
             return None
+        scales.append(scale)
+    resized = [img.to(device, torch.float32) if scale == 1.0 else F.interpolate(
+        img.to(device, torch.float32)[None], scale_factor=scale, mode="bilinear", recompute_scale_factor=True,
+        align_corners=False)[0] for img, scale in zip(images, scales)]
     stride = float(transform.size_divisible)
-    height = int(math.ceil(max(int(img.shape[-2]) for img in images) / stride) * stride)
-    width = int(math.ceil(max(int(img.shape[-1]) for img in images) / stride) * stride)
+    height = int(math.ceil(max(int(img.shape[-2]) for img in resized) / stride) * stride)
+    width = int(math.ceil(max(int(img.shape[-1]) for img in resized) / stride) * stride)
     batch = torch.zeros((len(images), 3, height, width), dtype=torch.float32, device=device)
     mean = torch.as_tensor(transform.image_mean, dtype=torch.float32, device=device)[:, None, None]
     std = torch.as_tensor(transform.image_std, dtype=torch.float32, device=device)[:, None, None]
     sizes = []
-    for i, img in enumerate(images):
+    for i, img in enumerate(resized):
         h, w = (int(v) for v in img.shape[-2:])
         view = batch[i, :, :h, :w]
         view.copy_(img)
