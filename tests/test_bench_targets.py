@@ -50,6 +50,34 @@ def test_the_edge_design_targets_are_end_to_end_forward_and_memory():
     assert [ours for ours, _, _, forward in TARGETS if forward is not None] == [EDGE_DESIGN, EDGE_DESIGN + "@320x240"]
 
 
+def test_memory_is_measured_on_the_timed_path_and_eager_and_the_leaner_reported():
+    from pomona.bench.memory import leanest, memory_backends
+
+    assert memory_backends("fp32/openvino") == ("openvino", "eager")
+    assert memory_backends("bf16/onnxruntime") == ("onnxruntime", "eager")
+    assert memory_backends("fp32+cl+fuse/eager") == memory_backends("fp32 eager") == ("eager",)
+    fields = {"after_import_mb": 500.0, "after_build_mb": 800.0}
+    measured = {"openvino": {**fields, "peak_mb": 1200.0, "inference_peak_mb": 1150.0},
+                "eager": {**fields, "peak_mb": 1080.0, "inference_peak_mb": 1010.0}}
+    lean = leanest(measured)
+    assert lean["backend"] == "eager" and lean["inference_peak_mb"] == 1010.0 and lean["peak_mb"] == 1080.0
+    assert lean["paths"] == {"openvino": 1150.0, "eager": 1010.0}
+    # without inference peaks the process peaks decide; a path that failed is reported, not chosen
+    measured = {"openvino": {**fields, "peak_mb": 990.0}, "eager": {"error": "ModelError: no"}}
+    lean = leanest(measured)
+    assert lean["backend"] == "openvino" and lean["paths"] == {"openvino": 990.0, "eager": "ModelError: no"}
+    assert leanest({"eager": {"error": "boom"}}) == {"error": "boom", "paths": {"eager": "boom"}}
+    # the target compares the leaner paths, and says which they were
+    rows = [_row(EDGE_DESIGN, 80.0, 50.0, {"1280x720": leanest({"openvino": {**fields, "peak_mb": 1180.0,
+                                                                              "inference_peak_mb": 1130.0}})}, "pomona"),
+            _row("yolov8n-seg", 100.0, 48.0, {"1280x720": leanest(measured | {"eager": {
+                **fields, "peak_mb": 1050.0, "inference_peak_mb": 1020.0}})})]
+    got = _by_target(evaluate_targets({"rows": rows, "matmul_peak_gflops": {}}))
+    memory = got[f"{EDGE_DESIGN} peak memory at 1280x720 below yolov8n-seg's (peak)"]
+    assert not memory["met"] and (memory["ours_backend"], memory["peer_backend"]) == ("openvino", "openvino")
+    assert (memory["ours_mb"], memory["peer_mb"]) == (1180.0, 990.0)
+
+
 def test_the_edge_design_is_the_one_model_list_calls_the_default_edge_design():
     from pomona.model_info import MODEL_ROLES
 

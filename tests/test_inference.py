@@ -331,6 +331,10 @@ def test_bench_cli_measures_every_stage(tmp_path, capsys, monkeypatch):
         assert "fp32 eager" in row["forward_ms"] and row["stages_ms"]["model"] == min(row["forward_ms"].values())
         memory = row["memory_mb"]["160x128"]
         assert memory["peak_mb"] >= memory["after_build_mb"] > memory["after_import_mb"] > 50
+        # measured on the row's timed path and on eager; the leaner one reported
+        assert "eager" in memory["paths"] and memory["backend"] in memory["paths"]
+        assert all(memory[key] <= v for v in memory["paths"].values() if isinstance(v, float)
+                   for key in ["inference_peak_mb" if "inference_peak_mb" in memory else "peak_mb"])
         if "inference_peak_mb" in memory:  # (Linux) the high-water mark reset after building
             assert memory["after_build_mb"] * 0.9 <= memory["inference_peak_mb"] <= memory["peak_mb"]
     assert rcnn["params"] > 40e6

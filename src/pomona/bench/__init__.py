@@ -36,7 +36,10 @@ Used by ``pomona bench`` and ``benchmarks/latency.py``. For every model, in one 
 * **memory**: peak resident memory of a fresh process running the model at each size (optional):
   the process's peak (exporting the graph included, on an exported path) and the peak while
   inferring after a first frame (the high-water mark reset then, where Linux allows it), which a
-  deployment that loads an exported graph sees.
+  deployment that loads an exported graph sees. Each row is measured on the path its timing picked
+  and on PyTorch eager, and reports the leaner (``backend`` says which, ``paths`` the peak of each):
+  which path is fastest can change between runs when two are close, and a user short of memory
+  would pick the leaner one.
 """
 
 from __future__ import annotations
@@ -52,7 +55,7 @@ from pomona.bench.common import (
     BenchConfig, ModelRow,
     _bench_frame, _bf16_fast, _median_ms, cpu_description, cpu_flags, matmul_peak, parse_spec,
 )
-from pomona.bench.memory import measure_memory
+from pomona.bench.memory import leanest, measure_memory, memory_backends
 from pomona.bench.ours import bench_pomona, bench_trained_edge, build_pomona_model, checked_checkpoint
 from pomona.bench.peers import PEER_NAMES, bench_peer, is_peer
 from pomona.bench.report import evaluate_targets, format_report
@@ -111,10 +114,12 @@ def run_benchmark(cfg: BenchConfig, log: Callable[[str], None] = lambda s: None)
         if row.skipped:
             continue
         for size in cfg.memory_sizes:
-            log(f"memory of {row.name} at {size[0]}x{size[1]} ...")
-            backend = next((b for b in ("openvino", "onnxruntime") if row.path.endswith("/" + b)), "eager")
-            row.memory_mb[f"{size[0]}x{size[1]}"] = measure_memory(row.name, tuple(size), cfg.detections, cfg.threads,
-                                                                   backend, cfg.weights, row.weights_file, cfg.seed)
+            measured = {}
+            for backend in memory_backends(row.path):
+                log(f"memory of {row.name} at {size[0]}x{size[1]} ({backend}) ...")
+                measured[backend] = measure_memory(row.name, tuple(size), cfg.detections, cfg.threads, backend,
+                                                   cfg.weights, row.weights_file, cfg.seed)
+            row.memory_mb[f"{size[0]}x{size[1]}"] = leanest(measured)
     # The peak is measured again after the models (clock and memory state drift on shared machines);
     # the higher of the two is the peak.
     for dtype, value in list(peaks.items()):

@@ -8,7 +8,7 @@ import os
 import resource
 import subprocess
 import sys
-from typing import Dict, Optional, Tuple
+from typing import Any, Dict, Optional, Tuple
 
 import torch
 
@@ -169,3 +169,25 @@ def measure_memory(spec: str, size: Tuple[int, int], detections: int, threads: O
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
         return {"error": tail[0]}
     return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def memory_backends(path: str) -> Tuple[str, ...]:
+    """The backends whose memory a row is measured on: the one of its timed ``path`` (a label such as
+    ``fp32/openvino``, ``fp32/onnxruntime`` or ``fp32 eager``) and PyTorch eager."""
+    timed = next((b for b in ("openvino", "onnxruntime") if path.endswith("/" + b)), "eager")
+    return (timed,) if timed == "eager" else (timed, "eager")
+
+
+def leanest(measured: Dict[str, Dict[str, Any]]) -> Dict[str, Any]:
+    """Of ``{backend: measure_memory(...)}``, the measurement with the lowest peak while inferring
+    (else process peak), with ``backend`` (which one) and ``paths`` (``{backend: that peak}``, or the
+    error) added; the first error when every backend failed."""
+    def peak(m: Dict[str, Any]) -> float:
+        return m.get("inference_peak_mb", m["peak_mb"])
+
+    ok = {b: m for b, m in measured.items() if "error" not in m}
+    paths = {b: (m["error"] if "error" in m else peak(m)) for b, m in measured.items()}
+    if not ok:
+        return {**next(iter(measured.values())), "paths": paths}
+    backend = min(ok, key=lambda b: peak(ok[b]))
+    return {**ok[backend], "backend": backend, "paths": paths}

@@ -42,7 +42,8 @@ def evaluate_targets(result: Dict[str, Any]) -> List[Dict[str, Any]]:
             # "below": the peer's peak over ours, required > 1
             ratio = mem[1][key] / mem[0][key]
             out.append({**verdict(f"{ours} peak memory at {size} below {peer}'s ({key[:-3].replace('_', ' ')})",
-                                  ratio, 1.0), "met": ratio > 1.0, "ours_mb": mem[0][key], "peer_mb": mem[1][key]})
+                                  ratio, 1.0), "met": ratio > 1.0, "ours_mb": mem[0][key], "peer_mb": mem[1][key],
+                        "ours_backend": mem[0].get("backend"), "peer_backend": mem[1].get("backend")})
     for name, row in rows.items():
         if row["family"] != "pomona" or not row.get("gflops"):
             continue
@@ -123,13 +124,17 @@ def format_report(result: Dict[str, Any]) -> str:
                       f"{trained['detections']} apples (median mask {trained['median_mask_px']:.0f} px)"]
     mem = [r for r in done if r.get("memory_mb")]
     if mem:
-        lines += ["", "peak resident memory of a fresh process inferring on the row's path (openvino or PyTorch; "
-                      "MB; after import / after build / peak / peak while inferring):"]
+        lines += ["", "peak resident memory of a fresh process inferring on the leaner of the row's timed path and "
+                      "PyTorch eager (MB; after import / after build / peak / peak while inferring; [each path's peak]):"]
         for r in mem:
             cells = []
             for size, m in r["memory_mb"].items():
-                cells.append(f"{size}: " + (m["error"] if "error" in m else
-                                            f"{m['after_import_mb']:.0f} / {m['after_build_mb']:.0f} / {m['peak_mb']:.0f}"
-                                            + (f" / {m['inference_peak_mb']:.0f}" if "inference_peak_mb" in m else "")))
+                paths = ", ".join(f"{b} {v:.0f}" if isinstance(v, (int, float)) else f"{b}: {v}"
+                                  for b, v in (m.get("paths") or {}).items())
+                cells.append(f"{size}" + (f" on {m['backend']}" if m.get("backend") else "") + ": "
+                             + (m["error"] if "error" in m else
+                                f"{m['after_import_mb']:.0f} / {m['after_build_mb']:.0f} / {m['peak_mb']:.0f}"
+                                + (f" / {m['inference_peak_mb']:.0f}" if "inference_peak_mb" in m else ""))
+                             + (f" [{paths}]" if paths else ""))
             lines.append(f"  {r['name']:<26} " + "; ".join(cells))
     return "\n".join(lines)

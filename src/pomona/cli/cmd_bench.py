@@ -52,7 +52,8 @@ def register(subparsers) -> None:
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's, the cores)")
     parser.add_argument("--detections", type=int, default=30, help="instances every model returns (default 30)")
     parser.add_argument("--memory", nargs="*", default=["640x480", "1280x720"], metavar="WxH",
-                        help="sizes for peak resident memory, each in a fresh process (none: --memory)")
+                        help="sizes for peak resident memory, each in a fresh process, on the row's timed path and "
+                             "on PyTorch eager, the leaner reported (none: --memory)")
     parser.add_argument("--compile", action="store_true", help="also time torch.compile (slow to compile)")
     parser.add_argument("--fast-only", action="store_true", help="skip the fp32 eager reference timings")
     parser.add_argument("--weights", "--peer-weights", dest="weights", choices=("trained", "random"), default="trained",
