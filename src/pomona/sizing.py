@@ -4,7 +4,9 @@
 names (``size_estimator``); when it gives no result, or one outside the fruit-size prior
 (``radius_range_m``), the circle model is used instead and the apple says why (``size_note``), so a
 size never comes silently from another estimator than the one asked for (``size_source`` names
-the one that produced it).
+the one that produced it). An estimator may also have a batch form (:data:`BATCH_ESTIMATORS`,
+run by :func:`estimate_sizes`) that sizes all apples of a frame in one call with the same results;
+``silhouette`` has one (:func:`~pomona.ops.sizing.fit_silhouettes`).
 
 The estimators (compared on real and synthetic frames by ``pomona experiment sizing``):
 
