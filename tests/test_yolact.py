@@ -246,7 +246,9 @@ def test_overfitting_two_scenes_reaches_mask_iou_above_0_7():
     optimizer = torch.optim.Adam(model.parameters(), lr=5e-3)
     model.train()
     first = None
-    for _ in range(45):
+    # 60 steps: at 45 the mask loss still swings from step to step (1.2-2.0 on a 2-core AMD EPYC with
+    # AVX-512, where the test then failed by a few per cent); at 60 it has converged there (IoU ~0.9)
+    for _ in range(60):
         losses = model(list(images), list(targets))
         total = sum(losses.values())
         assert torch.isfinite(total)
