@@ -10,7 +10,7 @@ import torch
 import torch.nn as nn
 
 from pomona.models import build_model
-from pomona.models.channel_groups import ChannelGroupedMBConv, group_wide_blocks
+from pomona.models.channel_groups import EXPORTED_MIN_BYTES, ChannelGroupedMBConv, group_wide_blocks
 from pomona.models.efficientnet_lite import MBConvLite
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -81,7 +81,7 @@ def test_group_wide_blocks_picks_the_blocks_near_the_input_and_keeps_the_outputs
     x = torch.rand(1, 3, 128, 160)
     with torch.no_grad():
         expected = network(x)
-    done = group_wide_blocks(network)
+    done = group_wide_blocks(network, min_bytes=0)  # (in groups at any size)
     # Lite0: stage 2's two blocks (input strides 2 and 4) and stage 3's first (stride 4); not
     # stage 1 (no expand conv) nor anything at stride 8 and beyond
     assert [name.rsplit("body.", 1)[1] for name in done] == ["2.0", "2.1", "3.0"]
@@ -90,6 +90,44 @@ def test_group_wide_blocks_picks_the_blocks_near_the_input_and_keeps_the_outputs
         got = network(x)
     for a, b in zip([*got[0], *got[1], got[2]], [*expected[0], *expected[1], expected[2]]):
         torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+
+
+def _conv_widths(module, x):
+    widths = []
+    hooks = [m.register_forward_hook(lambda m, i, o: widths.append(o.shape[1]))
+             for m in module.modules() if isinstance(m, nn.Conv2d)]
+    with torch.no_grad():
+        out = module(x)
+    for hook in hooks:
+        hook.remove()
+    return out, widths
+
+
+def test_small_inputs_run_the_blocks_own_convs_large_ones_the_groups():
+    block = _block(16, 24, 2)  # 96 wide channels
+    grouped = ChannelGroupedMBConv(block, 4, min_bytes=96 * 32 * 32 * 4)  # the wide tensor of a 32x32 input
+    for size, widest, convs in [((31, 32), 96, 3), ((32, 32), 24, 12), ((40, 56), 24, 12)]:
+        x = torch.randn(1, 16, *size)
+        assert grouped.wide_bytes(x) == 96 * size[0] * size[1] * 4
+        assert grouped.wide_bytes(x.to(torch.bfloat16)) == 96 * size[0] * size[1] * 2
+        with torch.no_grad():
+            expected = block(x)
+        got, widths = _conv_widths(grouped, x)
+        assert (max(widths), len(widths)) == (widest, convs), size
+        torch.testing.assert_close(got, expected, atol=2e-5, rtol=1e-5)
+
+
+def test_group_wide_blocks_sets_the_size_threshold_and_does_not_group_twice():
+    from pomona.inference.fusion import FusedConvAct
+
+    network = build_model("solov2_edge_p34_slim", pretrained=False).network.eval()
+    assert len(group_wide_blocks(network)) == 3
+    assert {m.min_bytes for m in network.modules() if isinstance(m, ChannelGroupedMBConv)} == {EXPORTED_MIN_BYTES}
+    assert group_wide_blocks(network) == []  # not the blocks the grouped ones keep, nor the grouped ones
+    fused = build_model("solov2_edge_p34_slim", pretrained=False).network.eval()
+    first = fused.backbone.body[2][0].block[0]
+    first[0] = FusedConvAct(first[0], nn.ReLU6())  # as eager inference leaves it: no plain conv to slice
+    assert [n.replace("backbone.body.", "") for n in group_wide_blocks(fused, min_bytes=0)] == ["2.1", "3.0"]
 
 
 def test_training_mode_and_blocks_without_expand_are_refused():

@@ -58,8 +58,14 @@ def _binary(masks: torch.Tensor) -> np.ndarray:
     return (masks if masks.dtype == torch.bool else masks > 0.5).numpy()
 
 
-def _compare(reference, outputs):
-    """Best-match IoU and score difference of every confident reference detection."""
+def _compare(reference, outputs, same_apple: float = 0.8):
+    """Best-match IoU and score difference of every confident reference detection.
+
+    The score is compared with the closest one among the outputs whose mask overlaps the reference
+    mask by IoU >= ``same_apple`` (the best-IoU match where none does): Matrix NMS keeps several
+    near-identical masks of one apple from neighbouring grid cells, and which of them keeps the high
+    score and which is decayed flips with rounding (bf16, a different summation order), while the
+    apple and its score are both still there."""
     ious, score_diffs = [], []
     for ref, out in zip(reference, outputs):
         keep = ref["scores"].numpy() >= CONFIDENT
@@ -70,7 +76,9 @@ def _compare(reference, outputs):
         iou = mask_iou_matrix(ref_masks, _binary(out["masks"]))
         best = iou.argmax(1)
         ious += list(iou.max(1))
-        score_diffs += list(np.abs(ref_scores - out["scores"].numpy()[best]))
+        diffs = np.abs(ref_scores[:, None] - out["scores"].numpy()[None, :])
+        same = (iou >= same_apple) | (np.arange(iou.shape[1])[None, :] == best[:, None])
+        score_diffs += list(np.where(same, diffs, np.inf).min(1))
     assert ious, "no confident detections to compare: the demo model or the scenes changed"
     return np.array(ious), np.array(score_diffs)
 
@@ -469,3 +477,32 @@ def test_preprocess_is_the_transforms_batch_and_shrinks_frames_before_normalisin
         # the same numbers to float rounding (normalised values span about -2.1..2.6), the padding zero
         assert float((x - expected.tensors).abs().max()) < 1e-5, shapes
         assert bool((expected.tensors == 0).eq(x == 0).all())
+
+
+def test_eager_cpu_runner_computes_the_wide_blocks_of_large_frames_in_groups_with_the_same_numbers():
+    from pomona.inference.fusion import FusedConvAct
+    from pomona.models.channel_groups import ChannelGroupedMBConv
+
+    torch.manual_seed(0)
+    model = build_model("solov2_edge_p34_slim", pretrained=False, min_size=720, max_size=1280).eval()
+    runner = prepare_inference(model, InferenceConfig(precision="fp32"))
+    grouped = [m for m in runner.network.modules() if isinstance(m, ChannelGroupedMBConv)]
+    assert len(grouped) == 3 and any("channel groups" in r for r in runner.describe()["rewrites"])
+    if any(isinstance(m, FusedConvAct) for m in runner.network.modules()):  # the groups' convs are fused too
+        assert all(isinstance(m.expand[0][0], FusedConvAct) for m in grouped)
+    whole_calls = []
+    hooks = [m.whole.register_forward_hook(lambda *a: whole_calls.append(1)) for m in grouped]
+    try:
+        # fp32 wide tensors: 33-88 MB at 1280x720 (in groups), 2.8-7.4 MB at 320x240 (each block whole)
+        for size, wholes in [((720, 1280), 0), ((240, 320), 3)]:
+            x = torch.randn(1, 3, *size).contiguous(memory_format=torch.channels_last)
+            whole_calls.clear()
+            out = runner.run_network(x)
+            assert len(whole_calls) == wholes, size
+            with torch.no_grad():
+                ref = model.network(x.contiguous())
+            for a, b in zip([*ref[0], *ref[1], ref[2]], [*out[0], *out[1], out[2]]):
+                torch.testing.assert_close(b.float(), a, atol=2e-4, rtol=1e-4)
+    finally:
+        for hook in hooks:
+            hook.remove()

@@ -37,7 +37,7 @@ from pomona.errors import ModelError
 from pomona.inference.config import InferenceConfig
 from pomona.inference.fusion import fuse_conv_activation, fuse_conv_bn
 from pomona.inference.rewrite import rewrite_solov2_network
-from pomona.models.channel_groups import DEFAULT_GROUPS, group_wide_blocks
+from pomona.models.channel_groups import DEFAULT_GROUPS, EAGER_MIN_BYTES, EXPORTED_MIN_BYTES, group_wide_blocks
 from pomona.models.export import _NetworkOutputs
 from pomona.utils.memory import release_free_heap
 
@@ -81,6 +81,14 @@ class SOLOv2Inference(nn.Module):
         self.pomona_kwargs = dict(getattr(model, "pomona_kwargs", {}) or {})
         network = copy.deepcopy(model.network).eval()
         self.num_fused = fuse_conv_bn(network) if self.config.fuse_bn else 0
+        grouped: Sequence[str] = []
+        if self.config.rewrite and (self.config.backend in _EXPORTED
+                                    or (self.config.backend == "eager" and self.device.type == "cpu")):
+            # exported graphs and CPU eager: less activation memory near the input, the same numbers, and
+            # in eager faster where the wide tensor is large (before the activations are fused, so the
+            # grouped convs are fused too)
+            min_bytes = EAGER_MIN_BYTES if self.config.backend == "eager" else EXPORTED_MIN_BYTES
+            grouped = group_wide_blocks(network, min_bytes=min_bytes)
         network.to(device=self.device, dtype=self.dtype)
         if self.config.fuse_bn and self.device.type == "cpu" and self.config.backend == "eager":
             self.num_fused += fuse_conv_activation(network)
@@ -88,11 +96,9 @@ class SOLOv2Inference(nn.Module):
         # pieces; inductor does its own folding, so the compile backend runs without them.
         self.rewrites = (rewrite_solov2_network(network) if self.config.rewrite and self.config.backend != "compile"
                          else [])
-        if self.config.rewrite and self.config.backend in _EXPORTED:
-            # exported graphs only: the same time there, less activation memory (eager keeps one conv each)
-            grouped = group_wide_blocks(network)
-            if grouped:
-                self.rewrites.append(f"{len(grouped)} wide MBConv blocks in {DEFAULT_GROUPS} channel groups")
+        if grouped:
+            self.rewrites.append(f"{len(grouped)} wide MBConv blocks in {DEFAULT_GROUPS} channel groups where "
+                                 f"the wide tensor reaches {min_bytes >> 20} MB")
         if self.config.channels_last:
             network.to(memory_format=torch.channels_last)
         self.network = network
