@@ -53,6 +53,33 @@ def test_onnxruntime_matches_pytorch_raw_outputs_and_detections(exported):
     assert from_onnx["masks"].shape[-2:] == (90, 130)
 
 
+def test_mask_features_leave_the_graph_channels_last_and_files_without_the_layout_still_read(exported):
+    from pomona.models.export import mask_feats_nchw
+
+    model, path, meta = exported
+    assert meta["mask_feats_layout"] == "nhwc"
+    graph = onnx.load(str(path)).graph
+    feats = next(o for o in graph.output if o.name == "mask_feats")
+    e = model.network.head.kernel_out.out_channels
+    assert [d.dim_value for d in feats.type.tensor_type.shape.dim] == [1, 128 // 4, 160 // 4, e]
+    onnx_runner = load_onnx_runner(path)
+    image = torch.rand(3, 90, 130, generator=torch.Generator().manual_seed(1))
+    (new,) = onnx_runner([image])
+    assert len(new["scores"]) > 0
+    # a file written before the layout was stored: NCHW mask features and no key in its metadata
+    n = len(meta["num_grids"])
+    nchw = lambda x: [o if i < 2 * n else o.transpose(0, 3, 1, 2).copy() for i, o in enumerate(onnx_runner.network_fn(x))]
+    old_meta = {k: v for k, v in meta.items() if k != "mask_feats_layout"}
+    (old,) = SOLOv2Runner(nchw, old_meta)([image])
+    assert torch.equal(old["labels"], new["labels"])
+    torch.testing.assert_close(old["scores"], new["scores"], atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(old["masks"], new["masks"], atol=1e-5, rtol=1e-5)
+    view = mask_feats_nchw(torch.zeros(1, 4, 5, e))
+    assert view.shape == (1, e, 4, 5) and view.is_contiguous(memory_format=torch.channels_last)
+    with pytest.raises(ModelError, match="mask_feats_layout"):
+        mask_feats_nchw(view, "nwhc")
+
+
 # Frames whose padded eager input is the export size 128 x 160 (min_size 128, max_size 160):
 # unscaled, upscaled (90 x 130 -> 110 x 160), downscaled (200 x 250, 240 x 320 -> 120 x 160).
 _SAME_INPUT_FRAMES = [(128, 160), (90, 130), (200, 250), (240, 320)]

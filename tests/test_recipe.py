@@ -211,6 +211,13 @@ def test_position_prior_equals_a_direct_quadratic_in_stride_units(height, width,
     plain = dynamic_masks(kernels[:, :channels], feats)  # without the prior: the features alone
     assert torch.allclose(plain.double(), torch.einsum("ne,ehw->nhw", kernels[:, :channels].double(), feats.double()),
                           atol=1e-4)
+    # channels-last features (an exported graph's NHWC output, viewed as [E, h, w]): the same masks
+    last = feats.permute(1, 2, 0).contiguous().permute(2, 0, 1)
+    assert last.stride(0) == 1
+    torch.testing.assert_close(dynamic_masks(kernels[:, :channels], last), plain, atol=1e-5, rtol=1e-5)
+    with torch.no_grad():
+        torch.testing.assert_close(dynamic_masks(kernels, last, cell_centres(grid, (height, width), unit)[cells]),
+                                   out, atol=1e-4, rtol=1e-5)
     with pytest.raises(ValueError, match="cell centres"):
         dynamic_masks(kernels, feats)
 

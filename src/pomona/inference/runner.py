@@ -38,7 +38,7 @@ from pomona.inference.config import InferenceConfig
 from pomona.inference.fusion import fuse_conv_activation, fuse_conv_bn
 from pomona.inference.rewrite import rewrite_solov2_network
 from pomona.models.channel_groups import DEFAULT_GROUPS, EAGER_MIN_BYTES, EXPORTED_MIN_BYTES, group_wide_blocks
-from pomona.models.export import _NetworkOutputs
+from pomona.models.export import _NetworkOutputs, mask_feats_nchw
 from pomona.utils.memory import release_free_heap
 
 __all__ = ["SOLOv2Inference", "GenericInference", "prepare_inference"]
@@ -191,7 +191,7 @@ class SOLOv2Inference(nn.Module):
             release_free_heap()  # the export's garbage: a robot process should not carry it
         outs = [torch.from_numpy(o) for o in run(x.detach().cpu().float().contiguous().numpy())]
         n = self.num_levels
-        return outs[:n], outs[n : 2 * n], outs[2 * n]
+        return outs[:n], outs[n : 2 * n], mask_feats_nchw(outs[2 * n])
 
     def _onnx_bytes(self, shape: Tuple[int, ...]) -> bytes:
         wrapper = _NetworkOutputs(self.network).eval()

@@ -2,7 +2,12 @@
 
 The graph holds only the network: a normalised, padded image ``[1, 3, H, W]`` in, and per level
 category logits ``cate_logits_i [1, C, S_i, S_i]`` and kernels ``kernels_i [1, E, S_i, S_i]``
-plus ``mask_feats [1, E, H/4, W/4]`` out. Resize, normalisation and padding before the graph and
+plus ``mask_feats [1, H/4, W/4, E]`` out. The mask features leave the graph channels last
+(metadata ``mask_feats_layout: "nhwc"``; files written before have ``[1, E, H/4, W/4]`` and no
+such key, and are read as before): that is the layout OpenVINO computes them in, and turning
+them into NCHW fp32 was its slowest single node for the edge model (a reorder of 2.1-2.3 ms,
+a quarter of its 320x240 forward on a 2-core AVX-512 CPU). The readers view them as
+``[1, E, H/4, W/4]`` again without a copy (:func:`mask_feats_nchw`). Resize, normalisation and padding before the graph and
 score filtering, maskness, Matrix NMS and pasting back after it run in :class:`SOLOv2Runner`,
 identically for onnxruntime and for PyTorch (so parity can be checked end to end). The resize is
 the model transform's own (``min_size`` / ``max_size`` travel in the metadata,
@@ -34,16 +39,19 @@ from pomona.models.runner import ExportedRunner, transform_metadata
 from pomona.utils.io import atomic_write_bytes
 
 __all__ = ["export_onnx", "SOLOv2Runner", "load_onnx_runner", "open_session", "read_metadata", "METADATA_KEY",
-           "ONNX_BACKENDS"]
+           "ONNX_BACKENDS", "MASK_FEATS_LAYOUT", "mask_feats_nchw"]
 
 PathLike = Union[str, "os.PathLike[str]"]
 METADATA_KEY = "pomona"
 #: runtimes that run an ONNX graph
 ONNX_BACKENDS = ("onnxruntime", "openvino")
+#: the layout of the graph's ``mask_feats`` output (metadata ``mask_feats_layout``; absent: ``nchw``)
+MASK_FEATS_LAYOUT = "nhwc"
 
 
 class _NetworkOutputs(nn.Module):
-    """Flattens the network's (list, list, tensor) outputs into a tuple of tensors for export."""
+    """Flattens the network's (list, list, tensor) outputs into a tuple of tensors for export, the
+    mask features channels last (:data:`MASK_FEATS_LAYOUT`)."""
 
     def __init__(self, network: nn.Module):
         super().__init__()
@@ -51,7 +59,17 @@ class _NetworkOutputs(nn.Module):
 
     def forward(self, images: Tensor) -> Tuple[Tensor, ...]:
         cate_logits, kernels, mask_feats = self.network(images)
-        return (*cate_logits, *kernels, mask_feats)
+        return (*cate_logits, *kernels, mask_feats.permute(0, 2, 3, 1))
+
+
+def mask_feats_nchw(mask_feats: Tensor, layout: str = MASK_FEATS_LAYOUT) -> Tensor:
+    """A graph's ``mask_feats`` output as ``[B, E, h, w]``: for ``nhwc`` a view (channels-last
+    strides, no copy), for ``nchw`` (files written before the layout was stored) itself."""
+    if layout == "nhwc":
+        return mask_feats.permute(0, 3, 1, 2)
+    if layout != "nchw":
+        raise ModelError(f"unknown mask_feats_layout {layout!r} in the export metadata (nhwc or nchw)")
+    return mask_feats
 
 
 def _output_names(num_levels: int) -> List[str]:
@@ -76,6 +94,7 @@ def _metadata(model: nn.Module, input_size: Tuple[int, int]) -> dict:
         "num_classes": int(model.num_classes),
         "test_cfg": dataclasses.asdict(model.test_cfg),
         "model_name": getattr(model, "pomona_name", None),
+        "mask_feats_layout": MASK_FEATS_LAYOUT,
     }
 
 
@@ -168,7 +187,8 @@ class SOLOv2Runner(ExportedRunner):
     def postprocess(self, outputs: List[Tensor], resized: Tuple[int, int],
                     original_size: Tuple[int, int]) -> List[Dict[str, Tensor]]:
         n = self.num_levels
-        return predict_batch(outputs[:n], outputs[n : 2 * n], outputs[2 * n], strides=self.meta["strides"],
+        feats = mask_feats_nchw(outputs[2 * n], self.meta.get("mask_feats_layout", "nchw"))
+        return predict_batch(outputs[:n], outputs[n : 2 * n], feats, strides=self.meta["strides"],
                              input_size=self.input_size, image_sizes=[resized], original_sizes=[original_size],
                              cfg=self.test_cfg)
 
