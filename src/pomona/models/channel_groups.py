@@ -29,9 +29,8 @@ input resolution or finer, where it matters. It is an inference rewrite: BatchNo
 
 from __future__ import annotations
 
-from typing import List, Optional, Sequence, Tuple
-
 import math
+from typing import List, Optional, Sequence, Tuple
 
 import torch
 import torch.nn as nn
