@@ -45,16 +45,20 @@ def test_grouped_block_gives_the_blocks_outputs(in_ch, out_ch, stride, kernel, s
     torch.testing.assert_close(got, expected, atol=2e-5, rtol=1e-5)
 
 
-def test_no_conv_of_the_grouped_block_outputs_the_full_wide_tensor():
-    block = _block(16, 24, 2)  # 96 wide channels
-    grouped = ChannelGroupedMBConv(block, 4)
+def _conv_widths(module, x):
     widths = []
     hooks = [m.register_forward_hook(lambda m, i, o: widths.append(o.shape[1]))
-             for m in grouped.modules() if isinstance(m, nn.Conv2d)]
+             for m in module.modules() if isinstance(m, nn.Conv2d)]
     with torch.no_grad():
-        grouped(torch.randn(1, 16, 32, 32))
+        out = module(x)
     for hook in hooks:
         hook.remove()
+    return out, widths
+
+
+def test_no_conv_of_the_grouped_block_outputs_the_full_wide_tensor():
+    block = _block(16, 24, 2)  # 96 wide channels
+    _, widths = _conv_widths(ChannelGroupedMBConv(block, 4), torch.randn(1, 16, 32, 32))
     assert max(widths) == 24 and len(widths) == 12  # 4 groups x (expand, depthwise, project)
 
 
@@ -90,17 +94,6 @@ def test_group_wide_blocks_picks_the_blocks_near_the_input_and_keeps_the_outputs
         got = network(x)
     for a, b in zip([*got[0], *got[1], got[2]], [*expected[0], *expected[1], expected[2]]):
         torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
-
-
-def _conv_widths(module, x):
-    widths = []
-    hooks = [m.register_forward_hook(lambda m, i, o: widths.append(o.shape[1]))
-             for m in module.modules() if isinstance(m, nn.Conv2d)]
-    with torch.no_grad():
-        out = module(x)
-    for hook in hooks:
-        hook.remove()
-    return out, widths
 
 
 def test_small_inputs_run_the_blocks_own_convs_large_ones_the_groups():

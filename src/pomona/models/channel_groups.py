@@ -13,10 +13,14 @@ order, with only one group's slice of the wide tensor alive at a time. Exported 
 (OpenVINO, onnxruntime) then plan a smaller activation arena, and eager PyTorch allocates less.
 
 The FLOPs are the same, in a few more, smaller convs, and what that does to the time depends on
-the size. Measured on the slim edge model (2-core AVX-512 CPU, medians of 21-31 interleaved
-forwards): eager bf16 at 640x480 29 instead of 41 ms and at 1280x720 70 instead of 98 (the
-wide tensor's slices stay in cache), but at 320x240 15.1 instead of 13.4; OpenVINO at 1280x720
-about 4 % faster, at 640x480 and 320x240 3-6 % slower. So a grouped block computes in groups only
+the size and, in eager PyTorch, on the allocator. Measured on the slim edge model (2-core AVX-512
+CPU, ``benchmarks/bench_inference_paths.py``): eager bf16 in a fresh process at 640x480 29 instead
+of 42 ms and at 1280x720 58 instead of 119, but at 320x240 13.4 instead of 11.2; OpenVINO at
+1280x720 about 4 % faster, at 640x480 and 320x240 3-6 % slower. The eager gain is glibc's: it
+serves a tensor of many MB with a fresh mmap, which the kernel faults in and zeroes again on
+every forward, while the groups' slices are reused from the heap. With glibc's mmap threshold
+raised (``MALLOC_MMAP_THRESHOLD_``), or in a process whose threshold has already grown, the two
+are within a few per cent at 640x480. So a grouped block computes in groups only
 where its wide tensor reaches ``min_bytes`` and otherwise runs its original convs, which it
 keeps; a traced or exported graph holds the branch its input size takes.
 :data:`EAGER_MIN_BYTES` (8 MB) and :data:`EXPORTED_MIN_BYTES` (32 MB, the fp32 size an export
@@ -29,7 +33,6 @@ input resolution or finer, where it matters. It is an inference rewrite: BatchNo
 
 from __future__ import annotations
 
-import math
 from typing import List, Optional, Sequence, Tuple
 
 import torch
@@ -168,9 +171,8 @@ def group_wide_blocks(module: nn.Module, groups: int = DEFAULT_GROUPS, max_strid
         raise ValueError("group_wide_blocks is an inference rewrite: call .eval() first")
     done = []
     for name, block, stride in _input_strides(module, probe):
-        if stride > max_stride or len(block.block) != 3 or not all(isinstance(s[0], nn.Conv2d) for s in block.block):
-            continue
-        if block.block[1][0].out_channels % groups:
+        plain = len(block.block) == 3 and all(isinstance(stage[0], nn.Conv2d) for stage in block.block)
+        if stride > max_stride or not plain or block.block[1][0].out_channels % groups:
             continue
         parent_name, _, child = name.rpartition(".")
         parent = module.get_submodule(parent_name) if parent_name else module

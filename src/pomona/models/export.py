@@ -7,12 +7,13 @@ plus ``mask_feats [1, H/4, W/4, E]`` out. The mask features leave the graph chan
 such key, and are read as before): that is the layout OpenVINO computes them in, and turning
 them into NCHW fp32 was its slowest single node for the edge model (a reorder of 2.1-2.3 ms,
 a quarter of its 320x240 forward on a 2-core AVX-512 CPU). The readers view them as
-``[1, E, H/4, W/4]`` again without a copy (:func:`mask_feats_nchw`). Resize, normalisation and padding before the graph and
-score filtering, maskness, Matrix NMS and pasting back after it run in :class:`SOLOv2Runner`,
-identically for onnxruntime and for PyTorch (so parity can be checked end to end). The resize is
-the model transform's own (``min_size`` / ``max_size`` travel in the metadata,
-:func:`pomona.ops.letterbox.letterbox`): a frame whose padded eager input equals the export size
-reaches the graph as the very tensor the eager model sees.
+``[1, E, H/4, W/4]`` again without a copy (:func:`mask_feats_nchw`).
+
+Resize, normalisation and padding before the graph and score filtering, maskness, Matrix NMS and
+pasting back after it run in :class:`SOLOv2Runner`, identically for onnxruntime and for PyTorch (so
+parity can be checked end to end). The resize is the model transform's own (``min_size`` /
+``max_size`` travel in the metadata, :func:`pomona.ops.letterbox.letterbox`): a frame whose padded
+eager input equals the export size reaches the graph as the very tensor the eager model sees.
 
 The export settings the runner needs (input size, mean/std, grids, strides, thresholds) travel
 inside the ONNX file as metadata (key ``pomona``).

@@ -113,7 +113,7 @@ def dynamic_masks(kernels: Tensor, mask_feats: Tensor, centres: Optional[Tensor]
     is always computed in fp32 (its expanded terms cancel; bf16 would lose them).
     """
     channels, height, width = mask_feats.shape
-    if mask_feats.stride(0) == 1 and channels > 1:  # channels last (an exported graph's output): no copy
+    if mask_feats.stride(0) == 1:  # channels last (an exported graph's output): no copy
         feats = mask_feats.permute(1, 2, 0).reshape(height * width, channels).T
     else:
         feats = mask_feats.reshape(channels, height * width)
